@@ -1,0 +1,4 @@
+"""trackbench app: processes, persistence and the network (server, scheduler, worker, CLI)."""
+
+# The one place the package version is written; pyproject.toml reads it from here.
+__version__ = "0.1.0"

@@ -1,0 +1,1 @@
+"""trackbench core: physics, control, profiles and the two-layer loop. Pure computation."""

@@ -1,0 +1,63 @@
+"""What the two-layer loop needs from a bench and a clock.
+
+The loop (core/loop.py) only talks to these protocols, so the emulated bench in virtual time
+(drivers/emulated.py) and CAN drives in real time (drivers/can/, later) plug in unchanged.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+from core.pair import Pair
+
+
+@dataclass(frozen=True)
+class BenchSample:
+    """One reading of the bench's sensors, in SI units."""
+
+    time: float  # s, on the loop's clock
+    sprocket_speed: Pair  # rad/s, measured at each sprocket shaft
+    sprocket_torque: Pair  # N·m, torque flange: the vehicle's drive torque into each shaft
+    steering_angle: float  # rad, steering-wheel angle sensor (positive = left)
+    faults: tuple[str, ...] = field(default_factory=tuple)  # drive or sensor faults, empty if none
+
+
+class Bench(Protocol):
+    """Sensors in, load-motor torque commands out (both sides)."""
+
+    def read(self) -> BenchSample:
+        """The latest sample at the clock's current time."""
+        ...
+
+    def write(self, torque_command: Pair) -> None:
+        """Command each load motor's torque (N·m at the sprocket, opposing the vehicle when > 0)."""
+        ...
+
+    def stop(self) -> None:
+        """Ramp torque to zero and disable the drives (e-stop / end of run)."""
+        ...
+
+
+class Clock(Protocol):
+    """Time source of the loop: virtual (as fast as possible) or real time."""
+
+    def now(self) -> float: ...
+
+    def wait_until(self, t: float) -> None:
+        """Return at time t (a virtual clock just jumps there)."""
+        ...
+
+
+@dataclass
+class VirtualClock:
+    """A clock that jumps: runs the loop as fast as the computer allows, deterministically."""
+
+    t: float = 0.0
+
+    def now(self) -> float:
+        return self.t
+
+    def wait_until(self, t: float) -> None:
+        if t > self.t:
+            self.t = t

@@ -1,0 +1,1 @@
+"""trackbench drivers: every byte that crosses a bus and every model of hardware."""
