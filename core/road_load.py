@@ -499,7 +499,7 @@ def _result(
         d = v * math.sin(beta) / omega
     else:
         offsets = Pair(math.inf, math.inf)
-        d = 0.0 if beta == 0 else math.copysign(math.inf, beta)
+        d = 0.0 if abs(beta) < 1e-12 else math.copysign(math.inf, beta)  # no turning centre
     left, right = details["left"], details["right"]
     thrust = Pair(left[1], right[1])
     return SteadyTurn(
@@ -507,7 +507,7 @@ def _result(
         heading=p.heading,
         speed=p.speed,
         curvature=p.curvature,
-        normal_load=Pair(*details["loads"]),
+        normal_load=Pair(*(float(load) for load in details["loads"])),
         slip_ratio=slips,
         instant_centre_offset=offsets,
         turn_centre_offset=d,
