@@ -14,16 +14,20 @@ from pathlib import Path
 
 from app import __version__
 
-# Figure name on the command line -> writer function in app.figures.
-FIGURES = {"fig6": "write_fig6"}
+# Figure name on the command line -> (module, writer function).
+FIGURES = {
+    "fig6": ("app.figures", "write_fig6"),
+    "sec52": ("app.reproduction", "write_sec52"),
+}
 
 
 def cmd_figures(args: argparse.Namespace) -> int:
     """Write one of the paper's figures (PNGs and CSV data) into a directory."""
+    module_name, function = FIGURES[args.figure]
     # import_module (not `from app import figures`) so that tests can stand in a fake module.
-    figures = importlib.import_module("app.figures")
-    write = getattr(figures, FIGURES[args.figure])
-    for path in write(Path(args.out), progress=not args.no_progress):
+    write = getattr(importlib.import_module(module_name), function)
+    options = {"doc": Path(args.doc)} if args.doc else {}
+    for path in write(Path(args.out), progress=not args.no_progress, **options):
         print(path)
     return 0
 
@@ -40,6 +44,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("figure", choices=sorted(FIGURES), help="which figure")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p.add_argument("--no-progress", action="store_true", help="do not show a progress bar")
+    p.add_argument(
+        "--doc", metavar="FILE", help="also write the comparison into this Markdown document"
+    )
     p.set_defaults(handler=cmd_figures)
 
     return parser

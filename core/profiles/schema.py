@@ -1,0 +1,818 @@
+"""The test-profile schema: a validated, frozen description of one load-simulation test.
+
+Units. A field without a unit suffix is SI (s, m, m/s, m/s², 1/m, N·m, kg, rad/s). The only
+non-SI fields carry their unit in the name: angles a test engineer types are in degrees
+(``slope_deg``, ``heading_deg``, ``steering_wheel_angle_deg``, ``free_travel_deg``,
+``max_angle_deg``), loop rates in Hz (``_hz``), response time in ms (``_ms``), relative errors in
+percent (``_pct``). Code reads the converted SI accessors (``Segment.slope`` in rad, ...) or
+``TestProfile.state_at`` which is all SI.
+
+Validation collects every error it can with its field path (``segments.1.start``): cross-field
+checks run as field validators against the fields validated before them, and a list whose items
+fail still has its valid items cross-checked, so independent mistakes are all reported at once.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from bisect import bisect_right
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from functools import cached_property
+from typing import Annotated, Any, ClassVar, Literal, NoReturn, Self
+
+import yaml
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    PrivateAttr,
+    TypeAdapter,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
+from pydantic_core import PydanticCustomError
+
+from core.pair import Pair
+from core.params import PAPER_SOIL, PAPER_VEHICLE, SoilParams, VehicleParams
+from core.steering_input import SteeringMap
+
+TIME_TOLERANCE = 1e-9  # s; segment boundaries closer than this count as equal
+MAX_DELAY_SAMPLES = 1000  # length of the lower layer's command delay buffer, in samples
+MAX_SLOPE_DEG = 45.0
+MAX_ADHESION = 1.5  # same ceiling as SoilParams.E1: higher is a typo, not a ground
+DEFAULT_ADHESION = 0.8  # firm dry ground (on the paper's soil, E1 = 0.44 binds first)
+
+Side = Literal["left", "right"]
+HeadingMode = Literal["fixed", "follow-yaw"]
+LineError = dict[str, Any]
+
+# ---------------------------------------------------------------------------------------------
+# error plumbing: validators raise ValidationError with nested locations, pydantic merges them
+
+
+def _line_error(loc: Sequence[str | int], message: str, value: Any) -> LineError:
+    return {"type": PydanticCustomError("profile", message), "loc": tuple(loc), "input": value}
+
+
+def _raise(errors: Sequence[LineError]) -> NoReturn:
+    raise ValidationError.from_exception_data("TestProfile", list(errors))
+
+
+def _relayed(exc: ValidationError) -> list[LineError]:
+    """The errors of ``exc`` as line errors again (so they can be raised with our own)."""
+    return [_line_error(err["loc"], err["msg"], err.get("input")) for err in exc.errors()]
+
+
+def _valid_items(adapter: TypeAdapter[Any], value: Any) -> list[tuple[int, Any]]:
+    """(index, validated item) for each item of a raw list that is valid on its own."""
+    if not isinstance(value, (list, tuple)):
+        return []
+    valid = []
+    for index, item in enumerate(value):
+        try:
+            valid.append((index, adapter.validate_python(item)))
+        except ValidationError:
+            continue  # its own errors are already reported by the list validation
+    return valid
+
+
+class _Frozen(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    def replace(self, **changes: Any) -> Self:
+        """A validated copy with some fields changed (``model_copy`` would skip validation)."""
+        return type(self).model_validate({**self.model_dump(), **changes})
+
+
+Positive = Annotated[float, Field(gt=0)]
+NonNegative = Annotated[float, Field(ge=0)]
+AdhesionValue = Annotated[float, Field(ge=0, le=MAX_ADHESION)]
+
+# ---------------------------------------------------------------------------------------------
+# vehicle, soil, steering map
+
+
+class VehicleSpec(_Frozen):
+    """The vehicle under test, SI (see ``core.params.VehicleParams``).
+
+    The six geometry fields are required when a ``vehicle`` block is given: silently mixing a
+    user's vehicle with the paper's would make a plausible-looking but wrong test.
+    """
+
+    mass: Positive
+    track_gauge: Positive
+    sprocket_radius: Positive
+    cg_height: Positive
+    contact_length: Positive
+    track_width: Positive
+    yaw_inertia: Positive | None = None  # None → m(L² + B²)/12
+    drag_coefficient: NonNegative = 1.0
+    frontal_area: Positive = 8.0
+    air_density: Positive = 1.225
+    track_mass: NonNegative = 2000.0
+    rotating_inertia: NonNegative = 60.0
+
+    _params: VehicleParams = PrivateAttr()
+
+    @model_validator(mode="after")
+    def _check_with_params(self) -> Self:
+        # VehicleParams owns the cross-field rules; its "field: message" errors are put back
+        # on that field's path.
+        try:
+            self._params = VehicleParams(**self.model_dump())
+        except ValueError as exc:
+            field, _, message = str(exc).partition(": ")
+            loc = (field,) if field in type(self).model_fields else ()
+            _raise([_line_error(loc, message if loc else str(exc), getattr(self, field, None))])
+        return self
+
+    def to_params(self) -> VehicleParams:
+        return self._params
+
+    @classmethod
+    def from_params(cls, params: VehicleParams) -> VehicleSpec:
+        return cls(**{name: getattr(params, name) for name in cls.model_fields})
+
+
+def _paper_vehicle() -> VehicleSpec:
+    # yaw_inertia left None so the box default stays tied to the geometry
+    return VehicleSpec.from_params(PAPER_VEHICLE).replace(yaw_inertia=None)
+
+
+class SoilSpec(_Frozen):
+    """Bekker parameters (k_c N/m^(n+1), k_phi N/m^(n+2), n) and Eq. 28's E1, E2."""
+
+    k_c: Positive
+    k_phi: Positive
+    n: Positive
+    E1: Annotated[float, Field(gt=0, le=1.5)]
+    E2: Positive
+    name: str = ""
+
+    _params: SoilParams = PrivateAttr()
+
+    def model_post_init(self, context: Any, /) -> None:
+        self._params = SoilParams(**self.model_dump())
+
+    def to_params(self) -> SoilParams:
+        return self._params
+
+    @property
+    def max_slope_deg(self) -> float:
+        """Steepest slope whose downhill pull the peak friction E1 can hold (atan E1)."""
+        return math.degrees(math.atan(self.E1))
+
+
+class SteeringConfig(_Frozen):
+    """The steering-wheel map of Eq. 49. Defaults are assumptions (the paper gives none):
+    3° free play, ±120° end stop, 0.5 rad/s at full lock (as ``core.steering_input``)."""
+
+    free_travel_deg: NonNegative = 3.0
+    max_angle_deg: Annotated[float, Field(gt=0, le=1080)] = 120.0
+    max_yaw_rate: Positive = 0.5  # rad/s
+
+    @model_validator(mode="after")
+    def _check_order(self) -> Self:
+        if self.free_travel_deg >= self.max_angle_deg:
+            message = f"must be smaller than max_angle_deg ({self.max_angle_deg}°)"
+            _raise([_line_error(("free_travel_deg",), message, self.free_travel_deg)])
+        return self
+
+    @property
+    def free_travel(self) -> float:
+        return math.radians(self.free_travel_deg)
+
+    @property
+    def max_angle(self) -> float:
+        return math.radians(self.max_angle_deg)
+
+    def to_map(self) -> SteeringMap:
+        return SteeringMap(self.free_travel, self.max_angle, self.max_yaw_rate)
+
+
+# ---------------------------------------------------------------------------------------------
+# control options and pass/fail limits
+
+
+class ControlConfig(_Frozen):
+    """Lower/upper layer options. Tracking gains are placeholders for the lower layer to tune:
+    tracking_kp in N·m per rad/s, tracking_ki in N·m per rad, max_torque per side at the
+    sprocket (N·m)."""
+
+    cross_coupling: bool = True
+    ccc_kp: NonNegative = 2.2  # Eq. 51: C_cross(s) = (2.2 s + 15)/s
+    ccc_ki: NonNegative = 15.0  # Eq. 51
+    mode: Literal["speed", "torque"] = "speed"
+    upper_rate_hz: Positive = 100.0
+    lower_rate_hz: Positive = 1000.0
+    tracking_kp: NonNegative = 2000.0
+    tracking_ki: NonNegative = 20000.0
+    dob_cutoff_hz: Positive = 20.0
+    max_torque: Positive = 30000.0
+
+    @model_validator(mode="after")
+    def _check_rates(self) -> Self:
+        errors = []
+        ratio = self.lower_rate_hz / self.upper_rate_hz
+        if ratio < 1 - TIME_TOLERANCE or abs(ratio - round(ratio)) > 1e-9 * ratio:
+            message = (
+                f"must divide lower_rate_hz ({self.lower_rate_hz} Hz) a whole number of times "
+                f"(each upper step runs whole lower steps), got {self.upper_rate_hz} Hz"
+            )
+            errors.append(_line_error(("upper_rate_hz",), message, self.upper_rate_hz))
+        nyquist = self.lower_rate_hz / 2
+        if self.dob_cutoff_hz >= nyquist:
+            message = f"must be below the lower loop's Nyquist rate ({nyquist} Hz)"
+            errors.append(_line_error(("dob_cutoff_hz",), message, self.dob_cutoff_hz))
+        if errors:
+            _raise(errors)
+        return self
+
+    @property
+    def upper_period(self) -> float:
+        return 1.0 / self.upper_rate_hz
+
+    @property
+    def lower_period(self) -> float:
+        return 1.0 / self.lower_rate_hz
+
+    @property
+    def lower_steps_per_upper(self) -> int:
+        return round(self.lower_rate_hz / self.upper_rate_hz)
+
+    @property
+    def max_delay(self) -> float:
+        """Longest command delay (s) the lower layer's buffer holds: MAX_DELAY_SAMPLES samples."""
+        return MAX_DELAY_SAMPLES / self.lower_rate_hz
+
+
+PositiveOrOff = Positive | None
+
+
+class Limits(_Frozen):
+    """Pass/fail limits; None switches a check off. Defaults: Table 1 (errors under 2.5 %),
+    Figure 14C (max response 68 ms → 100 ms allowed), and 0.5 rad/s sync error (Figure 10B
+    peaks at 0.24 rad/s with cross-coupling and at 1.20 rad/s without)."""
+
+    max_sync_error: PositiveOrOff = 0.5  # rad/s, max |(ω_l − ω_l*) − (ω_r − ω_r*)|
+    max_speed_error_pct: PositiveOrOff = 2.5  # per side, over the stable phase
+    max_torque_error_pct: PositiveOrOff = 2.5  # per side, over the stable phase
+    max_response_time_ms: PositiveOrOff = 100.0
+
+
+class TimeWindow(_Frozen):
+    start: NonNegative
+    end: Positive
+
+    @model_validator(mode="after")
+    def _check_order(self) -> Self:
+        if self.end <= self.start:
+            _raise([_line_error(("end",), f"must be after start ({self.start} s)", self.end)])
+        return self
+
+
+# ---------------------------------------------------------------------------------------------
+# segments
+
+
+class Adhesion(_Frozen):
+    """Ground adhesion coefficient φ per side: the largest tractive force a track can transmit
+    divided by its normal load. Default 0.8: firm dry ground."""
+
+    left: AdhesionValue = DEFAULT_ADHESION
+    right: AdhesionValue = DEFAULT_ADHESION
+
+    def as_pair(self) -> Pair:
+        return Pair(self.left, self.right)
+
+
+class Segment(_Frozen):
+    """One time segment [start, end) of the test.
+
+    Speed: give ``speed`` (m/s reached at ``end``, by a linear ramp from the previous segment's
+    end speed, or ``initial_speed`` for the first) or ``acceleration`` (m/s², constant over the
+    segment) — exactly one. Steering: ``steering_wheel_angle_deg`` (+ = left) or ``curvature``
+    (1/m, + = left), at most one; neither means straight. Both are constant over the segment.
+
+    Heading on the slope (θ = 0 faces uphill, counter-clockwise positive):
+    ``heading_mode="fixed"`` holds ``heading_deg``; ``"follow-yaw"`` starts at ``heading_deg``
+    and turns with the vehicle's yaw (a circular ramp). An omitted ``heading_deg`` carries on
+    from the previous segment (0 for the first); a follow-yaw segment after a follow-yaw segment
+    then continues the same turn.
+    """
+
+    start: NonNegative
+    end: Positive
+    speed: NonNegative | None = None
+    acceleration: float | None = None
+    steering_wheel_angle_deg: float | None = None
+    curvature: float | None = None
+    slope_deg: Annotated[float, Field(ge=0, le=MAX_SLOPE_DEG)] = 0.0
+    heading_mode: HeadingMode = "fixed"
+    heading_deg: float | None = None
+    adhesion: Adhesion = Field(default_factory=Adhesion)
+
+    @model_validator(mode="after")
+    def _check_choices(self) -> Self:
+        errors = []
+        if self.end <= self.start:
+            errors.append(_line_error(("end",), f"must be after start ({self.start} s)", self.end))
+        if self.speed is None and self.acceleration is None:
+            message = "give speed (m/s at the segment's end) or acceleration (m/s²)"
+            errors.append(_line_error(("speed",), message, None))
+        if self.speed is not None and self.acceleration is not None:
+            message = "give either speed or acceleration, not both"
+            errors.append(_line_error(("acceleration",), message, self.acceleration))
+        if self.steering_wheel_angle_deg is not None and self.curvature is not None:
+            message = "give either steering_wheel_angle_deg or curvature, not both"
+            errors.append(_line_error(("curvature",), message, self.curvature))
+        if errors:
+            _raise(errors)
+        return self
+
+    @property
+    def slope(self) -> float:
+        return math.radians(self.slope_deg)
+
+    @property
+    def steering_wheel_angle(self) -> float | None:
+        angle = self.steering_wheel_angle_deg
+        return None if angle is None else math.radians(angle)
+
+    @property
+    def heading(self) -> float | None:
+        """heading_deg in rad as given (None: carried on; ``state_at`` resolves it)."""
+        return None if self.heading_deg is None else math.radians(self.heading_deg)
+
+    def end_speed(self, start_speed: float) -> float:
+        if self.speed is not None:
+            return self.speed
+        assert self.acceleration is not None  # guaranteed by _check_choices
+        return start_speed + self.acceleration * (self.end - self.start)
+
+
+# ---------------------------------------------------------------------------------------------
+# disturbances (discriminated by ``type``)
+
+
+class TorquePulse(_Frozen):
+    """``amplitude`` N·m added to the side's shaft torque over [start, start + duration)."""
+
+    type: Literal["torque-pulse"] = "torque-pulse"
+    side: Side
+    amplitude: float
+    start: NonNegative
+    duration: Positive
+
+    @property
+    def end(self) -> float:
+        return self.start + self.duration
+
+
+class CommandDelay(_Frozen):
+    """From ``start`` on, the side's command path is delayed by ``delay`` s (a later delay event
+    on the same side replaces it; 0 removes it)."""
+
+    type: Literal["delay"] = "delay"
+    side: Side
+    delay: NonNegative
+    start: NonNegative
+
+
+class SensorBias(_Frozen):
+    """From ``start`` on, the side's speed (rad/s) or torque (N·m) sensor reads ``value`` too
+    high (a later bias on the same side and channel replaces it)."""
+
+    type: Literal["sensor-bias"] = "sensor-bias"
+    side: Side
+    channel: Literal["speed", "torque"]
+    value: float
+    start: NonNegative
+
+
+class AdhesionChange(_Frozen):
+    """From ``start`` to the end of the test (or the next change on that side) the side's
+    adhesion is ``value``, whatever the segments say."""
+
+    type: Literal["adhesion-change"] = "adhesion-change"
+    side: Side
+    value: AdhesionValue
+    start: NonNegative
+
+
+Disturbance = Annotated[
+    TorquePulse | CommandDelay | SensorBias | AdhesionChange, Field(discriminator="type")
+]
+DISTURBANCE_TYPES = ("torque-pulse", "delay", "sensor-bias", "adhesion-change")
+_SIDE_INDEX = {"left": 0, "right": 1}
+_SEGMENT = TypeAdapter(Segment)
+_DISTURBANCE: TypeAdapter[Any] = TypeAdapter(Disturbance)
+
+# ---------------------------------------------------------------------------------------------
+# what the loop reads at run time
+
+
+@dataclass(frozen=True, slots=True)
+class ProfileState:
+    """The profile's demands at one instant, SI.
+
+    Follow-yaw heading: θ(t) = ``heading`` + ψ(t) − ψ(``heading_since``), ψ the vehicle's yaw
+    as the loop integrates it; fixed heading: θ(t) = ``heading``. Exactly one of
+    ``steering_wheel_angle`` (rad) and ``curvature`` (1/m) is not None.
+    """
+
+    segment_index: int
+    speed: float  # target vehicle speed, m/s
+    acceleration: float  # target vehicle acceleration, m/s²
+    steering_wheel_angle: float | None
+    curvature: float | None
+    slope: float  # rad
+    heading_mode: HeadingMode
+    heading: float  # rad
+    heading_since: float  # s
+    adhesion: Pair
+
+
+@dataclass(frozen=True, slots=True)
+class DisturbanceState:
+    """Disturbances active at one instant, per side, SI, for the bench emulator to inject."""
+
+    torque: Pair  # N·m, sum of the active torque pulses
+    delay: Pair  # s, command-path delay
+    speed_bias: Pair  # rad/s
+    torque_bias: Pair  # N·m
+
+
+@dataclass(frozen=True, slots=True)
+class _SegmentRow:
+    start: float
+    start_speed: float
+    acceleration: float
+    steering_wheel_angle: float | None
+    curvature: float | None
+    slope: float
+    heading_mode: HeadingMode
+    heading: float
+    heading_since: float
+
+
+@dataclass(frozen=True, slots=True)
+class _Piecewise:
+    """A piecewise-constant signal: values[k] on [times[k], times[k + 1]); times[0] = 0."""
+
+    times: tuple[float, ...]
+    values: tuple[Any, ...]
+
+    def at(self, t: float) -> Any:
+        return self.values[max(bisect_right(self.times, t) - 1, 0)]
+
+
+def _piecewise(breakpoints: Iterable[float], value_at: Any) -> _Piecewise:
+    times = tuple(sorted({0.0, *breakpoints}))
+    return _Piecewise(times, tuple(value_at(t) for t in times))
+
+
+@dataclass(frozen=True, slots=True)
+class _Schedule:
+    """Everything ``state_at``/``disturbances_at`` need, precomputed once (no pydantic)."""
+
+    duration: float
+    segment_starts: tuple[float, ...]
+    rows: tuple[_SegmentRow, ...]
+    adhesion: _Piecewise
+    disturbances: _Piecewise
+
+
+# ---------------------------------------------------------------------------------------------
+# the profile
+
+
+class TestProfile(_Frozen):
+    """A whole load-simulation test. Field order matters: cross-field checks of a field see
+    the fields above it. Change a profile with ``replace`` (validated), not ``model_copy``."""
+
+    __test__: ClassVar[bool] = False  # not a pytest test class
+
+    name: Annotated[str, Field(min_length=1)]
+    description: str = ""
+    duration: Positive  # s
+    vehicle: VehicleSpec = Field(default_factory=_paper_vehicle)
+    soil: SoilSpec = Field(default_factory=lambda: SoilSpec(**vars(PAPER_SOIL)))
+    steering: SteeringConfig = Field(default_factory=SteeringConfig)
+    control: ControlConfig = Field(default_factory=ControlConfig)
+    initial_speed: NonNegative = 0.0  # m/s at t = 0
+    segments: Annotated[tuple[Segment, ...], Field(min_length=1)]
+    disturbances: tuple[Disturbance, ...] = ()
+    limits: Limits = Field(default_factory=Limits)
+    stable_phase: TimeWindow | None = None  # None → the last segment
+    seed: Annotated[int, Field(ge=0)] = 0  # sensor noise
+
+    # -- validation ---------------------------------------------------------------------------
+
+    @field_validator("segments", mode="wrap")
+    @classmethod
+    def _check_segments(cls, value: Any, handler: Any, info: ValidationInfo) -> Any:
+        errors: list[LineError] = []
+        try:
+            segments = handler(value)
+            valid = list(enumerate(segments))
+            count = len(segments)
+        except ValidationError as exc:
+            errors += _relayed(exc)
+            valid = _valid_items(_SEGMENT, value)
+            count = len(value) if isinstance(value, (list, tuple)) else 0
+        errors += _timing_errors(valid, count, info.data.get("duration"))
+        errors += _speed_errors(valid, info.data.get("initial_speed"))
+        errors += _ground_and_steering_errors(
+            valid, info.data.get("soil"), info.data.get("steering")
+        )
+        errors += _heading_errors(valid)
+        if errors:
+            _raise(errors)
+        return segments
+
+    @field_validator("disturbances", mode="wrap")
+    @classmethod
+    def _check_disturbances(cls, value: Any, handler: Any, info: ValidationInfo) -> Any:
+        errors: list[LineError] = []
+        try:
+            disturbances = handler(value)
+            valid = list(enumerate(disturbances))
+        except ValidationError as exc:
+            errors += _relayed(exc)
+            valid = _valid_items(_DISTURBANCE, value)
+        errors += _disturbance_errors(valid, info.data.get("duration"), info.data.get("control"))
+        if errors:
+            _raise(errors)
+        return disturbances
+
+    @field_validator("stable_phase")
+    @classmethod
+    def _check_stable_phase(cls, window: TimeWindow | None, info: ValidationInfo) -> Any:
+        duration = info.data.get("duration")
+        if window is not None and duration is not None and window.end > duration + TIME_TOLERANCE:
+            message = f"must not end after the test's duration ({duration} s)"
+            _raise([_line_error(("end",), message, window.end)])
+        return window
+
+    def model_post_init(self, context: Any, /) -> None:
+        _ = self._schedule  # compile now: the first run-time call stays as cheap as the rest
+
+    @cached_property
+    def _schedule(self) -> _Schedule:
+        return _compile(self)
+
+    # -- run time -----------------------------------------------------------------------------
+
+    def state_at(self, t: float) -> ProfileState:
+        """The profile's demands at time t (s, 0 <= t <= duration). Cheap (bisects over
+        precomputed tables, no validation). At a segment boundary the later segment applies."""
+        schedule = self._schedule
+        if not -TIME_TOLERANCE <= t <= schedule.duration + TIME_TOLERANCE:
+            raise ValueError(f"t: must be within [0, {schedule.duration}] s, got {t!r}")
+        index = max(bisect_right(schedule.segment_starts, t) - 1, 0)
+        row = schedule.rows[index]
+        return ProfileState(
+            segment_index=index,
+            speed=row.start_speed + row.acceleration * (t - row.start),
+            acceleration=row.acceleration,
+            steering_wheel_angle=row.steering_wheel_angle,
+            curvature=row.curvature,
+            slope=row.slope,
+            heading_mode=row.heading_mode,
+            heading=row.heading,
+            heading_since=row.heading_since,
+            adhesion=schedule.adhesion.at(t),
+        )
+
+    def disturbances_at(self, t: float) -> DisturbanceState:
+        """Disturbances active at time t: summed torque pulses, latest delay and biases."""
+        return self._schedule.disturbances.at(t)
+
+    @property
+    def stable_window(self) -> tuple[float, float]:
+        """(start, end) in s of the phase Table-1 style metrics use."""
+        if self.stable_phase is not None:
+            return self.stable_phase.start, self.stable_phase.end
+        return self.segments[-1].start, self.segments[-1].end
+
+    # -- serialisation ------------------------------------------------------------------------
+
+    def to_dict(self) -> dict[str, Any]:
+        """Every field, JSON types only; ``profile_from_dict(p.to_dict()) == p``."""
+        return self.model_dump(mode="json")
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2)
+
+    def to_yaml(self) -> str:
+        return yaml.safe_dump(self.to_dict(), sort_keys=False, allow_unicode=True)
+
+
+# ---------------------------------------------------------------------------------------------
+# cross-field checks (each returns its errors; locations relative to the checked field)
+
+Indexed = Sequence[tuple[int, Any]]
+
+
+def _timing_errors(valid: Indexed, count: int, duration: float | None) -> list[LineError]:
+    errors = []
+    by_index = dict(valid)
+    for index, segment in valid:
+        if index == 0 and abs(segment.start) > TIME_TOLERANCE:
+            message = "the first segment must start at 0 s (segments cover [0, duration])"
+            errors.append(_line_error((0, "start"), message, segment.start))
+        previous = by_index.get(index - 1)
+        if previous is not None:
+            gap = segment.start - previous.end
+            if abs(gap) > TIME_TOLERANCE:
+                kind = "overlap" if gap < 0 else "gap"
+                message = (
+                    f"must equal the previous segment's end ({previous.end} s) so segments are "
+                    f"contiguous; got a {abs(gap):g} s {kind}"
+                )
+                errors.append(_line_error((index, "start"), message, segment.start))
+        if duration is None:
+            continue
+        is_last = index == count - 1
+        if is_last and abs(segment.end - duration) > TIME_TOLERANCE:
+            message = f"the last segment must end at the test's duration ({duration} s)"
+            errors.append(_line_error((index, "end"), message, segment.end))
+        elif not is_last and segment.end > duration + TIME_TOLERANCE:
+            message = f"must not end after the test's duration ({duration} s)"
+            errors.append(_line_error((index, "end"), message, segment.end))
+    return errors
+
+
+def _speed_errors(valid: Indexed, initial_speed: float | None) -> list[LineError]:
+    """An acceleration must not drive the target speed below 0 (checked while the chain of
+    speeds from t = 0 is known, i.e. up to the first invalid segment)."""
+    if initial_speed is None:
+        return []
+    errors = []
+    speed = initial_speed
+    for expected, (index, segment) in enumerate(valid):
+        if index != expected:
+            break
+        speed = segment.end_speed(speed)
+        if speed < 0:
+            message = f"takes the target speed to {speed:g} m/s at {segment.end} s; must be >= 0"
+            errors.append(_line_error((index, "acceleration"), message, segment.acceleration))
+            speed = 0.0
+    return errors
+
+
+def _ground_and_steering_errors(
+    valid: Indexed, soil: SoilSpec | None, steering: SteeringConfig | None
+) -> list[LineError]:
+    errors = []
+    for index, segment in valid:
+        if soil is not None and segment.slope_deg > soil.max_slope_deg:
+            message = (
+                f"must be <= atan(E1) = {soil.max_slope_deg:.2f}° for this soil (E1 = {soil.E1}):"
+                " steeper, its peak friction cannot hold the vehicle"
+            )
+            errors.append(_line_error((index, "slope_deg"), message, segment.slope_deg))
+        angle = segment.steering_wheel_angle_deg
+        if steering is not None and angle is not None and abs(angle) > steering.max_angle_deg:
+            message = f"must be within ±{steering.max_angle_deg}° (the steering map's end stop)"
+            errors.append(_line_error((index, "steering_wheel_angle_deg"), message, angle))
+    return errors
+
+
+def _heading_errors(valid: Indexed) -> list[LineError]:
+    errors = []
+    by_index = dict(valid)
+    for index, segment in valid:
+        previous = by_index.get(index - 1)
+        follows_turn = previous is not None and previous.heading_mode == "follow-yaw"
+        if segment.heading_mode == "fixed" and segment.heading_deg is None and follows_turn:
+            message = (
+                "required for a fixed heading after a follow-yaw segment (the heading reached "
+                "there is only known at run time)"
+            )
+            errors.append(_line_error((index, "heading_deg"), message, None))
+    return errors
+
+
+def _disturbance_errors(
+    valid: Indexed, duration: float | None, control: ControlConfig | None
+) -> list[LineError]:
+    errors = []
+    for index, event in valid:
+        if duration is not None and event.start >= duration:
+            message = f"must be within the test's time span [0, {duration}) s"
+            errors.append(_line_error((index, "start"), message, event.start))
+        elif duration is not None and isinstance(event, TorquePulse):
+            if event.end > duration + TIME_TOLERANCE:
+                message = f"the pulse must end by the test's duration ({duration} s)"
+                errors.append(_line_error((index, "duration"), message, event.duration))
+        if control is not None and isinstance(event, CommandDelay):
+            if event.delay > control.max_delay + TIME_TOLERANCE:
+                message = (
+                    f"must be <= {control.max_delay:g} s: the lower layer buffers "
+                    f"{MAX_DELAY_SAMPLES} samples at {control.lower_rate_hz:g} Hz"
+                )
+                errors.append(_line_error((index, "delay"), message, event.delay))
+    return errors
+
+
+# ---------------------------------------------------------------------------------------------
+# precomputation for state_at and disturbances_at
+
+
+def _compile(profile: TestProfile) -> _Schedule:
+    rows = _segment_rows(profile.segments, profile.initial_speed)
+    events = profile.disturbances
+    pulse_ends = [d.end for d in events if isinstance(d, TorquePulse)]
+    return _Schedule(
+        duration=profile.duration,
+        segment_starts=tuple(row.start for row in rows),
+        rows=rows,
+        adhesion=_piecewise(
+            [segment.start for segment in profile.segments]
+            + [d.start for d in events if isinstance(d, AdhesionChange)],
+            lambda t: _adhesion_at(profile, t),
+        ),
+        disturbances=_piecewise(
+            [d.start for d in events] + pulse_ends, lambda t: _disturbances_at(events, t)
+        ),
+    )
+
+
+def _adhesion_at(profile: TestProfile, t: float) -> Pair:
+    """Segment adhesion, overridden per side by the latest adhesion change started by t."""
+    starts = [segment.start for segment in profile.segments]
+    adhesion = profile.segments[max(bisect_right(starts, t) - 1, 0)].adhesion.as_pair()
+    values = list(adhesion)
+    changes = sorted(  # stable: list order breaks ties, the later event wins
+        (d for d in profile.disturbances if isinstance(d, AdhesionChange) and d.start <= t),
+        key=lambda d: d.start,
+    )
+    for change in changes:
+        values[_SIDE_INDEX[change.side]] = change.value
+    return Pair(*values)
+
+
+def _disturbances_at(events: Sequence[Any], t: float) -> DisturbanceState:
+    torque = [0.0, 0.0]
+    delay = [0.0, 0.0]
+    bias = {"speed": [0.0, 0.0], "torque": [0.0, 0.0]}
+    for event in sorted(events, key=lambda d: d.start):
+        if event.start > t:
+            break
+        side = _SIDE_INDEX[event.side]
+        if isinstance(event, TorquePulse) and t < event.end:
+            torque[side] += event.amplitude
+        elif isinstance(event, CommandDelay):
+            delay[side] = event.delay
+        elif isinstance(event, SensorBias):
+            bias[event.channel][side] = event.value
+    return DisturbanceState(
+        torque=Pair(*torque),
+        delay=Pair(*delay),
+        speed_bias=Pair(*bias["speed"]),
+        torque_bias=Pair(*bias["torque"]),
+    )
+
+
+def _segment_rows(segments: Sequence[Segment], initial_speed: float) -> tuple[_SegmentRow, ...]:
+    rows = []
+    speed = initial_speed
+    previous: _SegmentRow | None = None
+    for segment in segments:
+        end_speed = segment.end_speed(speed)
+        heading, since = _resolve_heading(segment, previous)
+        curvature = segment.curvature
+        if curvature is None and segment.steering_wheel_angle_deg is None:
+            curvature = 0.0  # neither given: straight
+        row = _SegmentRow(
+            start=segment.start,
+            start_speed=speed,
+            acceleration=(end_speed - speed) / (segment.end - segment.start),
+            steering_wheel_angle=segment.steering_wheel_angle,
+            curvature=curvature,
+            slope=segment.slope,
+            heading_mode=segment.heading_mode,
+            heading=heading,
+            heading_since=since,
+        )
+        rows.append(row)
+        previous, speed = row, end_speed
+    return tuple(rows)
+
+
+def _resolve_heading(segment: Segment, previous: _SegmentRow | None) -> tuple[float, float]:
+    """(heading in rad, time it was set) of a segment; see ``Segment`` for the rules."""
+    if segment.heading_deg is not None:
+        return math.radians(segment.heading_deg), segment.start
+    if previous is None:
+        return 0.0, segment.start
+    continues_turn = segment.heading_mode == "follow-yaw" == previous.heading_mode
+    if continues_turn:
+        return previous.heading, previous.heading_since
+    return previous.heading, segment.start

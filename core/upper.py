@@ -1,0 +1,283 @@
+"""The upper layer of the two-layer loop (paper §5, Figure 8): what each load motor must simulate.
+
+Every upper step takes what the bench measures — sprocket speeds and drive torques per side, the
+steering-wheel angle — and the terrain (slope, heading, adhesion per side, soil), and returns
+the next target sprocket speed per side (Eq. 7) with the road load and equivalent inertia behind
+it. The upper layer keeps its own model of the vehicle: the target speeds it integrates are the
+sprocket speeds of a virtual vehicle driven by the measured torques, which the bench tracks.
+
+Inside the running loop ``step`` never raises and never returns NaN: a bad sample, or a road-load
+solve that does not converge, is flagged and the last good values are held.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+from core.bench_interface import BenchSample
+from core.control import inertia_compensation_torque
+from core.inertia import InertiaSplit, split_inertia
+from core.pair import Pair
+from core.params import G, SoilParams, VehicleParams
+from core.road_load import SteadyTurn, solve_steady_turn
+from core.steering_input import DEFAULT_STEERING_MAP, SteeringMap, curvature
+
+# Below this speed the steady-turn model (a slip model, singular at standstill) is evaluated at
+# this speed instead: road load varies little with speed at crawling pace.
+MIN_MODEL_SPEED = 0.5  # m/s
+# Time constant of the low-pass on the model's own acceleration fed to the inertia split.
+ACCELERATION_FILTER = 0.05  # s
+FLAG_BAD_SAMPLE = "bad-sample"
+FLAG_NO_STEADY_STATE = "no-steady-state"
+STANDING = Pair(0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class Terrain:
+    """Where the virtual vehicle drives at this step (SI: rad)."""
+
+    slope: float = 0.0
+    heading: float = 0.0  # fixed heading, or the initial one when follow_yaw
+    follow_yaw: bool = False  # circular ramp: the heading turns with the vehicle's yaw
+    adhesion: Pair | None = None  # φ per side; None: no limit beyond the soil's friction
+
+
+@dataclass(frozen=True)
+class UpperConfig:
+    vehicle: VehicleParams
+    soil: SoilParams
+    steering: SteeringMap = DEFAULT_STEERING_MAP
+    dt: float = 0.01  # s, upper-layer period (100 Hz)
+    bench_inertia: Pair = Pair(40.0, 40.0)  # kg·m² at the sprocket, for Eq. 9
+    load_distribution: bool = True  # False: half the vehicle per side, no slip (§5.2 "without")
+
+    def __post_init__(self) -> None:
+        if not math.isfinite(self.dt) or self.dt <= 0:
+            raise ValueError(f"dt: must be a finite number > 0 s, got {self.dt!r}")
+        for side, value in zip(("left", "right"), self.bench_inertia, strict=True):
+            if not math.isfinite(value) or value < 0:
+                raise ValueError(f"bench_inertia.{side}: must be finite and >= 0, got {value!r}")
+
+
+@dataclass(frozen=True)
+class UpperOutput:
+    """One upper-layer step: targets for the lower layer and the channels a test engineer reads."""
+
+    time: float
+    target_speed: Pair  # rad/s, ω* for the next step  # Eq. 7
+    road_load: Pair  # N·m at the sprocket, T_l = T_s + T_w + T_f per side  # Eq. 6
+    inertia: Pair  # kg·m², J_equ per side  # Eqs. 41/43/48
+    compensation_torque: Pair  # N·m, the torque-mode command of Eq. 9
+    transfer_force: float  # N, F_drag  # Eq. 45
+    case: str
+    speed: float  # m/s, the virtual vehicle's speed
+    yaw_rate: float  # rad/s
+    curvature: float  # 1/m
+    heading: float  # rad
+    slip_ratio: Pair
+    normal_load: Pair  # N
+    flags: tuple[str, ...] = field(default_factory=tuple)
+
+
+def _sample_problem(sample: BenchSample, steering: SteeringMap) -> str:
+    """What is wrong with a sample ('' if nothing)."""
+    values = (*sample.sprocket_speed, *sample.sprocket_torque, sample.steering_angle)
+    if not all(math.isfinite(v) for v in values):
+        return "non-finite sensor value"
+    if abs(sample.steering_angle) > steering.max_angle * 1.01:
+        return "steering angle beyond the wheel's end stop"
+    return ""
+
+
+class UpperLayer:
+    """The upper layer's state between steps: the virtual vehicle and the last good outputs."""
+
+    def __init__(self, config: UpperConfig, initial_speed: Pair = STANDING) -> None:
+        self.config = config
+        self._target = Pair(*(float(v) for v in initial_speed))
+        self._acceleration = 0.0
+        self._heading_turned = 0.0  # how far the heading has followed the yaw
+        self._turn: SteadyTurn | None = None
+        self._last: UpperOutput | None = None
+
+    def step(self, sample: BenchSample, terrain: Terrain) -> UpperOutput:
+        """Next target speeds from a bench sample. Never raises inside the loop; flags instead."""
+        problem = _sample_problem(sample, self.config.steering)
+        if problem:
+            return self._hold(sample.time, FLAG_BAD_SAMPLE)
+        try:
+            return self._advance(sample, terrain)
+        except ValueError:
+            return self._hold(sample.time, FLAG_BAD_SAMPLE)
+
+    def _hold(self, time: float, flag: str) -> UpperOutput:
+        if self._last is None:  # nothing good yet: stand still at the current targets
+            zero = Pair(0.0, 0.0)
+            self._last = UpperOutput(
+                time,
+                self._target,
+                zero,
+                zero,
+                zero,
+                0.0,
+                "steady-equal",
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                zero,
+                zero,
+            )
+        return replace(self._last, time=time, flags=(flag,))
+
+    def _advance(self, sample: BenchSample, terrain: Terrain) -> UpperOutput:
+        cfg, vehicle = self.config, self.config.vehicle
+        r = vehicle.sprocket_radius
+        slips = self._turn.slip_ratio if self._turn and cfg.load_distribution else Pair(0.0, 0.0)
+        # the virtual vehicle's speed: mean ground speed of the two tracks' centrelines
+        speed = (
+            r * (self._target.left * (1 - slips.left) + self._target.right * (1 - slips.right)) / 2
+        )
+        yaw_rate = cfg.steering.yaw_rate(sample.steering_angle)  # Eq. 49
+        kappa = curvature(speed, yaw_rate)  # Eq. 50
+        kappa = max(min(kappa, 0.95 * 2 / vehicle.track_gauge), -0.95 * 2 / vehicle.track_gauge)
+        heading = terrain.heading + (self._heading_turned if terrain.follow_yaw else 0.0)
+
+        flags: list[str] = []
+        turn = solve_steady_turn(
+            vehicle,
+            cfg.soil,
+            slope=terrain.slope,
+            heading=heading,
+            speed=max(speed, MIN_MODEL_SPEED),
+            curvature=kappa,
+            initial=self._turn,
+        )
+        if turn.converged:
+            self._turn = turn
+        else:
+            flags.append(FLAG_NO_STEADY_STATE)
+            if self._turn is None:
+                return self._hold(sample.time, FLAG_NO_STEADY_STATE)
+        turn = self._turn
+        load = road_load(turn, cfg.load_distribution)
+        split = self._split(turn, sample, load, speed, kappa, terrain, heading)
+
+        # Eq. 7 per side; the part of the transfer force not carried as inertia acts as a force
+        transfer = r * split.residual_transfer_force
+        drive = sample.sprocket_torque
+        inertia = Pair(split.left, split.right)
+        accel = Pair(
+            (drive.left - load.left - transfer) / inertia.left,
+            (drive.right - load.right + transfer) / inertia.right,
+        )
+        target = Pair(
+            max(self._target.left + accel.left * cfg.dt, 0.0),
+            max(self._target.right + accel.right * cfg.dt, 0.0),
+        )
+        self._update_acceleration(target)
+        self._target = target
+        self._heading_turned += yaw_rate * cfg.dt if speed > 0 else 0.0
+        compensation = Pair(
+            *(
+                inertia_compensation_torque(t_l, j, j_bench, a)  # Eq. 9
+                for t_l, j, j_bench, a in zip(load, inertia, cfg.bench_inertia, accel, strict=True)
+            )
+        )
+        self._last = UpperOutput(
+            time=sample.time,
+            target_speed=target,
+            road_load=load,
+            inertia=inertia,
+            compensation_torque=compensation,
+            transfer_force=split.transfer_force,
+            case=split.case,
+            speed=speed,
+            yaw_rate=kappa * speed,
+            curvature=kappa,
+            heading=heading,
+            slip_ratio=turn.slip_ratio,
+            normal_load=turn.normal_load,
+            flags=tuple(flags),
+        )
+        return self._last
+
+    def _split(self, turn, sample, road_load, speed, kappa, terrain, heading) -> InertiaSplit:
+        sprocket = self._target
+        if not self.config.load_distribution:
+            sprocket = Pair(*[speed / self.config.vehicle.sprocket_radius] * 2)
+        return inertia_split(
+            self.config.vehicle,
+            turn,
+            road_load,
+            drive_torque=sample.sprocket_torque,
+            speed=speed,
+            acceleration=self._acceleration,
+            curvature=kappa,
+            sprocket_speed=sprocket,
+            slope=terrain.slope,
+            heading=heading,
+            adhesion=terrain.adhesion,
+            load_distribution=self.config.load_distribution,
+        )
+
+    def _update_acceleration(self, target: Pair) -> None:
+        r, dt = self.config.vehicle.sprocket_radius, self.config.dt
+        raw = (
+            r * ((target.left - self._target.left) + (target.right - self._target.right)) / (2 * dt)
+        )
+        blend = dt / (ACCELERATION_FILTER + dt)
+        self._acceleration += blend * (raw - self._acceleration)
+
+
+def road_load(turn: SteadyTurn, load_distribution: bool = True) -> Pair:
+    """T_l per side: the steady-turn sprocket torques (slope, soil, steering, drag).  # Eq. 6
+
+    Without load distribution the whole vehicle's road load is halved between the sides.
+    """
+    if load_distribution:
+        return turn.sprocket_torque
+    half = (turn.sprocket_torque.left + turn.sprocket_torque.right) / 2
+    return Pair(half, half)
+
+
+def inertia_split(
+    vehicle: VehicleParams,
+    turn: SteadyTurn,
+    road_load: Pair,
+    *,
+    drive_torque: Pair,
+    speed: float,
+    acceleration: float,
+    curvature: float,
+    sprocket_speed: Pair,
+    slope: float,
+    heading: float,
+    adhesion: Pair | None = None,
+    load_distribution: bool = True,
+) -> InertiaSplit:
+    """The inertia split at an operating point, with the road load as each side's resistance.
+
+    F_r,i = T_l,i/r − m_i·g·sinγ·cosθ, so a vehicle whose drive torques equal the road loads
+    transfers nothing (F_drag = 0, Eq. 45): the steering couple inside T_l is not inertia.
+    Without load distribution the loads count as equal (Eq. 32: half the vehicle per side).
+    """
+    r = vehicle.sprocket_radius
+    loads = turn.normal_load if load_distribution else Pair(1.0, 1.0)
+    masses = [vehicle.mass * load / (loads.left + loads.right) for load in loads]  # Eq. 42
+    grade = G * math.sin(slope) * math.cos(heading)
+    resistance = [load / r - m * grade for load, m in zip(road_load, masses, strict=True)]
+    return split_inertia(
+        vehicle,
+        speed=speed,
+        acceleration=acceleration,
+        curvature=curvature,
+        slope=slope,
+        heading=heading,
+        normal_load=loads,
+        thrust=[t / r for t in drive_torque],
+        resistance=resistance,
+        sprocket_speed=sprocket_speed,
+        adhesion=adhesion,
+    )
