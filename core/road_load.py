@@ -36,7 +36,10 @@ _NODES_Y, _WEIGHTS_Y = np.polynomial.legendre.leggauss(12)  # per piece, along t
 _NODES_X, _WEIGHTS_X = np.polynomial.legendre.leggauss(6)  # per piece, across the track
 _TOLERANCE = 1e-9  # on the scaled residual (force / m·g, moment / m·g·L)
 _FD_STEP = 1e-7
-_WARM_STEPS = 6
+_WARM_STEPS = 8
+# Largest side slip of a vehicle that still drives its line with the turning centre off the
+# patch (see _unphysical); about 80 % of the peak friction E1 is mobilised sideways there.
+MAX_SIDE_SLIP = math.radians(5.0)
 
 
 @dataclass(frozen=True)
@@ -335,24 +338,31 @@ def _solve_from(p: _Problem, start: np.ndarray) -> tuple[np.ndarray, bool]:
     return sol.x, bool(sol.success)
 
 
-def _newton_from(p: _Problem, start: np.ndarray, jacobian: np.ndarray) -> tuple[np.ndarray, bool]:
-    """Newton steps with the previous operating point's Jacobian (the loop's warm start).
+def _broyden_from(
+    p: _Problem, start: np.ndarray, jacobian: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, bool]:
+    """Broyden's method from the previous operating point's Jacobian (the loop's warm start).
 
-    Neighbouring operating points share nearly the same Jacobian, so a few steps with it cost
-    one residual each; when they stall, the caller falls back to the hybrid method.
+    Neighbouring operating points share nearly the same Jacobian, so each step costs one
+    residual and the rank-one update keeps the Jacobian current along the run. When the steps
+    stop contracting, the caller falls back to the hybrid method. Returns (z, Jacobian, success).
     """
-    z = start
-    norm_before = math.inf
+    z, jac = start, jacobian.copy()
+    residual = _balance(p, z)[0]
+    norm = float(np.max(np.abs(residual)))
     for _ in range(_WARM_STEPS):
-        residual = _balance(p, z)[0]
-        norm = float(np.max(np.abs(residual)))
         if norm < _TOLERANCE:
-            return z, True
-        if norm > 0.5 * norm_before:
-            return z, False  # not contracting: the frozen Jacobian is too far off
-        norm_before = norm
-        z = z - np.linalg.solve(jacobian, residual)
-    return z, False
+            return z, jac, True
+        step = -np.linalg.solve(jac, residual)
+        z = z + step
+        new_residual = _balance(p, z)[0]
+        new_norm = float(np.max(np.abs(new_residual)))
+        if not new_norm < 0.9 * norm:
+            return z, jac, False  # not contracting: the Jacobian is too far off
+        change = new_residual - residual
+        jac += np.outer(change - jac @ step, step) / (step @ step)  # Broyden's rank-one update
+        residual, norm = new_residual, new_norm
+    return z, jac, norm < _TOLERANCE
 
 
 def _initial_guess(p: _Problem) -> np.ndarray:
@@ -376,26 +386,27 @@ def _tipping(p: _Problem, beta: float) -> bool:
 
 
 def _unphysical(p: _Problem, z: np.ndarray) -> str:
-    """Why a root is not the physical one ('' when it is)."""
+    """Why a root is not the physical one ('' when it is).
+
+    A skid turn keeps its turning centre on the contact patch. At large radii and in straight
+    driving across a slope the turning centre lies far away by nature, and the vehicle crabs
+    with a small side slip instead; beyond MAX_SIDE_SLIP it is sliding down the slope.
+    """
     if _tipping(p, z[2]):
         return "the vehicle tips: a track or an end of the tracks lifts off"
     omega, beta = p.yaw_rate, z[2]
-    if abs(beta) >= math.pi / 2:
-        return "side slip beyond 90°: the vehicle slides sideways"
+    d = p.speed * math.sin(beta) / omega if omega != 0 else math.copysign(math.inf, beta)
+    if abs(d) > p.vehicle.contact_length / 2 and abs(beta) > MAX_SIDE_SLIP:
+        return (
+            f"the turning centre runs off the contact patch (d = {d:+.2f} m) with a side slip of "
+            f"{math.degrees(beta):+.1f}°: the vehicle slides sideways"
+        )
     if omega != 0:
-        d = p.speed * math.sin(beta) / omega
-        if abs(d) > p.vehicle.contact_length / 2:
-            return (
-                f"the turning centre ({d:+.2f} m) runs off the contact patch: "
-                "the vehicle slides sideways"
-            )
         # skid steering: the outer sprocket turns faster than the inner one
         speeds = _sprocket_speeds(p, z)
         outer, inner = (speeds[1], speeds[0]) if p.curvature > 0 else (speeds[0], speeds[1])
         if outer <= inner:
             return "the outer track does not run faster than the inner one"
-    elif abs(beta) > math.radians(30):
-        return "side slip beyond 30° in straight driving: the vehicle slides down the slope"
     return ""
 
 
@@ -459,7 +470,7 @@ def solve_steady_turn(
             raise ValueError(f"initial: must be a SteadyTurn or 3 finite unknowns, got {initial!r}")
         jacobian = getattr(initial, "jacobian", None)
         if jacobian is not None:
-            z, success = _newton_from(p, start, jacobian)
+            z, jacobian, success = _broyden_from(p, start, jacobian)
             if success and not _unphysical(p, z):
                 return _result(p, z, "", jacobian)
         z, success = _solve_from(p, start)
