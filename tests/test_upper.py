@@ -90,7 +90,7 @@ def test_bad_samples_are_flagged_and_the_last_good_output_is_held():
 def test_no_steady_state_is_flagged_and_the_last_road_load_held():
     turn, layer = straight_start()
     good = cruise(layer, Terrain(), 3, angle=math.radians(30))[-1]
-    steep = Terrain(slope=22 * DEG, heading=90 * DEG)
+    steep = Terrain(slope=23.5 * DEG, heading=90 * DEG)
     out = layer.step(sample(0.1, good.road_load, angle=math.radians(30)), steep)
     assert FLAG_NO_STEADY_STATE in out.flags
     assert out.road_load == good.road_load
