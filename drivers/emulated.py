@@ -1,0 +1,660 @@
+"""Emulated dual-side bench: an in-process plant that runs on the loop's clock.
+
+Per side (left, right) the plant is
+
+- the load motor: torque command -> actual torque through a transport delay (the command path,
+  about one CAN cycle) and a first-order lag (the drive's torque loop), limited to +-max_torque;
+- the shaft and transmission referred to the sprocket (Eq. 8):
+  ``J_b dω/dt = T_e - T_r - T_d - T_dist`` with ``T_d = b·ω + T_c·tanh(ω/ω_s)`` (viscous and
+  smoothed Coulomb friction), T_e the vehicle's drive torque, T_r the load motor's torque and
+  T_dist an injected TorquePulse;
+- sensors: speed and flange torque with Gaussian noise, bias and quantisation;
+
+and both sides share the vehicle under test: a driver model and a drive unit. **The vehicle model
+is a stand-in** for the real vehicle's engine and transmission so that the loop can be closed in
+virtual time; on a real bench the drive torque is whatever the vehicle does. The driver holds a
+PI on vehicle speed (total torque) and a PI on the sprocket speed difference (steering torque
+difference), updated every ``driver_period``; the drive unit clamps each side to its torque and
+power limits and answers through a first-order lag.
+
+Sign conventions: speeds are positive for forward sprocket rotation; the drive torque T_e is
+positive when it drives forward; a load-motor command and a TorquePulse amplitude are positive
+when they oppose forward rotation (they brake a forward-turning shaft). The torque flange
+measures T_e.
+
+Time advances only through the clock: each read(), write(), stop() or true_state() first
+integrates the plant from its last time to ``clock.now()`` in fixed substeps, with all inputs held
+(zero-order hold). Within a substep the linear part (motor lag, drive lag, inertia and viscous
+friction) is integrated exactly (matrix exponential, computed once); the Coulomb term is taken
+linearly implicit, so the step is stable for any smoothing speed. The state lives on the substep
+grid: a read between grid points reports the state at the last grid point (at most one substep
+old). Delays and event times are rounded to the substep.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import numpy as np
+from scipy.linalg import expm
+
+from core.bench_interface import BenchSample, Clock
+from core.pair import Pair
+
+SIDES = ("left", "right")
+CHANNELS = ("speed", "torque")
+_NOISE_BLOCK = 4096  # normals drawn at a time; four are used per read()
+
+DriverInput = Callable[[float], tuple[float, float, float]]
+"""t -> (target vehicle speed m/s, steering-wheel angle rad, target yaw rate rad/s)."""
+
+TorqueEstimate = float | Pair | tuple[float, float]
+Feedforward = TorqueEstimate | Callable[[float], TorqueEstimate]
+"""The drive torque the driver expects to need: a total (split equally) or a per-side Pair."""
+
+
+def _check_numbers(
+    obj: object,
+    positive: tuple[str, ...] = (),
+    nonnegative: tuple[str, ...] = (),
+    finite: tuple[str, ...] = (),
+) -> None:
+    """Raise ValueError naming the field unless each listed field is a finite number in range."""
+    owner = type(obj).__name__
+    for name in positive + nonnegative + finite:
+        value = getattr(obj, name)
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f"{owner}.{name}: must be a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ValueError(f"{owner}.{name}: must be finite, got {value!r}")
+        if name in positive and value <= 0:
+            raise ValueError(f"{owner}.{name}: must be > 0, got {value!r}")
+        if name in nonnegative and value < 0:
+            raise ValueError(f"{owner}.{name}: must be >= 0, got {value!r}")
+
+
+def _check_side(owner: str, side: str) -> None:
+    if side not in SIDES:
+        raise ValueError(f"{owner}.side: must be 'left' or 'right', got {side!r}")
+
+
+# --- configuration ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class LoadMotorParams:
+    """Load motor and its drive, referred to the sprocket."""
+
+    time_constant: float = 0.003  # s: a servo drive's torque loop settles in a few ms
+    transport_delay: float = 0.001  # s: one CAN cycle at 1 kHz from write() to the drive
+    max_torque: float = 30_000.0  # N·m: top of the 5-30 kN·m range the bench must load
+
+    def __post_init__(self) -> None:
+        _check_numbers(self, positive=("time_constant", "max_torque"),
+                       nonnegative=("transport_delay",))
+
+
+@dataclass(frozen=True)
+class ShaftParams:
+    """Bench inertia and losses referred to the sprocket: the J and T_d of Eq. 8."""
+
+    # kg·m²: a ~1 kg·m² low-inertia rotor through a 1:6 gearbox (36) plus gearbox, couplings
+    # and through-wall shaft (~14): about 3 % of the 38 t vehicle's J_equ per side.
+    inertia: float = 50.0
+    viscous_friction: float = 5.0  # N·m·s/rad: bearings and gearbox churning, 87 N·m at 17.5 rad/s
+    coulomb_friction: float = 80.0  # N·m: seals of the through-wall shaft and bearings
+    coulomb_smoothing_speed: float = 0.05  # rad/s: tanh(ω/ω_s) instead of sign(ω)
+
+    def __post_init__(self) -> None:
+        _check_numbers(self, positive=("inertia", "coulomb_smoothing_speed"),
+                       nonnegative=("viscous_friction", "coulomb_friction"))
+
+
+@dataclass(frozen=True)
+class SensorParams:
+    """Speed and torque-flange sensors of one side. A quantum of 0 means no quantisation."""
+
+    speed_noise: float = 0.005  # rad/s, 1σ: interpolated sin/cos encoder at 1 kHz
+    speed_bias: float = 0.0  # rad/s
+    speed_quantum: float = 0.001  # rad/s: speed sent over CAN as an integer in mrad/s
+    torque_noise: float = 15.0  # N·m, 1σ: 0.03 % of a 50 kN·m flange
+    torque_bias: float = 0.0  # N·m
+    torque_quantum: float = 1.5  # N·m: 16 bits over +-50 kN·m
+
+    def __post_init__(self) -> None:
+        _check_numbers(
+            self,
+            nonnegative=("speed_noise", "speed_quantum", "torque_noise", "torque_quantum"),
+            finite=("speed_bias", "torque_bias"),
+        )
+
+
+@dataclass(frozen=True)
+class SideParams:
+    """Everything of one side of the bench."""
+
+    motor: LoadMotorParams = field(default_factory=LoadMotorParams)
+    shaft: ShaftParams = field(default_factory=ShaftParams)
+    sensors: SensorParams = field(default_factory=SensorParams)
+
+
+@dataclass(frozen=True)
+class VehicleUnderTestParams:
+    """The stand-in vehicle: driver model and drive unit (engine + transmission).
+
+    The gains are sized for the closed bench, where the load simulation makes each shaft behave
+    like the vehicle's J_equ (~2·10³ kg·m² per side for the 38 t vehicle): the speed loop then
+    answers in about a second and the steering loop in under a second, like a driver. On the bare
+    bench (J_b only, ~40× lighter) the same gains are much faster and less damped.
+    """
+
+    sprocket_radius: float = 0.286  # m, r (paper §3)
+    track_gauge: float = 3.5  # m, B (paper §3)
+    max_torque: float = 30_000.0  # N·m per sprocket, driving
+    max_brake_torque: float = 30_000.0  # N·m per sprocket, braking (negative drive torque)
+    max_power: float | None = None  # W per sprocket; None: no power limit
+    time_constant: float = 0.05  # s: engine + transmission torque build-up (50-200 ms typical)
+    driver_period: float = 0.01  # s: the driver / vehicle ECU updates at 100 Hz
+    speed_kp: float = 20_000.0  # N·m of total drive torque per m/s of speed error
+    speed_ki: float = 10_000.0  # N·m per m of integrated speed error
+    steer_kp: float = 5_000.0  # N·m of (right - left) torque per rad/s of Δω error
+    steer_ki: float = 5_000.0  # N·m per rad of integrated Δω error
+
+    def __post_init__(self) -> None:
+        _check_numbers(
+            self,
+            positive=("sprocket_radius", "track_gauge", "max_torque", "time_constant",
+                      "driver_period"),
+            nonnegative=("max_brake_torque", "speed_kp", "speed_ki", "steer_kp", "steer_ki"),
+        )
+        if self.max_power is not None:
+            _check_numbers(self, positive=("max_power",))
+
+
+@dataclass(frozen=True)
+class EmulatorParams:
+    """The whole emulated bench."""
+
+    left: SideParams = field(default_factory=SideParams)
+    right: SideParams = field(default_factory=SideParams)
+    vehicle: VehicleUnderTestParams = field(default_factory=VehicleUnderTestParams)
+    substep: float = 0.0005  # s: 2 per 1 kHz loop period; delays resolve to this
+    max_command_delay: float = 0.5  # s: longest CommandDelay the command buffer holds
+    stop_ramp_time: float = 0.05  # s: stop() ramps torque to zero within this, then disables
+
+    def __post_init__(self) -> None:
+        _check_numbers(self, positive=("substep", "stop_ramp_time"),
+                       nonnegative=("max_command_delay",))
+        if self.substep > 0.01:
+            raise ValueError(f"EmulatorParams.substep: must be <= 0.01 s, got {self.substep}")
+        if self.vehicle.driver_period < self.substep:
+            raise ValueError(
+                f"VehicleUnderTestParams.driver_period: must be >= substep ({self.substep} s), "
+                f"got {self.vehicle.driver_period}"
+            )
+
+    def side(self, index: int) -> SideParams:
+        return self.right if index else self.left
+
+
+# --- disturbances ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TorquePulse:
+    """An extra torque on one shaft for a while; positive brakes forward rotation, like load."""
+
+    side: str
+    amplitude: float  # N·m at the sprocket
+    start: float  # s
+    duration: float  # s
+
+    def __post_init__(self) -> None:
+        _check_side("TorquePulse", self.side)
+        _check_numbers(self, positive=("duration",), nonnegative=("start",), finite=("amplitude",))
+
+
+@dataclass(frozen=True)
+class CommandDelay:
+    """From ``start`` on, that side's torque commands reach the motor ``delay`` seconds later
+    than the transport delay alone would (0 restores the normal path). The latest one wins."""
+
+    side: str
+    delay: float  # s
+    start: float  # s
+
+    def __post_init__(self) -> None:
+        _check_side("CommandDelay", self.side)
+        _check_numbers(self, nonnegative=("delay", "start"))
+
+
+@dataclass(frozen=True)
+class SensorBias:
+    """From ``start`` on, add ``value`` (rad/s or N·m) to one side's speed or torque reading."""
+
+    side: str
+    channel: str  # "speed" | "torque"
+    value: float
+    start: float  # s
+
+    def __post_init__(self) -> None:
+        _check_side("SensorBias", self.side)
+        if self.channel not in CHANNELS:
+            raise ValueError(
+                f"SensorBias.channel: must be 'speed' or 'torque', got {self.channel!r}"
+            )
+        _check_numbers(self, nonnegative=("start",), finite=("value",))
+
+
+@dataclass(frozen=True)
+class DriveFault:
+    """From ``start`` on, read() reports ``drive_fault:<side>`` in BenchSample.faults.
+
+    Only reported: the motor keeps following its commands, so safety logic can be tested on
+    its reaction to the report.
+    """
+
+    side: str
+    start: float  # s
+
+    def __post_init__(self) -> None:
+        _check_side("DriveFault", self.side)
+        _check_numbers(self, nonnegative=("start",))
+
+
+Disturbance = TorquePulse | CommandDelay | SensorBias | DriveFault
+
+
+# --- recording extras ------------------------------------------------------------------------
+
+
+class TrueState(NamedTuple):
+    """The plant's noiseless state, for recording next to the measured samples.
+
+    A NamedTuple rather than a dataclass: the loop may record one every millisecond.
+    """
+
+    time: float  # s, on the substep grid (at most one substep before clock.now())
+    speed: Pair  # rad/s
+    motor_torque: Pair  # N·m, actual load-motor torque T_r
+    drive_torque: Pair  # N·m, the vehicle's drive torque T_e (what the flange measures)
+    motor_input: Pair  # N·m, the command as it reaches the motor (after the command path)
+    disturbance_torque: Pair  # N·m, sum of active TorquePulses
+    stopped: bool
+
+
+# --- the plant -------------------------------------------------------------------------------
+
+
+def _step_coefficients(side: SideParams, drive_time_constant: float, h: float) -> tuple:
+    """Exact zero-order-hold discretisation of one side's linear dynamics over a substep h.
+
+    States x = (T_m, T_e, ω), inputs (u, T_e command, T_ext); Eq. 8 with T_d's viscous part:
+    dT_m/dt = (u - T_m)/τ_m, dT_e/dt = (T_ec - T_e)/τ_e, J dω/dt = T_e - T_m - T_ext - b·ω.
+    Also returns the Coulomb constants used by the linearly implicit friction step.
+    """
+    tau_m, tau_e = side.motor.time_constant, drive_time_constant
+    inertia, b = side.shaft.inertia, side.shaft.viscous_friction
+    inv_j = 1.0 / inertia
+    a = np.array([[-1 / tau_m, 0, 0], [0, -1 / tau_e, 0], [-inv_j, inv_j, -b * inv_j]])
+    bm = np.array([[1 / tau_m, 0, 0], [0, 1 / tau_e, 0], [0, 0, -inv_j]])
+    aug = np.zeros((6, 6))
+    aug[:3, :3], aug[:3, 3:] = a * h, bm * h
+    e = expm(aug)
+    phi, gam = e[:3, :3], e[:3, 3:]
+    t_c, inv_ws = side.shaft.coulomb_friction, 1.0 / side.shaft.coulomb_smoothing_speed
+    gain_ext = -float(gam[2, 2])  # dω per N·m of T_ext held over the substep (> 0)
+    linear = (
+        phi[0, 0], gam[0, 0],  # T_m row
+        phi[1, 1], gam[1, 1],  # T_e row
+        phi[2, 0], phi[2, 1], phi[2, 2], gam[2, 0], gam[2, 1], gam[2, 2],  # ω row
+    )
+    # plain floats: numpy scalars would make the hot loop several times slower
+    return (*(float(c) for c in linear), t_c, inv_ws, gain_ext * t_c * inv_ws)
+
+
+def _as_pair(value: float | Pair | tuple[float, float], name: str) -> Pair:
+    if isinstance(value, tuple):
+        pair = Pair(float(value[0]), float(value[1]))
+    else:
+        pair = Pair(float(value), float(value))
+    if not (math.isfinite(pair.left) and math.isfinite(pair.right)):
+        raise ValueError(f"{name}: must be finite, got {value!r}")
+    return pair
+
+
+def _split_torque(value: TorqueEstimate) -> tuple[float, float]:
+    """A per-side Pair as is; a total split equally between the sides."""
+    if isinstance(value, tuple):
+        return float(value[0]), float(value[1])
+    return 0.5 * value, 0.5 * value
+
+
+class EmulatedBench:
+    """An emulated dual-side bench satisfying core.bench_interface.Bench on a given clock.
+
+    ``driver_input`` (t -> target speed, steering-wheel angle, target yaw rate) drives the
+    stand-in vehicle; with None the drive unit produces exactly ``feedforward`` (open loop, for
+    tests of the plant). ``feedforward`` is the driver's torque estimate: a constant or a function
+    of t, a total (split equally) or a per-side Pair. ``initial_motor_torque`` None starts the
+    bench in equilibrium at ``initial_speed`` (motor torque = drive torque - friction), so a run
+    can start at speed; the command path is pre-filled with it. ``seed`` makes noise repeatable.
+    """
+
+    def __init__(
+        self,
+        clock: Clock,
+        params: EmulatorParams | None = None,
+        *,
+        driver_input: DriverInput | None = None,
+        feedforward: Feedforward = 0.0,
+        disturbances: Sequence[Disturbance] = (),
+        initial_speed: float | Pair = 0.0,
+        initial_motor_torque: float | Pair | None = None,
+        seed: int | None = 0,
+    ) -> None:
+        self._clock = clock
+        self.params = params if params is not None else EmulatorParams()
+        self._driver_input = driver_input
+        self._feedforward = feedforward
+        self._h = self.params.substep
+        self._inv_h = 1.0 / self._h
+        self._k = math.floor(clock.now() * self._inv_h + 1e-6)  # substeps integrated so far
+        self._init_plant(_as_pair(initial_speed, "initial_speed"), initial_motor_torque)
+        self._init_command_path()
+        self._init_sensors(seed)
+        self._events: list[tuple] = []  # heap of (step, seq, kind, side, value)
+        self._seq = 0
+        for disturbance in disturbances:
+            self.inject(disturbance)
+
+    # construction helpers
+
+    def _init_plant(self, speed: Pair, initial_motor_torque: float | Pair | None) -> None:
+        veh = self.params.vehicle
+        self._coef = tuple(
+            _step_coefficients(self.params.side(i), veh.time_constant, self._h) for i in (0, 1)
+        )
+        self._w = list(speed)
+        t0 = self._k * self._h
+        self._tec = list(self._clamp_drive(*_split_torque(self._feedforward_at(t0)), *speed))
+        self._te = list(self._tec)
+        if initial_motor_torque is None:
+            motor = [self._tec[i] - self._friction(i, speed[i]) for i in (0, 1)]
+        else:
+            motor = list(_as_pair(initial_motor_torque, "initial_motor_torque"))
+        self._motor_limits = tuple(self.params.side(i).motor.max_torque for i in (0, 1))
+        self._cmd = [max(-lim, min(lim, m)) for m, lim in zip(motor, self._motor_limits,
+                                                              strict=True)]
+        self._tm = list(self._cmd)
+        self._u = list(self._cmd)
+        self._ext = [0.0, 0.0]
+        self._speed_int = 0.0  # driver's integrated speed error (m)
+        self._steer_int = 0.0  # driver's integrated Δω error (rad)
+        self._steering_angle = 0.0
+        self._driver_steps = max(1, round(veh.driver_period * self._inv_h))
+        self._next_driver_k = self._k
+        self._stop_k = -1  # substep at which stop() was called, -1 while running
+        self._u_at_stop = (0.0, 0.0)
+        self.stop_time: float | None = None
+
+    def _init_command_path(self) -> None:
+        self._transport_steps = [
+            round(self.params.side(i).motor.transport_delay * self._inv_h) for i in (0, 1)
+        ]
+        self._max_extra_steps = round(self.params.max_command_delay * self._inv_h)
+        self._nbuf = max(self._transport_steps) + self._max_extra_steps + 1
+        self._buf = [[self._cmd[i]] * self._nbuf for i in (0, 1)]
+        self._delay_steps = list(self._transport_steps)
+
+    def _init_sensors(self, seed: int | None) -> None:
+        self._rng = np.random.default_rng(seed)
+        self._noise: list[float] = []
+        self._noise_i = 0
+        # channels in the order speed left, speed right, torque left, torque right
+        sensors = (self.params.left.sensors, self.params.right.sensors)
+        self._sensor_offset = [s.speed_bias for s in sensors] + [s.torque_bias for s in sensors]
+        self._sensor_sigma = [s.speed_noise for s in sensors] + [s.torque_noise for s in sensors]
+        self._sensor_quantum = [s.speed_quantum for s in sensors] + [
+            s.torque_quantum for s in sensors
+        ]
+        self._faults: tuple[str, ...] = ()
+
+    # disturbances
+
+    def inject(self, disturbance: Disturbance) -> None:
+        """Schedule a disturbance (also during a run; one whose start has passed acts now)."""
+        if not isinstance(disturbance, (TorquePulse, CommandDelay, SensorBias, DriveFault)):
+            raise ValueError(f"disturbance: unknown type {type(disturbance).__name__}")
+        side = SIDES.index(disturbance.side)
+        start = self._step_of(disturbance.start)
+        if isinstance(disturbance, TorquePulse):
+            end = max(start + 1, self._step_of(disturbance.start + disturbance.duration))
+            self._schedule(start, "pulse", side, float(disturbance.amplitude))
+            self._schedule(end, "pulse", side, -float(disturbance.amplitude))
+        elif isinstance(disturbance, CommandDelay):
+            steps = round(disturbance.delay * self._inv_h)
+            if steps > self._max_extra_steps:
+                raise ValueError(
+                    f"delay: {disturbance.delay} s exceeds the command buffer "
+                    f"(max_command_delay = {self.params.max_command_delay} s)"
+                )
+            self._schedule(start, "delay", side, steps)
+        elif isinstance(disturbance, SensorBias):
+            self._schedule(start, disturbance.channel, side, float(disturbance.value))
+        else:
+            self._schedule(start, "fault", side, f"drive_fault:{disturbance.side}")
+
+    def _step_of(self, t: float) -> int:
+        return round(t * self._inv_h)
+
+    def _schedule(self, step: int, kind: str, side: int, value: object) -> None:
+        self._seq += 1  # ties at one step keep injection order; values are never compared
+        heapq.heappush(self._events, (step, self._seq, kind, side, value))
+
+    def _next_event_step(self) -> float:
+        return self._events[0][0] if self._events else math.inf
+
+    def _apply_events(self, k: int) -> None:
+        while self._events and self._events[0][0] <= k:
+            _, _, kind, side, value = heapq.heappop(self._events)
+            if kind == "pulse":
+                self._ext[side] += value
+            elif kind == "delay":
+                self._delay_steps[side] = self._transport_steps[side] + value
+            elif kind == "fault":
+                if value not in self._faults:
+                    self._faults = self._faults + (value,)
+            else:  # a SensorBias adds to the configured bias of its channel
+                self._sensor_offset[2 * CHANNELS.index(kind) + side] += value
+
+    # the vehicle under test
+
+    def _feedforward_at(self, t: float) -> TorqueEstimate:
+        ff = self._feedforward
+        return ff(t) if callable(ff) else ff
+
+    def _friction(self, i: int, speed: float) -> float:
+        shaft = self.params.side(i).shaft
+        return shaft.viscous_friction * speed + shaft.coulomb_friction * math.tanh(
+            speed / shaft.coulomb_smoothing_speed
+        )
+
+    def _drive_limits(self, speed: float) -> tuple[float, float]:
+        veh = self.params.vehicle
+        low, high = -veh.max_brake_torque, veh.max_torque
+        if veh.max_power is not None and speed != 0.0:
+            by_power = veh.max_power / abs(speed)
+            low, high = max(low, -by_power), min(high, by_power)
+        return low, high
+
+    def _clamp_drive(self, left: float, right: float, w_l: float, w_r: float) -> tuple:
+        lo_l, hi_l = self._drive_limits(w_l)
+        lo_r, hi_r = self._drive_limits(w_r)
+        return max(lo_l, min(hi_l, left)), max(lo_r, min(hi_r, right))
+
+    def _drive(self, t: float, w_l: float, w_r: float) -> tuple[float, float]:
+        """Driver + drive unit: the drive-torque command per side at time t."""
+        ff_l, ff_r = _split_torque(self._feedforward_at(t))
+        if self._driver_input is None:
+            return self._clamp_drive(ff_l, ff_r, w_l, w_r)
+        veh = self.params.vehicle
+        target_speed, self._steering_angle, target_yaw_rate = self._driver_input(t)
+        r, gauge = veh.sprocket_radius, veh.track_gauge
+        speed_err = target_speed - r * (w_l + w_r) / 2
+        dw_err = target_yaw_rate * gauge / r - (w_r - w_l)  # kinematic Δω* = yaw rate·B/r
+        total = ff_l + ff_r + veh.speed_kp * speed_err + veh.speed_ki * self._speed_int
+        diff = ff_r - ff_l + veh.steer_kp * dw_err + veh.steer_ki * self._steer_int
+        want_l, want_r = (total - diff) / 2, (total + diff) / 2
+        t_l, t_r = self._clamp_drive(want_l, want_r, w_l, w_r)
+        self._integrate_driver(speed_err, dw_err, want_l - t_l, want_r - t_r)
+        return t_l, t_r
+
+    def _integrate_driver(
+        self, speed_err: float, dw_err: float, cut_l: float, cut_r: float
+    ) -> None:
+        """Conditional integration (anti-windup): freeze an integrator whose error would push a
+        clamped side further into its limit. cut_x > 0: side x is at its upper limit."""
+        dt = self._driver_steps * self._h
+        high, low = cut_l > 0 or cut_r > 0, cut_l < 0 or cut_r < 0
+        if not ((speed_err > 0 and high) or (speed_err < 0 and low)):
+            self._speed_int += speed_err * dt
+        # a positive Δω error raises the right side's torque and lowers the left's
+        widening, narrowing = cut_r > 0 or cut_l < 0, cut_r < 0 or cut_l > 0
+        if not ((dw_err > 0 and widening) or (dw_err < 0 and narrowing)):
+            self._steer_int += dw_err * dt
+
+    # integration
+
+    def _advance_to(self, t: float) -> None:
+        """Integrate from the last substep to the last grid point <= t (inputs held)."""
+        k = self._k
+        k_end = math.floor(t * self._inv_h + 1e-6)
+        if k_end > k:
+            self._integrate(k, k_end)
+        if self._next_event_step() <= self._k:
+            self._apply_events(self._k)
+
+    def _integrate(self, k: int, k_end: int) -> None:
+        # Hot loop (≈ 2 substeps per loop period): both sides inlined on local floats.
+        (lmm, lmu, lee, lec, lwm, lwe, lww, lwu, lwc, lwx, ltc, liws, lgk) = self._coef[0]
+        (rmm, rmu, ree, rec, rwm, rwe, rww, rwu, rwc, rwx, rtc, riws, rgk) = self._coef[1]
+        tml, tmr = self._tm
+        tel, ter = self._te
+        wl, wr = self._w
+        tecl, tecr = self._tec
+        cmdl, cmdr = self._cmd
+        ul, ur = self._u
+        bufl, bufr = self._buf
+        n = self._nbuf
+        dl, dr = self._delay_steps
+        xl, xr = self._ext
+        next_ev = self._next_event_step()
+        next_drv = self._next_driver_k
+        stop_k, ramp_steps = self._stop_k, self._ramp_steps()
+        u0l, u0r = self._u_at_stop
+        h = self._h
+        tanh = math.tanh
+        while k < k_end:
+            if k >= next_ev:
+                self._apply_events(k)
+                xl, xr = self._ext
+                dl, dr = self._delay_steps
+                next_ev = self._next_event_step()
+            if k >= next_drv:
+                tecl, tecr = self._drive(k * h, wl, wr)
+                next_drv += self._driver_steps
+            i = k % n
+            bufl[i] = cmdl
+            bufr[i] = cmdr
+            if stop_k < 0:
+                ul = bufl[(k - dl) % n]
+                ur = bufr[(k - dr) % n]
+            else:  # quick stop in the drives: linear ramp of the setpoint, then disabled
+                frac = max(0.0, 1.0 - (k - stop_k) / ramp_steps)
+                ul, ur = u0l * frac, u0r * frac
+            # Eq. 8 per side, exact for the linear part; Coulomb term linearly implicit
+            th = tanh(wl * liws)
+            wn = lwm * tml + lwe * tel + lww * wl + lwu * ul + lwc * tecl + lwx * (xl + ltc * th)
+            tml = lmm * tml + lmu * ul
+            tel = lee * tel + lec * tecl
+            wl += (wn - wl) / (1.0 + lgk * (1.0 - th * th))
+            th = tanh(wr * riws)
+            wn = rwm * tmr + rwe * ter + rww * wr + rwu * ur + rwc * tecr + rwx * (xr + rtc * th)
+            tmr = rmm * tmr + rmu * ur
+            ter = ree * ter + rec * tecr
+            wr += (wn - wr) / (1.0 + rgk * (1.0 - th * th))
+            k += 1
+            if stop_k >= 0 and k - stop_k >= ramp_steps:
+                tml = tmr = 0.0  # drives disabled: no torque at all
+        self._k = k
+        self._tm, self._te, self._w = [tml, tmr], [tel, ter], [wl, wr]
+        self._tec, self._u = [tecl, tecr], [ul, ur]
+        self._next_driver_k = next_drv
+
+    def _ramp_steps(self) -> int:
+        return max(1, round(self.params.stop_ramp_time * self._inv_h))
+
+    # the Bench protocol
+
+    def read(self) -> BenchSample:
+        """Sensors at clock.now(): speed and flange torque per side, steering-wheel angle."""
+        now = self._clock.now()
+        self._advance_to(now)
+        if self._noise_i + 4 > len(self._noise):
+            self._noise = self._rng.standard_normal(_NOISE_BLOCK).tolist()
+            self._noise_i = 0
+        z, j = self._noise, self._noise_i
+        self._noise_i = j + 4
+        off, sig, w, te = self._sensor_offset, self._sensor_sigma, self._w, self._te
+        raw = (w[0] + off[0] + sig[0] * z[j], w[1] + off[1] + sig[1] * z[j + 1],
+               te[0] + off[2] + sig[2] * z[j + 2], te[1] + off[3] + sig[3] * z[j + 3])
+        # quantise to the nearest step of each channel (a step of 0: no quantisation)
+        s_l, s_r, t_l, t_r = [math.floor(x / q + 0.5) * q if q > 0 else x
+                              for x, q in zip(raw, self._sensor_quantum, strict=True)]
+        speed, torque = Pair(s_l, s_r), Pair(t_l, t_r)
+        return BenchSample(now, speed, torque, self._steering_angle, self._faults)
+
+    def write(self, torque_command: Pair) -> None:
+        """Load-motor commands (N·m at the sprocket, > 0 opposes forward rotation), held from
+        clock.now() on and clamped to each motor's max_torque. Ignored after stop()."""
+        self._advance_to(self._clock.now())
+        if self._stop_k >= 0:
+            return
+        left, right = torque_command
+        for name, value in (("left", left), ("right", right)):
+            if not math.isfinite(value):
+                raise ValueError(f"torque_command.{name}: must be finite, got {value!r}")
+        lim_l, lim_r = self._motor_limits
+        self._cmd = [max(-lim_l, min(lim_l, float(left))), max(-lim_r, min(lim_r, float(right)))]
+
+    def stop(self) -> None:
+        """Quick stop: each drive ramps its torque setpoint linearly to zero within
+        stop_ramp_time, then is disabled (zero torque); later writes are ignored."""
+        self._advance_to(self._clock.now())
+        if self._stop_k >= 0:
+            return
+        self._stop_k = self._k
+        self._u_at_stop = tuple(self._u)
+        self.stop_time = self._k * self._h
+
+    @property
+    def stopped(self) -> bool:
+        return self._stop_k >= 0
+
+    def true_state(self) -> TrueState:
+        """The noiseless state at clock.now() (on the substep grid)."""
+        self._advance_to(self._clock.now())
+        return TrueState(
+            time=self._k * self._h,
+            speed=Pair(*self._w),
+            motor_torque=Pair(*self._tm),
+            drive_torque=Pair(*self._te),
+            motor_input=Pair(*self._u),
+            disturbance_torque=Pair(*self._ext),
+            stopped=self.stopped,
+        )
