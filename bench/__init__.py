@@ -1,0 +1,1 @@
+"""Benchmarks and reference models (not part of the installed package)."""

@@ -1,0 +1,505 @@
+"""Lower-layer control of the bench (paper §5, §6): what each load motor is told to do.
+
+Each side of the bench is a shaft: the vehicle's drive unit pushes T_e into it (torque flange),
+the load motor brakes it with T_r, the bench's own inertia J_b and friction T_d sit in between
+(Eq. 8: T_e = T_r + T_d + J_b·a). The upper layer supplies, per side, the speed the sprocket
+should have one upper-layer step ahead (ω*(n+1), Eq. 7); this module turns it into a load-motor
+torque command at the lower-layer rate (1 kHz):
+
+- ``SpeedTracker``: speed tracking, the paper's method (§6): feedforward + PI + disturbance
+  observer, torque limit with anti-windup.
+- ``TorqueModeController``: the alternative, torque-mode inertia compensation of Eq. 9.
+- ``CrossCoupler``: cross-coupling compensation C_cross(s) = (2.2 s + 15)/s (Eq. 51) on the sync
+  error, general (different-speed, Figure 11) form; equal targets give the Figure 9 form.
+- ``LowerLayer``: both sides and the coupler behind one ``step``.
+
+Sign convention (core/bench_interface.py): a positive command brakes the vehicle. Per-step code
+is plain float arithmetic (no numpy) so that one ``LowerLayer.step`` costs a few microseconds.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+from typing import Literal
+
+from core.pair import Pair
+
+# --- validation ---------------------------------------------------------------------------------
+
+
+def _check_fields(obj: object, positive: tuple[str, ...], non_negative: tuple[str, ...]) -> None:
+    """ValueError naming the first field that is not a finite number in its allowed range."""
+    for name in positive + non_negative:
+        value = getattr(obj, name)
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f"{name}: must be a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ValueError(f"{name}: must be finite, got {value!r}")
+        if name in positive and value <= 0:
+            raise ValueError(f"{name}: must be > 0, got {value!r}")
+        if value < 0:
+            raise ValueError(f"{name}: must be >= 0, got {value!r}")
+
+
+def _check_flags(obj: object) -> None:
+    for f in fields(obj):  # type: ignore[arg-type]
+        if f.type in ("bool", bool) and not isinstance(getattr(obj, f.name), bool):
+            raise ValueError(f"{f.name}: must be True or False, got {getattr(obj, f.name)!r}")
+
+
+_make_pair = Pair._make  # builds a Pair from a tuple at a third of the cost of Pair(l, r)
+
+
+def _clip(value: float, limit: float) -> float:
+    return limit if value > limit else -limit if value < -limit else value
+
+
+# --- configuration ------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class BenchModel:
+    """What the controllers know of one side of the bench (nominal values, referred to the
+    sprocket). Defaults: a bench for the paper's 30-38 t vehicles (torques 5-30 kN·m)."""
+
+    inertia: float = 40.0  # kg·m², J_b of Eq. 8: load motor + gearbox + through-wall shaft
+    viscous_friction: float = 0.0  # N·m·s/rad, modelled part of T_d (Eq. 8); the DOB gets the rest
+    coulomb_friction: float = 0.0  # N·m, modelled part of T_d
+    friction_smoothing_speed: float = 0.1  # rad/s, Coulomb term ramps over ±this (no chatter at 0)
+    max_torque: float = 40_000.0  # N·m, load motor limit at the sprocket (commands clip to ±)
+
+    def __post_init__(self) -> None:
+        _check_fields(
+            self,
+            positive=("inertia", "friction_smoothing_speed", "max_torque"),
+            non_negative=("viscous_friction", "coulomb_friction"),
+        )
+
+    def friction_torque(self, speed: float) -> float:
+        """Modelled T_d(ω) (Eq. 8): viscous + Coulomb, the Coulomb part smoothed through zero."""
+        ramp = speed / self.friction_smoothing_speed
+        ramp = 1.0 if ramp > 1.0 else -1.0 if ramp < -1.0 else ramp
+        return self.viscous_friction * speed + self.coulomb_friction * ramp
+
+
+@dataclass(frozen=True)
+class SpeedTrackingGains:
+    """Gains of one side's speed tracker; defaults sized for ``BenchModel()`` (J_b = 40 kg·m²)
+    at 1 kHz behind a load motor with ~2 ms lag and ~1 ms transport delay. Scale kp, ki with J_b.
+
+    - Proportional action J_b/reach_time + kp = 1.6 kN·m/(rad/s): a crossover of 40 rad/s,
+      about 1/5.4 of what the motor's lag and delay allow (~230 rad/s for 45° phase margin),
+      because cross-coupling with Eq. 51's Kp = 2.2 multiplies the loop gain of the left-right
+      difference by 1 + 2·2.2 = 5.4 and that loop must stay stable too. With reach_time = 10 ms
+      (one upper-layer step) the difference loop with cross-coupling rings and grows its error.
+      It also gives a speed response time constant of 25 ms (paper, Figure 14C: 25.4 ms mean).
+    - kp = 0: the feedforward's ω(n) already is the proportional term; kp adds to it.
+    - ki small: the observer already removes constant disturbances; the integrator only takes
+      out what is left (the lag on a long ramp) with time constant (J_b/reach_time + kp)/ki =
+      3.2 s, and it is kept small because a PI on an inertia overshoots a step by about
+      ki·reach_time/(J_b/reach_time + kp) (0.8 % here).
+    - dob_cutoff_hz = 1 Hz: the observer is there for slow lumped torques (friction, sensor
+      bias, inertia error; time constant 0.16 s). It differentiates the measured speed, so its
+      noise gain is J_b·2π·f_c; and a fast observer rejects a one-sided torque disturbance inside
+      that side before cross-coupling can act, which leaves the coupling little to do (measured
+      on the test plant, 500 N·m pulse: peak sync error 0.23 → 0.074 rad/s with cross-coupling
+      at 1 Hz, 0.07 → 0.05 rad/s at 30 Hz).
+    """
+
+    reach_time: float = 0.025  # s, Δt of the feedforward J_b·(ω*(n+1) − ω(n))/Δt (see step())
+    kp: float = 0.0  # N·m/(rad/s), proportional feedback on top of the feedforward's J_b/Δt
+    ki: float = 500.0  # N·m/rad, integral feedback
+    anti_windup: bool = True  # conditional integration: hold I while the command clips
+    dob_enabled: bool = True
+    dob_cutoff_hz: float = 1.0  # Hz, Q-filter cut-off of the disturbance observer
+
+    def __post_init__(self) -> None:
+        _check_flags(self)
+        _check_fields(
+            self,
+            positive=("reach_time", "dob_cutoff_hz"),
+            non_negative=("kp", "ki"),
+        )
+
+
+@dataclass(frozen=True)
+class TorqueModeGains:
+    """Torque-mode inertia compensation (Eq. 9). The acceleration estimate is the measured
+    speed's difference quotient through a first-order low-pass.
+
+    The filter is what keeps this stable: the loop "shaft acceleration → (J_equ − J_b)·â →
+    shaft" has a gain (J_equ − J_b)/J_b, about 38 for the paper's vehicles on this bench, so the
+    filter must roll off long before the motor's lag and delay turn the phase. On a 40 kg·m²
+    shaft with 2 ms lag + 1 ms delay and J_equ = 1550 kg·m² the loop is stable with a 3 Hz
+    cut-off and unstable with 4 Hz; the limit scales with J_b/(J_equ − J_b). Above the cut-off
+    the shaft shows only J_b, which is why the paper uses speed tracking (§6).
+    """
+
+    acceleration_cutoff_hz: float = 1.0
+
+    def __post_init__(self) -> None:
+        _check_fields(self, positive=("acceleration_cutoff_hz",), non_negative=())
+
+
+@dataclass(frozen=True)
+class CrossCouplingGains:
+    """Cross-coupling compensation C_cross(s) = kp + ki/s on the sync error (Eq. 51).
+
+    Units: the input is the sync error in rad/s and the output a correction of the two speed
+    references in rad/s, so kp is dimensionless and ki is in 1/s. That is the reading of Eq. 51
+    chosen here: the paper applies the compensation "to the speed loop of motor 1/2" (§5.1), and
+    with 2.2 and 15 a correction in N·m would be about 1 N·m against kN·m torques, i.e. nothing.
+    """
+
+    enabled: bool = True
+    kp: float = 2.2  # Eq. 51
+    ki: float = 15.0  # 1/s, Eq. 51
+    max_correction: float = 1.0  # rad/s, clamp of the correction (≈6 % of 17.5 rad/s)
+    anti_windup: bool = True  # stop integrating while the correction is clamped
+
+    def __post_init__(self) -> None:
+        _check_flags(self)
+        _check_fields(self, positive=("max_correction",), non_negative=("kp", "ki"))
+
+
+ControlMode = Literal["speed", "torque"]
+
+
+@dataclass(frozen=True)
+class LowerLayerConfig:
+    """Everything the lower layer needs; the same bench model and gains serve both sides."""
+
+    dt: float = 0.001  # s, lower-layer step (1 kHz)
+    mode: ControlMode = "speed"  # "speed": speed tracking (§6); "torque": Eq. 9
+    bench: BenchModel = field(default_factory=BenchModel)
+    tracking: SpeedTrackingGains = field(default_factory=SpeedTrackingGains)
+    torque_mode: TorqueModeGains = field(default_factory=TorqueModeGains)
+    cross_coupling: CrossCouplingGains = field(default_factory=CrossCouplingGains)
+
+    def __post_init__(self) -> None:
+        _check_fields(self, positive=("dt",), non_negative=())
+        if self.mode not in ("speed", "torque"):
+            raise ValueError(f"mode: must be 'speed' or 'torque', got {self.mode!r}")
+        for name, kind in (
+            ("bench", BenchModel),
+            ("tracking", SpeedTrackingGains),
+            ("torque_mode", TorqueModeGains),
+            ("cross_coupling", CrossCouplingGains),
+        ):
+            if not isinstance(getattr(self, name), kind):
+                raise ValueError(f"{name}: must be a {kind.__name__}")
+
+
+def _check_dt(dt: float) -> None:
+    if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not math.isfinite(dt) or dt <= 0:
+        raise ValueError(f"dt: must be a finite number > 0, got {dt!r}")
+
+
+def _low_pass_pole(cutoff_hz: float, dt: float) -> float:
+    """Pole of a first-order low-pass discretised exactly (step invariant): y += (1−a)(x − y)."""
+    return math.exp(-2.0 * math.pi * cutoff_hz * dt)
+
+
+# --- speed tracking -----------------------------------------------------------------------------
+
+
+class SpeedTracker:
+    """One side's speed tracking (§6): from ω*(n+1), ω(n) and T_e(n) to the torque command u(n).
+
+    u = T_e − J_b·(ω* − ω)/Δt − T_d,model(ω) − d̂ − (kp·e + I),  e = ω* − ω,  clipped to ±T_max.
+
+    - Feedforward (Eq. 8 solved for T_r): the torque that brings the shaft to ω* in Δt =
+      ``reach_time``. Δt is not the 1 ms sample: the ω(n) in it makes it a proportional gain
+      J_b/Δt, and J_b/1 ms (deadbeat) is unstable behind a 2 ms motor lag.
+    - Disturbance observer: d = T_e − T_r − J_b·ω̇ − T_d,model is what Eq. 8 leaves unexplained
+      (friction error, inertia error, torque-sensor bias, the motor's lag). Per sample it is
+      measured over the last interval from the mean T_e, the command applied over it (after the
+      clip, so the observer never winds up) and the speed's difference quotient, then passed
+      through the Q-filter, a first-order low-pass discretised exactly (step invariant).
+    - PI on e, the integrator in forward Euler (I(n) is used, then updated with e(n)), with
+      conditional integration as anti-windup: I holds in a step where the command clips and e
+      would drive it further into the limit. (Back-calculation was tried: while clipping it
+      lets I absorb the huge proportional excess of a large error, and after the saturation
+      that I holds the shaft off target for seconds.) Nothing else holds state that could
+      wind up.
+    """
+
+    __slots__ = (
+        "_inertia", "_bench", "_inv_reach", "_kp", "_ki", "_anti_windup", "_dob", "_q_pole", "_dt",
+        "_max_torque", "integrator", "disturbance_estimate", "command", "_prev_speed",
+        "_prev_torque", "_started",
+    )  # fmt: skip
+
+    def __init__(self, gains: SpeedTrackingGains, bench: BenchModel, dt: float = 0.001) -> None:
+        _check_dt(dt)
+        self._bench = bench
+        self._inertia = bench.inertia
+        self._max_torque = bench.max_torque
+        self._inv_reach = 1.0 / gains.reach_time
+        self._kp = gains.kp
+        self._ki = gains.ki
+        self._anti_windup = gains.anti_windup
+        self._dob = gains.dob_enabled
+        self._q_pole = _low_pass_pole(gains.dob_cutoff_hz, dt)
+        self._dt = dt
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to the state at construction: no integral, no disturbance estimate, no history."""
+        self.integrator = 0.0  # N·m
+        self.disturbance_estimate = 0.0  # N·m, d̂ (positive: brakes the shaft, like friction)
+        self.command = 0.0  # N·m, the last (clipped) command
+        self._prev_speed = 0.0
+        self._prev_torque = 0.0
+        self._started = False
+
+    def step(self, target_next: float, speed: float, sprocket_torque: float) -> float:
+        """Torque command (N·m, positive brakes) for target ω*(n+1), measured ω(n) and T_e(n)."""
+        inertia = self._inertia
+        if self._dob and self._started:
+            mean_torque = 0.5 * (sprocket_torque + self._prev_torque)
+            mean_speed = 0.5 * (speed + self._prev_speed)
+            acceleration = (speed - self._prev_speed) / self._dt
+            raw = (
+                mean_torque - self.command - inertia * acceleration
+                - self._bench.friction_torque(mean_speed)
+            )  # fmt: skip
+            self.disturbance_estimate = raw + self._q_pole * (self.disturbance_estimate - raw)
+        error = target_next - speed
+        feedforward = (
+            sprocket_torque - inertia * error * self._inv_reach - self._bench.friction_torque(speed)
+        )  # Eq. 8 with a_r = (ω* − ω)/Δt
+        wanted = feedforward - self.disturbance_estimate - (self._kp * error + self.integrator)
+        limit = self._max_torque
+        command = limit if wanted > limit else -limit if wanted < -limit else wanted
+        # I enters u with a minus sign: a positive error lowers u. Anti-windup: no integration
+        # in a step where the command clips and the error would push it further out.
+        if not self._anti_windup or command == wanted or (wanted > limit) == (error > 0.0):
+            self.integrator += self._dt * self._ki * error  # forward Euler
+        self.command = command
+        self._prev_speed = speed
+        self._prev_torque = sprocket_torque
+        self._started = True
+        return command
+
+
+# --- torque mode: inertia compensation (Eq. 9) --------------------------------------------------
+
+
+def inertia_compensation_torque(
+    road_load_torque: float, equivalent_inertia: float, bench_inertia: float, acceleration: float
+) -> float:
+    """Load-motor torque that makes the bench feel like the road (Eq. 9).
+
+    T_r = T_l + (J_equ − J_b)·a_d, with T_l = T_s + T_w + T_f the road load at the sprocket
+    (Eq. 6) and a_d the sprocket's angular acceleration. Eq. 9 as printed lists only T_f + T_w;
+    substituting Eq. 8 into Eq. 1 keeps the slope term T_s too, so the whole T_l is used. The
+    bench's own losses T_d (also dropped in the print) are subtracted by the caller, who knows
+    the bench model (``TorqueModeController``).
+    """
+    return road_load_torque + (equivalent_inertia - bench_inertia) * acceleration
+
+
+class TorqueModeController:
+    """One side in torque mode: u = Eq. 9 with a filtered acceleration, minus modelled T_d.
+
+    â is the speed's difference quotient through a first-order low-pass (exact discretisation);
+    the filter is the only state and it filters measurements, so nothing can wind up when the
+    command clips.
+    """
+
+    __slots__ = ("_bench", "_pole", "_dt", "acceleration_estimate", "command", "_prev_speed",
+                 "_started")  # fmt: skip
+
+    def __init__(self, gains: TorqueModeGains, bench: BenchModel, dt: float = 0.001) -> None:
+        _check_dt(dt)
+        self._bench = bench
+        self._pole = _low_pass_pole(gains.acceleration_cutoff_hz, dt)
+        self._dt = dt
+        self.reset()
+
+    def reset(self) -> None:
+        self.acceleration_estimate = 0.0  # rad/s²
+        self.command = 0.0  # N·m
+        self._prev_speed = 0.0
+        self._started = False
+
+    def step(self, road_load_torque: float, equivalent_inertia: float, speed: float) -> float:
+        """Torque command (N·m) for this side's road load T_l and J_equ at measured speed ω(n)."""
+        if self._started:
+            raw = (speed - self._prev_speed) / self._dt
+            self.acceleration_estimate = raw + self._pole * (self.acceleration_estimate - raw)
+        self._prev_speed = speed
+        self._started = True
+        bench = self._bench
+        wanted = inertia_compensation_torque(
+            road_load_torque, equivalent_inertia, bench.inertia, self.acceleration_estimate
+        ) - bench.friction_torque(speed)  # Eq. 8: the bench's own losses already brake
+        self.command = _clip(wanted, bench.max_torque)
+        return self.command
+
+
+# --- cross-coupling compensation (§5.1-5.2, Eq. 51) ---------------------------------------------
+
+
+def sync_error(target: Pair, speed: Pair) -> float:
+    """ε = (ω_l − ω_l*) − (ω_r − ω_r*): the difference of the two sides' tracking errors (§5.2,
+    Figure 11). With equal targets it is ω_l − ω_r, the equal-speed form of §5.1 (Figure 9)."""
+    return (speed[0] - target[0]) - (speed[1] - target[1])
+
+
+class CrossCoupler:
+    """PI C_cross(s) = kp + ki/s (Eq. 51) from the sync error to a speed correction c (rad/s).
+
+    The references become ω_ref,l = ω_l* − c and ω_ref,r = ω_r* + c: with ε > 0 the left side is
+    ahead of its target relative to the right, so it gets the negative compensation (§5.1).
+
+    Discretisation: backward Euler for the integrator, I(n) = I(n−1) + ki·dt·ε(n), so the current
+    error acts at once and no past error needs storing; at 1 kHz with ki = 15/s it differs from
+    Tustin by a phase of ki·dt/2 ≈ 0.4°. Anti-windup (conditional integration): c is clamped to
+    ±max_correction and the integrator stops where kp·ε + I reaches the clamp; it is never
+    pulled back from its value either, so when kp·ε alone exceeds the clamp, I just holds.
+    """
+
+    __slots__ = ("_enabled", "_kp", "_ki_dt", "_max", "_anti_windup", "integrator", "correction")
+
+    def __init__(self, gains: CrossCouplingGains, dt: float = 0.001) -> None:
+        _check_dt(dt)
+        self._enabled = gains.enabled
+        self._kp = gains.kp
+        self._ki_dt = gains.ki * dt
+        self._max = gains.max_correction
+        self._anti_windup = gains.anti_windup
+        self.reset()
+
+    def reset(self) -> None:
+        self.integrator = 0.0  # rad/s
+        self.correction = 0.0  # rad/s, c of the last step
+
+    def step(self, target: Pair, speed: Pair) -> float:
+        """The correction c (rad/s) for this step; 0 when the coupler is switched off."""
+        if not self._enabled:
+            return 0.0
+        error = sync_error(target, speed)
+        proportional = self._kp * error
+        integrator = self.integrator + self._ki_dt * error  # backward Euler
+        limit = self._max
+        if self._anti_windup:  # integrate up to the clamp at most, never back from it
+            if error > 0.0 and proportional + integrator > limit:
+                integrator = max(self.integrator, min(integrator, limit - proportional))
+            elif error < 0.0 and proportional + integrator < -limit:
+                integrator = min(self.integrator, max(integrator, -limit - proportional))
+        self.integrator = integrator
+        self.correction = _clip(proportional + integrator, limit)
+        return self.correction
+
+
+# --- both sides together ------------------------------------------------------------------------
+
+
+class LowerLayer:
+    """The lower layer of the two-layer loop: both sides and the cross-coupler, one step per dt.
+
+    ``step`` returns the torque commands; what a test engineer records (sync error, correction,
+    corrected speed references, commands; ``disturbance_estimate``) is left in attributes after
+    each step. ``step`` is the two stages ``speed_references`` (cross-coupling, where the speed
+    loop's reference is formed) and ``torque_commands`` (the per-side trackers), public so that a
+    delay on one side's reference path can be put between them.
+
+    In torque mode the road load and J_equ per side come from ``set_road_load`` (call it every
+    upper-layer step). The correction is then 0: Eq. 51 corrects a speed loop and torque mode has
+    none; the sync error is still computed for the record.
+    """
+
+    def __init__(self, config: LowerLayerConfig | None = None) -> None:
+        self.config = config if config is not None else LowerLayerConfig()
+        cfg = self.config
+        self._speed_mode = cfg.mode == "speed"
+        self._trackers = (
+            SpeedTracker(cfg.tracking, cfg.bench, cfg.dt),
+            SpeedTracker(cfg.tracking, cfg.bench, cfg.dt),
+        )
+        self._torque_controllers = (
+            TorqueModeController(cfg.torque_mode, cfg.bench, cfg.dt),
+            TorqueModeController(cfg.torque_mode, cfg.bench, cfg.dt),
+        )
+        self._coupler = CrossCoupler(cfg.cross_coupling, cfg.dt)
+        self.reset()
+
+    def reset(self) -> None:
+        """Every controller back to its initial state; the road load is forgotten."""
+        for controller in self._trackers + self._torque_controllers:
+            controller.reset()
+        self._coupler.reset()
+        self._road_load: Pair | None = None
+        self._equivalent_inertia: Pair | None = None
+        self.sync_error = 0.0  # rad/s, ε of the last step
+        self.correction = 0.0  # rad/s, c of the last step
+        self.speed_reference = Pair(0.0, 0.0)  # rad/s, ω* ∓ c given to the trackers
+        self.torque_command = Pair(0.0, 0.0)  # N·m
+
+    @property
+    def disturbance_estimate(self) -> Pair:
+        """d̂ per side (N·m) of the speed trackers' observers."""
+        left, right = self._trackers
+        return Pair(left.disturbance_estimate, right.disturbance_estimate)
+
+    def set_road_load(self, road_load_torque: Pair, equivalent_inertia: Pair) -> None:
+        """Torque mode: the road load T_l (N·m) and J_equ (kg·m²) per side for the next steps."""
+        for side in (0, 1):
+            if not math.isfinite(road_load_torque[side]):
+                raise ValueError(f"road_load_torque: must be finite, got {road_load_torque!r}")
+            if not (math.isfinite(equivalent_inertia[side]) and equivalent_inertia[side] > 0):
+                raise ValueError(
+                    f"equivalent_inertia: must be finite and > 0, got {equivalent_inertia!r}"
+                )
+        self._road_load = Pair(*road_load_torque)
+        self._equivalent_inertia = Pair(*equivalent_inertia)
+
+    def step(self, target: Pair, measured_speed: Pair, measured_torque: Pair) -> Pair:
+        """Torque commands (N·m, positive brakes) from ω*(n+1), ω(n) and T_e(n) per side."""
+        reference = self.speed_references(target, measured_speed)
+        return self.torque_commands(reference, measured_speed, measured_torque)
+
+    def speed_references(self, target: Pair, measured_speed: Pair) -> Pair:
+        """Stage 1: sync error and cross-coupling; returns ω_ref = (ω_l* − c, ω_r* + c)."""
+        if not math.isfinite(target[0] + target[1] + measured_speed[0] + measured_speed[1]):
+            _raise_non_finite(target=target, measured_speed=measured_speed)
+        self.sync_error = sync_error(target, measured_speed)
+        c = self._coupler.step(target, measured_speed) if self._speed_mode else 0.0
+        self.correction = c
+        self.speed_reference = _make_pair((target[0] - c, target[1] + c))
+        return self.speed_reference
+
+    def torque_commands(self, reference: Pair, measured_speed: Pair, measured_torque: Pair) -> Pair:
+        """Stage 2: each side's command from its speed reference (speed mode) or from Eq. 9
+        with the road load of ``set_road_load`` (torque mode; the reference is not used)."""
+        if not math.isfinite(reference[0] + reference[1] + measured_torque[0] + measured_torque[1]):
+            _raise_non_finite(reference=reference, measured_torque=measured_torque)
+        if self._speed_mode:
+            left, right = self._trackers
+            command = _make_pair((
+                left.step(reference[0], measured_speed[0], measured_torque[0]),
+                right.step(reference[1], measured_speed[1], measured_torque[1]),
+            ))  # fmt: skip
+        else:
+            if self._road_load is None or self._equivalent_inertia is None:
+                raise RuntimeError("torque mode: call set_road_load() before step()")
+            left, right = self._torque_controllers
+            load, inertia = self._road_load, self._equivalent_inertia
+            command = Pair(
+                left.step(load[0], inertia[0], measured_speed[0]),
+                right.step(load[1], inertia[1], measured_speed[1]),
+            )
+        self.torque_command = command
+        return command
+
+
+def _raise_non_finite(**pairs: Pair) -> None:
+    """ValueError naming the input that holds a NaN or an infinity. The callers test the sum of
+    all values with one isfinite (cheap, every step) and only then come here."""
+    for name, pair in pairs.items():
+        if not (math.isfinite(pair[0]) and math.isfinite(pair[1])):
+            raise ValueError(f"{name}: must be finite, got {tuple(pair)!r}")
+    raise ValueError(f"inputs too large to add up: {pairs!r}")
