@@ -4,7 +4,9 @@ Each side of the bench is a shaft: the vehicle's drive unit pushes T_e into it (
 the load motor brakes it with T_r, the bench's own inertia J_b and friction T_d sit in between
 (Eq. 8: T_e = T_r + T_d + J_b·a). The upper layer supplies, per side, the speed the sprocket
 should have one upper-layer step ahead (ω*(n+1), Eq. 7); this module turns it into a load-motor
-torque command at the lower-layer rate (1 kHz):
+torque command at the lower-layer rate (1 kHz). The loop passes the latest ω*(n+1) at every
+lower-layer step (held between upper-layer steps); the tracker's reach time (25 ms) is longer
+than the upper-layer step (10 ms), so it smooths that staircase itself.
 
 - ``SpeedTracker``: speed tracking, the paper's method (§6): feedforward + PI + disturbance
   observer, torque limit with anti-windup.
@@ -88,23 +90,26 @@ class SpeedTrackingGains:
     """Gains of one side's speed tracker; defaults sized for ``BenchModel()`` (J_b = 40 kg·m²)
     at 1 kHz behind a load motor with ~2 ms lag and ~1 ms transport delay. Scale kp, ki with J_b.
 
-    - Proportional action J_b/reach_time + kp = 1.6 kN·m/(rad/s): a crossover of 40 rad/s,
-      about 1/5.4 of what the motor's lag and delay allow (~230 rad/s for 45° phase margin),
+    - Proportional action J_b/reach_time + kp = 1.6 kN·m/(rad/s), a crossover of 40 rad/s,
+      well below what the motor's lag and delay would allow one side alone (~230 rad/s),
       because cross-coupling with Eq. 51's Kp = 2.2 multiplies the loop gain of the left-right
-      difference by 1 + 2·2.2 = 5.4 and that loop must stay stable too. With reach_time = 10 ms
-      (one upper-layer step) the difference loop with cross-coupling rings and grows its error.
-      It also gives a speed response time constant of 25 ms (paper, Figure 14C: 25.4 ms mean).
+      difference by up to 1 + 2·2.2 = 5.4, and that loop must stay well damped too. Measured on
+      the test plant (tests/test_control.py) with cross-coupling on: the difference loop rings
+      from ~3 kN·m/(rad/s) (reach_time = 10 ms, one upper-layer step, gives 4 kN·m/(rad/s) and
+      rings) and is unstable at 5.6 kN·m/(rad/s); 1.6 leaves a gain margin of ~3.5. It also
+      gives a speed response time constant of 25 ms (paper, Figure 14C: 25.4 ms mean).
     - kp = 0: the feedforward's ω(n) already is the proportional term; kp adds to it.
     - ki small: the observer already removes constant disturbances; the integrator only takes
-      out what is left (the lag on a long ramp) with time constant (J_b/reach_time + kp)/ki =
-      3.2 s, and it is kept small because a PI on an inertia overshoots a step by about
-      ki·reach_time/(J_b/reach_time + kp) (0.8 % here).
+      out what is left (the lag a·reach_time on a long ramp) with time constant K/ki = 3.2 s
+      (K = J_b/reach_time + kp), and it is kept small because a PI on an inertia overshoots a
+      step by about ki·J_b/K² of the step (0.8 % here) and hands that back over K/ki.
     - dob_cutoff_hz = 1 Hz: the observer is there for slow lumped torques (friction, sensor
       bias, inertia error; time constant 0.16 s). It differentiates the measured speed, so its
-      noise gain is J_b·2π·f_c; and a fast observer rejects a one-sided torque disturbance inside
-      that side before cross-coupling can act, which leaves the coupling little to do (measured
-      on the test plant, 500 N·m pulse: peak sync error 0.23 → 0.074 rad/s with cross-coupling
-      at 1 Hz, 0.07 → 0.05 rad/s at 30 Hz).
+      noise gain is J_b·2π·f_c; a fast observer also eats the difference loop's margin (with
+      20 Hz it is unstable at 4 kN·m/(rad/s) already), and it rejects a one-sided torque
+      disturbance inside that side before cross-coupling can act. Measured, 500 N·m pulse on
+      the left (Figure 10A), peak sync error without → with cross-coupling: 0.23 → 0.074 rad/s
+      at 1 Hz, 0.15 → 0.064 at 5 Hz, 0.08 → 0.054 at 20 Hz, 0.30 → 0.069 with the observer off.
     """
 
     reach_time: float = 0.025  # s, Δt of the feedforward J_b·(ω*(n+1) − ω(n))/Δt (see step())
@@ -475,8 +480,13 @@ class LowerLayer:
     def torque_commands(self, reference: Pair, measured_speed: Pair, measured_torque: Pair) -> Pair:
         """Stage 2: each side's command from its speed reference (speed mode) or from Eq. 9
         with the road load of ``set_road_load`` (torque mode; the reference is not used)."""
-        if not math.isfinite(reference[0] + reference[1] + measured_torque[0] + measured_torque[1]):
-            _raise_non_finite(reference=reference, measured_torque=measured_torque)
+        if not math.isfinite(
+            reference[0] + reference[1] + measured_speed[0] + measured_speed[1]
+            + measured_torque[0] + measured_torque[1]
+        ):  # fmt: skip
+            _raise_non_finite(
+                reference=reference, measured_speed=measured_speed, measured_torque=measured_torque
+            )
         if self._speed_mode:
             left, right = self._trackers
             command = _make_pair((
@@ -488,10 +498,10 @@ class LowerLayer:
                 raise RuntimeError("torque mode: call set_road_load() before step()")
             left, right = self._torque_controllers
             load, inertia = self._road_load, self._equivalent_inertia
-            command = Pair(
+            command = _make_pair((
                 left.step(load[0], inertia[0], measured_speed[0]),
                 right.step(load[1], inertia[1], measured_speed[1]),
-            )
+            ))  # fmt: skip
         self.torque_command = command
         return command
 

@@ -340,29 +340,32 @@ def _solve_from(p: _Problem, start: np.ndarray) -> tuple[np.ndarray, bool]:
 
 def _broyden_from(
     p: _Problem, start: np.ndarray, jacobian: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, bool]:
+) -> tuple[np.ndarray, np.ndarray, bool, tuple]:
     """Broyden's method from the previous operating point's Jacobian (the loop's warm start).
 
     Neighbouring operating points share nearly the same Jacobian, so each step costs one
     residual and the rank-one update keeps the Jacobian current along the run. When the steps
-    stop contracting, the caller falls back to the hybrid method. Returns (z, Jacobian, success).
+    stop contracting, the caller falls back to the hybrid method. Returns (z, Jacobian, success,
+    the evaluation of the balance at z).
     """
     z, jac = start, jacobian.copy()
-    residual = _balance(p, z)[0]
+    evaluation = _balance(p, z)
+    residual = evaluation[0]
     norm = float(np.max(np.abs(residual)))
     for _ in range(_WARM_STEPS):
         if norm < _TOLERANCE:
-            return z, jac, True
+            return z, jac, True, evaluation
         step = -np.linalg.solve(jac, residual)
         z = z + step
-        new_residual = _balance(p, z)[0]
+        evaluation = _balance(p, z)
+        new_residual = evaluation[0]
         new_norm = float(np.max(np.abs(new_residual)))
         if not new_norm < 0.9 * norm:
-            return z, jac, False  # not contracting: the Jacobian is too far off
+            return z, jac, False, evaluation  # not contracting: the Jacobian is too far off
         change = new_residual - residual
         jac += np.outer(change - jac @ step, step) / (step @ step)  # Broyden's rank-one update
         residual, norm = new_residual, new_norm
-    return z, jac, norm < _TOLERANCE
+    return z, jac, norm < _TOLERANCE, evaluation
 
 
 def _initial_guess(p: _Problem) -> np.ndarray:
@@ -470,9 +473,9 @@ def solve_steady_turn(
             raise ValueError(f"initial: must be a SteadyTurn or 3 finite unknowns, got {initial!r}")
         jacobian = getattr(initial, "jacobian", None)
         if jacobian is not None:
-            z, jacobian, success = _broyden_from(p, start, jacobian)
+            z, jacobian, success, evaluation = _broyden_from(p, start, jacobian)
             if success and not _unphysical(p, z):
-                return _result(p, z, "", jacobian)
+                return _result(p, z, "", jacobian, evaluation)
         z, success = _solve_from(p, start)
         if success and not _unphysical(p, z):
             return _result(p, z, "")
@@ -486,9 +489,13 @@ def solve_steady_turn(
 
 
 def _result(
-    p: _Problem, z: np.ndarray, reason: str, jacobian: np.ndarray | None = None
+    p: _Problem,
+    z: np.ndarray,
+    reason: str,
+    jacobian: np.ndarray | None = None,
+    evaluation: tuple | None = None,
 ) -> SteadyTurn:
-    residual, details = _balance(p, z)
+    residual, details = evaluation if evaluation is not None else _balance(p, z)
     if jacobian is None:
         jacobian = _jacobian(p, z, residual)
     residual_max = float(np.max(np.abs(residual)))
