@@ -57,6 +57,7 @@ from dataclasses import dataclass
 
 from core.pair import Pair
 from core.params import G, VehicleParams
+from core.validation import finite
 
 # Loads are "equal" when they differ by at most 1 % of their sum: below that the split differs
 # from ½ by under 0.5 %, less than the normal-load model's own accuracy.
@@ -116,24 +117,12 @@ class InertiaSplit:
         return self.case.endswith("-equal")
 
 
-def _finite(name: str, value: float) -> float:
-    if isinstance(value, (bool, str, bytes)):
-        raise ValueError(f"{name}: must be a finite number, got {value!r}")
-    try:
-        number = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name}: must be a finite number, got {value!r}") from None
-    if not math.isfinite(number):
-        raise ValueError(f"{name}: must be a finite number, got {value!r}")
-    return number
-
-
 def _pair(name: str, value: Sequence[float]) -> Pair:
     try:
         left, right = value
     except (TypeError, ValueError):
         raise ValueError(f"{name}: must be a (left, right) pair, got {value!r}") from None
-    return Pair(_finite(f"{name}.left", left), _finite(f"{name}.right", right))
+    return Pair(finite(f"{name}.left", left), finite(f"{name}.right", right))
 
 
 def _non_negative_pair(name: str, value: Sequence[float]) -> Pair:
@@ -236,11 +225,11 @@ def split_inertia(
     Only the ratio of the normal loads is used (Eq. 42), so they need not sum to m·g·cosγ.
     Raises ValueError naming the argument for non-finite or out-of-range input.
     """
-    v = _finite("speed", speed)
-    a = _finite("acceleration", acceleration)
-    kappa = _finite("curvature", curvature)
-    gamma = _finite("slope", slope)
-    theta = _finite("heading", heading)
+    v = finite("speed", speed)
+    a = finite("acceleration", acceleration)
+    kappa = finite("curvature", curvature)
+    gamma = finite("slope", slope)
+    theta = finite("heading", heading)
     if abs(gamma) >= math.pi / 2:
         raise ValueError(f"slope: must be within ±π/2 rad, got {slope!r}")
     loads = _non_negative_pair("normal_load", normal_load)

@@ -18,26 +18,16 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from core.validation import finite
+
 END_STOP_TOLERANCE = 0.01  # fraction of max_angle a sensor may read past the end stop
 STANDSTILL_SPEED = 0.05  # m/s; below this |speed| the vehicle is standing still (κ = 0)
 
 
-def _finite(name: str, value: float) -> float:
-    if isinstance(value, (bool, str, bytes)):
-        raise ValueError(f"{name}: must be a finite number, got {value!r}")
-    try:
-        number = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name}: must be a finite number, got {value!r}") from None
-    if not math.isfinite(number):
-        raise ValueError(f"{name}: must be a finite number, got {value!r}")
-    return number
-
-
 def _check_map(free_travel: float, max_angle: float, max_yaw_rate: float) -> None:
-    _finite("free_travel", free_travel)
-    _finite("max_angle", max_angle)
-    _finite("max_yaw_rate", max_yaw_rate)
+    finite("free_travel", free_travel)
+    finite("max_angle", max_angle)
+    finite("max_yaw_rate", max_yaw_rate)
     if free_travel < 0:
         raise ValueError(f"free_travel: must be >= 0, got {free_travel!r}")
     if max_angle <= free_travel:
@@ -58,7 +48,7 @@ def yaw_rate_demand(
     reading more than 1 % beyond the end stop.
     """
     _check_map(free_travel, max_angle, max_yaw_rate)
-    angle = _finite("wheel_angle", wheel_angle)
+    angle = finite("wheel_angle", wheel_angle)
     limit = max_angle * (1.0 + END_STOP_TOLERANCE)
     if abs(angle) > limit:
         raise ValueError(
@@ -80,8 +70,8 @@ def curvature(speed: float, yaw_rate: float) -> float:
     Ω = κ·v and the track speeds v(1 ∓ κB/2) stay right, and κ < 0 for a left yaw means the
     left track is the outer one, as it is when backing a left-yawing vehicle.
     """
-    v = _finite("speed", speed)
-    omega = _finite("yaw_rate", yaw_rate)
+    v = finite("speed", speed)
+    omega = finite("yaw_rate", yaw_rate)
     if abs(v) < STANDSTILL_SPEED:
         return 0.0
     return omega / v  # Eq. 50
@@ -115,7 +105,7 @@ class SteeringMap:
 
         0 gives the wheel centre; |yaw_rate| > max_yaw_rate cannot be demanded → ValueError.
         """
-        omega = _finite("yaw_rate", yaw_rate)
+        omega = finite("yaw_rate", yaw_rate)
         if abs(omega) > self.max_yaw_rate:
             raise ValueError(
                 f"yaw_rate: must be within ±{self.max_yaw_rate!r} rad/s, got {yaw_rate!r}"
