@@ -29,7 +29,7 @@ from bench.reference_model import reference_solve  # noqa: E402
 from core.params import PAPER_SOIL, PAPER_VEHICLE  # noqa: E402
 from core.road_load import SteadyTurn, solve_steady_turn  # noqa: E402
 
-WARM_TARGET = 200e-6  # s, median warm-started solve: the upper layer runs at 1 kHz
+WARM_TARGET = 60e-6  # s, median warm-started solve: the whole upper step has 60 µs
 AGREEMENT_TARGET = 0.005  # largest relative sprocket-torque difference to the reference
 NEIGHBOUR = math.radians(0.5)  # heading change between consecutive states of the warm start
 LOOP_RATE = 100.0  # Hz, the sweep's sampling

@@ -71,6 +71,7 @@ DRAG_ACCEL_SCALE = 0.2
 STANDSTILL_SPEED = 0.05
 
 CASES = ("steady-equal", "unsteady-equal", "steady-unequal", "unsteady-unequal")
+_NOT_LIMITED = Pair(False, False)
 
 
 @dataclass(frozen=True)
@@ -127,9 +128,9 @@ def _pair(name: str, value: Sequence[float]) -> Pair:
 
 def _non_negative_pair(name: str, value: Sequence[float]) -> Pair:
     pair = _pair(name, value)
-    for side, number in zip(("left", "right"), pair, strict=True):
-        if number < 0:
-            raise ValueError(f"{name}.{side}: must be >= 0, got {number!r}")
+    if pair.left < 0 or pair.right < 0:
+        side, number = ("left", pair.left) if pair.left < 0 else ("right", pair.right)
+        raise ValueError(f"{name}.{side}: must be >= 0, got {number!r}")
     return pair
 
 
@@ -140,7 +141,7 @@ def _load_masses(mass: float, normal_load: Pair) -> Pair:
 
 def _limited_thrust(thrust: Pair, normal_load: Pair, adhesion: Pair | None) -> tuple[Pair, Pair]:
     if adhesion is None:
-        return thrust, Pair(False, False)
+        return thrust, _NOT_LIMITED
     used, limited = [], []
     for demand, load, phi in zip(thrust, normal_load, adhesion, strict=True):
         grip = phi * load  # F_φ,i = φ_i·F_n,i
@@ -238,8 +239,26 @@ def split_inertia(
     demanded = _pair("thrust", thrust)
     resist = _pair("resistance", resistance)
     omega = _pair("sprocket_speed", sprocket_speed)
-    phi = None if adhesion is None else _non_negative_pair("adhesion", adhesion)
+    return _split(vehicle, v, a, kappa, gamma, theta, loads, demanded, resist, omega, adhesion)
 
+
+def _split(
+    vehicle: VehicleParams,
+    v: float,
+    a: float,
+    kappa: float,
+    gamma: float,
+    theta: float,
+    loads: Pair,
+    demanded: Pair,
+    resist: Pair,
+    omega: Pair,
+    adhesion: Sequence[float] | None,
+) -> InertiaSplit:
+    """``split_inertia`` with every input but the adhesion already checked: floats, and Pairs of
+    floats (loads >= 0 summing to > 0). The upper layer's step calls it directly, since its
+    state was checked where it entered the step (the checks would cost as much as the split)."""
+    phi = None if adhesion is None else _non_negative_pair("adhesion", adhesion)
     m = vehicle.mass
     masses = _load_masses(m, loads)
     used, limited = _limited_thrust(demanded, loads, phi)

@@ -10,12 +10,17 @@ tight turns: the two tracks' slip ratios delta_i (written as w_i = −ln(1 − d
 sprocket speed r·omega_i = V_i·exp(w_i) stays positive) and the side-slip angle beta of the
 centre of mass. The paper's offsets follow from them: the turning centre lies d = v·sin(beta)/Omega
 ahead of the centre of mass, each track's instantaneous centre A_i outboard of its track.
+
+The balance is compiled with numba (``cache=True``) and is the only implementation of Eq. 30:
+a warm start (the control loop's case) runs its whole Broyden iteration in one compiled call,
+and a cold start hands the same compiled residual and Jacobian to scipy's hybrid method.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -24,7 +29,7 @@ from scipy.optimize import root
 from core.pair import Pair
 from core.params import G, SoilParams, VehicleParams
 from core.terramechanics import (
-    compaction_resistance,
+    compaction_resistance_at,
     friction_coefficient,
     loaded_range,
     pressure_at,
@@ -60,11 +65,11 @@ def posture(slope: float, heading: float) -> Posture:
     return Posture(roll, pitch, gravity)
 
 
-def _lateral_load(vehicle: VehicleParams, slope, heading, speed, curvature, side_slip):
+@njit(cache=True)
+def _lateral_load(mass, slope, heading, speed, curvature, side_slip):
     """Lateral force at the centre of mass, N, positive to the right: centrifugal minus weight."""
-    m = vehicle.mass
-    centrifugal = m * speed**2 * curvature * np.cos(side_slip)
-    return centrifugal - m * G * np.sin(slope) * np.sin(heading)
+    centrifugal = mass * speed**2 * curvature * math.cos(side_slip)
+    return centrifugal - mass * G * math.sin(slope) * math.sin(heading)
 
 
 def normal_loads(
@@ -83,17 +88,16 @@ def normal_loads(
     _check_finite(
         slope=slope, heading=heading, speed=speed, curvature=curvature, side_slip=side_slip
     )
-    left, right = _normal_loads(vehicle, slope, heading, speed, curvature, side_slip)
-    return Pair(float(left), float(right))
+    values = (vehicle.mass, vehicle.cg_height, vehicle.track_gauge, slope, heading, speed)
+    left, right = _normal_loads(*(float(x) for x in (*values, curvature, side_slip)))
+    return Pair(left, right)
 
 
-def _normal_loads(vehicle, slope, heading, speed, curvature, side_slip):
-    half_weight = vehicle.mass * G * math.cos(slope) / 2.0
-    shift = (
-        vehicle.cg_height
-        / vehicle.track_gauge
-        * _lateral_load(vehicle, slope, heading, speed, curvature, side_slip)
-    )
+@njit(cache=True)
+def _normal_loads(mass, cg_height, track_gauge, slope, heading, speed, curvature, side_slip):
+    half_weight = mass * G * math.cos(slope) / 2.0  # Eq. 19
+    lateral = _lateral_load(mass, slope, heading, speed, curvature, side_slip)
+    shift = cg_height / track_gauge * lateral
     return half_weight - shift, half_weight + shift
 
 
@@ -106,8 +110,9 @@ def lateral_pressure_offset(
     side_slip: float = 0.0,
 ) -> float:
     """x0 of Eq. 20: how far the resultant normal force lies left of the middle, m."""
-    lateral = _lateral_load(vehicle, slope, heading, speed, curvature, side_slip)
-    return float(-vehicle.cg_height * lateral / (vehicle.mass * G * math.cos(slope)))  # Eq. 20
+    values = (vehicle.mass, slope, heading, speed, curvature, side_slip)
+    lateral = _lateral_load(*(float(x) for x in values))
+    return -vehicle.cg_height * lateral / (vehicle.mass * G * math.cos(slope))  # Eq. 20
 
 
 def longitudinal_pressure_offset(
@@ -122,12 +127,14 @@ def longitudinal_pressure_offset(
 
     Solving Eq. 21 for y0 gives h_c in both terms; the print drops it from the second.
     """
-    return float(_longitudinal_offset(vehicle, slope, heading, speed, curvature, side_slip))
+    values = (vehicle.cg_height, slope, heading, speed, curvature, side_slip)
+    return _longitudinal_offset(*(float(x) for x in values))
 
 
-def _longitudinal_offset(vehicle, slope, heading, speed, curvature, side_slip):
-    along = G * math.sin(slope) * math.cos(heading) + speed**2 * curvature * np.sin(side_slip)
-    return vehicle.cg_height * along / (G * math.cos(slope))  # Eq. 22
+@njit(cache=True)
+def _longitudinal_offset(cg_height, slope, heading, speed, curvature, side_slip):
+    along = G * math.sin(slope) * math.cos(heading) + speed**2 * curvature * math.sin(side_slip)
+    return cg_height * along / (G * math.cos(slope))  # Eq. 22
 
 
 def slip_ratio(
@@ -175,9 +182,37 @@ class SteadyTurn:
         return math.inf if self.curvature == 0 else 1.0 / abs(self.curvature)
 
 
-@dataclass(frozen=True)
-class _Problem:
-    """One operating point, with everything the residual needs precomputed."""
+# One operating point as the compiled balance reads it (a 0-d record: one cheap argument).
+_PROBLEM = np.dtype(
+    [
+        (name, np.float64)
+        for name in (
+            "mass",
+            "track_gauge",
+            "cg_height",
+            "contact_length",
+            "track_width",
+            "air_density",
+            "drag_area",
+            "k_c",
+            "k_phi",
+            "n",
+            "E1",
+            "E2",
+            "slope",
+            "heading",
+            "speed",
+            "curvature",
+        )
+    ]
+    + [("per_element", np.bool_)]
+)
+# Columns of the per-track table of an evaluation (rows: left, right track).
+_FX, _FY, _MZ, _LOAD, _RESIST, _BELT, _SLIP = range(7)
+
+
+class _Problem(NamedTuple):
+    """One operating point: the inputs, and the same packed for the compiled balance."""
 
     vehicle: VehicleParams
     soil: SoilParams
@@ -186,10 +221,46 @@ class _Problem:
     speed: float
     curvature: float
     friction: str
+    packed: np.ndarray  # 0-d record of _PROBLEM
 
     @property
     def yaw_rate(self) -> float:
         return self.curvature * self.speed
+
+
+def _problem(vehicle, soil, slope, heading, speed, curvature, friction) -> _Problem:
+    values = (
+        vehicle.mass,
+        vehicle.track_gauge,
+        vehicle.cg_height,
+        vehicle.contact_length,
+        vehicle.track_width,
+        vehicle.air_density,
+        vehicle.drag_area,
+        soil.k_c,
+        soil.k_phi,
+        soil.n,
+        soil.E1,
+        soil.E2,
+        slope,
+        heading,
+        speed,
+        curvature,
+        friction == "element",
+    )
+    packed = np.array(values, dtype=_PROBLEM)
+    return _Problem(vehicle, soil, slope, heading, speed, curvature, friction, packed)
+
+
+class _Evaluation(NamedTuple):
+    """The balance (Eq. 30) evaluated at one set of unknowns."""
+
+    residual: np.ndarray  # scaled: force / m·g, moment / m·g·L
+    norm: float  # largest |residual|, NaN if any is NaN
+    tracks: np.ndarray  # per track (rows left, right): columns _FX … _SLIP
+    y0: float  # m, centre of pressure behind mid-track, kept on the track  # Eq. 22
+    drag: float  # N
+    tipping: bool  # a track, or one end of the tracks, lifts off the ground
 
 
 def _check_finite(**values: float) -> None:
@@ -222,7 +293,9 @@ def _validate(vehicle, soil, slope, heading, speed, curvature, friction) -> None
         raise ValueError(f"friction: must be one of {FRICTION_LAWS}, got {friction!r}")
 
 
-@njit(cache=True)
+# Fused multiply-adds and reciprocals (not the NaN/inf shortcuts of full fastmath): ~20 % faster,
+# results change in the last bits only.
+@njit(cache=True, fastmath={"contract", "arcp"})
 def _patch_integrals(
     side_x, load, y0, vx, yaw_rate, slip_speed, belt_speed, length, width, E1, E2, per_element
 ):
@@ -264,75 +337,175 @@ def _patch_integrals(
     return fx, fy, mz
 
 
-def _balance(p: _Problem, z: np.ndarray) -> tuple[np.ndarray, dict]:
-    """Scaled residuals of Eq. 30 for the unknowns z = (w_left, w_right, beta), and the forces."""
-    w_left, w_right, beta = float(z[0]), float(z[1]), float(z[2])
-    vehicle, m, v, omega = p.vehicle, p.vehicle.mass, p.speed, p.yaw_rate
-    half_gauge, length = vehicle.track_gauge / 2.0, vehicle.contact_length
-    load_left, load_right = _normal_loads(vehicle, p.slope, p.heading, v, p.curvature, beta)
-    y0 = float(_longitudinal_offset(vehicle, p.slope, p.heading, v, p.curvature, beta))
+@njit(cache=True)
+def _max_abs(values):
+    """Largest |value|, NaN if any value is NaN (as np.max(np.abs(values)))."""
+    largest = 0.0
+    for value in values:
+        if np.isnan(value):
+            return value
+        largest = max(largest, abs(value))
+    return largest
+
+
+@njit(cache=True)
+def _evaluate(packed, z):
+    """Eq. 30 at the unknowns z = (w_left, w_right, beta): the fields of an _Evaluation."""
+    p = packed[()]
+    m, v, beta = p.mass, p.speed, z[2]
+    omega = p.curvature * v  # yaw rate
+    half_gauge, length = p.track_gauge / 2.0, p.contact_length
+    loads = _normal_loads(m, p.cg_height, p.track_gauge, p.slope, p.heading, v, p.curvature, beta)
+    y0 = _longitudinal_offset(p.cg_height, p.slope, p.heading, v, p.curvature, beta)
+    tipping = min(loads) <= 0.0 or abs(y0) >= 0.499 * length
     y0 = min(max(y0, -0.499 * length), 0.499 * length)
-    loads = (max(load_left, 0.0), max(load_right, 0.0))
 
     sin_b, cos_b = math.sin(beta), math.cos(beta)
     vx, vy = v * sin_b, v * cos_b
-    tracks = []
-    for side_x, load, w in ((-half_gauge, loads[0], w_left), (half_gauge, loads[1], w_right)):
+    tracks = np.empty((2, 7))
+    for k in range(2):  # left, right
+        side_x = half_gauge if k else -half_gauge
+        load = max(loads[k], 0.0)
         ground_speed = vy + omega * side_x  # of the track's centreline
-        belt_speed = ground_speed * math.exp(w)  # r·omega_sprocket
-        tracks.append(
-            _patch_integrals(
-                side_x,
-                load,
-                y0,
-                vx,
-                omega,
-                belt_speed - ground_speed,
-                belt_speed,
-                length,
-                vehicle.track_width,
-                p.soil.E1,
-                p.soil.E2,
-                p.friction == "element",
-            )
+        belt_speed = ground_speed * math.exp(z[k])  # r·omega_sprocket
+        slip_speed = belt_speed - ground_speed
+        forces = _patch_integrals(
+            side_x,
+            load,
+            y0,
+            vx,
+            omega,
+            slip_speed,
+            belt_speed,
+            length,
+            p.track_width,
+            p.E1,
+            p.E2,
+            p.per_element,
         )
-    left, right = tracks
-    resist = [compaction_resistance(load, length, vehicle.track_width, p.soil) for load in loads]
-    drag = 0.5 * vehicle.air_density * vehicle.drag_area * v * v  # Eq. 30 (½·rho·C_D·A·v²)
+        resist = compaction_resistance_at(load, length, p.track_width, p.k_c, p.k_phi, p.n)
+        row = (forces[0], forces[1], forces[2], load, resist, belt_speed, slip_speed)
+        for column in range(7):
+            tracks[k, column] = row[column]
+    left, right = tracks[0], tracks[1]
+    drag = 0.5 * p.air_density * p.drag_area * v * v  # Eq. 30 (½·rho·C_D·A·v²)
     weight = m * G * math.sin(p.slope)
 
     # Eq. 30 in the body frame; d'Alembert: the centripetal acceleration is Omega × v.
-    lateral = left[0] + right[0] - weight * math.sin(p.heading) - drag * sin_b + m * omega * vy
+    lateral = left[_FX] + right[_FX] - weight * math.sin(p.heading) - drag * sin_b + m * omega * vy
     longitudinal = (
-        left[1]
-        + right[1]
-        - resist[0]
-        - resist[1]
+        left[_FY]
+        + right[_FY]
+        - left[_RESIST]
+        - right[_RESIST]
         - weight * math.cos(p.heading)
         - drag * cos_b
         - m * omega * vx
     )
-    yaw = left[2] + right[2] + half_gauge * (resist[0] - resist[1])
+    yaw = left[_MZ] + right[_MZ] + half_gauge * (left[_RESIST] - right[_RESIST])
     scale = m * G
     residual = np.array([lateral / scale, longitudinal / scale, yaw / (scale * length)])
-    details = dict(loads=loads, y0=y0, left=left, right=right, resist=resist, drag=drag)
-    return residual, details
+    return residual, _max_abs(residual), tracks, y0, drag, tipping
 
 
-def _jacobian(p: _Problem, z: np.ndarray, base: np.ndarray) -> np.ndarray:
-    """Forward-difference Jacobian of the scaled residual."""
-    columns = [(_balance(p, z + _FD_STEP * e)[0] - base) / _FD_STEP for e in np.eye(3)]
-    return np.column_stack(columns)
+@njit(cache=True)
+def _jacobian(packed, z, base):
+    """Forward-difference Jacobian of the scaled residual; ``base`` is the residual at z."""
+    jacobian = np.empty((3, 3))
+    for k in range(3):
+        shifted = z.copy()
+        shifted[k] += _FD_STEP
+        column = _evaluate(packed, shifted)[0]
+        for i in range(3):
+            jacobian[i, k] = (column[i] - base[i]) / _FD_STEP
+    return jacobian
+
+
+# The warm start's small linear algebra is written out: numba's np.linalg and array expressions
+# would add seconds to the first (uncached) compile for 3×3 systems.
+@njit(cache=True)
+def _newton_step(jacobian, residual):
+    """s solving J·s = −r by Gaussian elimination with partial pivoting (LAPACK's gesv
+    algorithm); (s, False) when J is singular."""
+    a, b, n = jacobian.copy(), -residual, residual.size
+    for col in range(n):
+        pivot = col
+        for row in range(col + 1, n):
+            if abs(a[row, col]) > abs(a[pivot, col]):
+                pivot = row
+        if a[pivot, col] == 0.0 or not np.isfinite(a[pivot, col]):
+            return b, False
+        if pivot != col:
+            for j in range(n):
+                a[col, j], a[pivot, j] = a[pivot, j], a[col, j]
+            b[col], b[pivot] = b[pivot], b[col]
+        for row in range(col + 1, n):
+            factor = a[row, col] / a[col, col]
+            for j in range(col, n):
+                a[row, j] -= factor * a[col, j]
+            b[row] -= factor * b[col]
+    for row in range(n - 1, -1, -1):
+        for j in range(row + 1, n):
+            b[row] -= a[row, j] * b[j]
+        b[row] /= a[row, row]
+    return b, True
+
+
+@njit(cache=True)
+def _broyden_update(jacobian, step, change):
+    """Broyden's rank-one update in place: J += (Δr − J·s)·sᵀ / (sᵀ·s)."""
+    n = step.size
+    length2 = 0.0
+    for j in range(n):
+        length2 += step[j] * step[j]
+    for i in range(n):
+        miss = change[i]
+        for j in range(n):
+            miss -= jacobian[i, j] * step[j]
+        for j in range(n):
+            jacobian[i, j] += miss * step[j] / length2
+
+
+@njit(cache=True)
+def _broyden(packed, start, jacobian):
+    """Broyden's method from the previous operating point's Jacobian (the loop's warm start).
+
+    Neighbouring operating points share nearly the same Jacobian, so each step costs one
+    residual and the rank-one update keeps the Jacobian current along the run. When the steps
+    stop contracting, the caller falls back to the hybrid method. Returns (z, Jacobian, success,
+    then the fields of the _Evaluation at z).
+    """
+    z, jac = start.copy(), jacobian.copy()
+    evaluation = _evaluate(packed, z)
+    residual, norm = evaluation[0], evaluation[1]
+    for _ in range(_WARM_STEPS):
+        if norm < _TOLERANCE:
+            return (z, jac, True) + evaluation
+        step, regular = _newton_step(jac, residual)
+        if not regular:
+            return (z, jac, False) + evaluation
+        z = z + step
+        evaluation = _evaluate(packed, z)
+        new_residual, new_norm = evaluation[0], evaluation[1]
+        if not new_norm < 0.9 * norm:
+            return (z, jac, False) + evaluation  # not contracting: the Jacobian is too far off
+        _broyden_update(jac, step, new_residual - residual)
+        residual, norm = new_residual, new_norm
+    return (z, jac, norm < _TOLERANCE) + evaluation
+
+
+def _evaluation(p: _Problem, z: np.ndarray) -> _Evaluation:
+    return _Evaluation(*_evaluate(p.packed, z))
 
 
 def _solve_from(p: _Problem, start: np.ndarray) -> tuple[np.ndarray, bool]:
     """MINPACK's hybrid Powell method (scipy) from a starting point: (unknowns, success)."""
 
     def fun(z):
-        return _balance(p, z)[0]
+        return _evaluate(p.packed, z)[0]
 
     def jac(z):
-        return _jacobian(p, z, fun(z))
+        return _jacobian(p.packed, z, fun(z))
 
     sol = root(fun, start, jac=jac, method="hybr", options={"xtol": 1e-10})
     return sol.x, bool(sol.success)
@@ -340,32 +513,10 @@ def _solve_from(p: _Problem, start: np.ndarray) -> tuple[np.ndarray, bool]:
 
 def _broyden_from(
     p: _Problem, start: np.ndarray, jacobian: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, bool, tuple]:
-    """Broyden's method from the previous operating point's Jacobian (the loop's warm start).
-
-    Neighbouring operating points share nearly the same Jacobian, so each step costs one
-    residual and the rank-one update keeps the Jacobian current along the run. When the steps
-    stop contracting, the caller falls back to the hybrid method. Returns (z, Jacobian, success,
-    the evaluation of the balance at z).
-    """
-    z, jac = start, jacobian.copy()
-    evaluation = _balance(p, z)
-    residual = evaluation[0]
-    norm = float(np.max(np.abs(residual)))
-    for _ in range(_WARM_STEPS):
-        if norm < _TOLERANCE:
-            return z, jac, True, evaluation
-        step = -np.linalg.solve(jac, residual)
-        z = z + step
-        evaluation = _balance(p, z)
-        new_residual = evaluation[0]
-        new_norm = float(np.max(np.abs(new_residual)))
-        if not new_norm < 0.9 * norm:
-            return z, jac, False, evaluation  # not contracting: the Jacobian is too far off
-        change = new_residual - residual
-        jac += np.outer(change - jac @ step, step) / (step @ step)  # Broyden's rank-one update
-        residual, norm = new_residual, new_norm
-    return z, jac, norm < _TOLERANCE, evaluation
+) -> tuple[np.ndarray, np.ndarray, bool, _Evaluation]:
+    """``_broyden``: (z, Jacobian, success, the evaluation at z)."""
+    z, jacobian, success, *evaluation = _broyden(p.packed, start, jacobian)
+    return z, jacobian, success, _Evaluation(*evaluation)
 
 
 def _initial_guess(p: _Problem) -> np.ndarray:
@@ -380,55 +531,42 @@ def _initial_guess(p: _Problem) -> np.ndarray:
     return np.array([-math.log(1 - left), -math.log(1 - right), 0.0])
 
 
-def _tipping(p: _Problem, beta: float) -> bool:
-    """A track, or one end of the tracks, lifts off the ground."""
-    vehicle = p.vehicle
-    loads = _normal_loads(vehicle, p.slope, p.heading, p.speed, p.curvature, beta)
-    y0 = _longitudinal_offset(vehicle, p.slope, p.heading, p.speed, p.curvature, beta)
-    return min(loads) <= 0 or abs(y0) >= 0.499 * vehicle.contact_length
+def _turn_centre_offset(p: _Problem, beta: float) -> float:
+    """d = v·sin(beta)/Omega, m ahead of the centre of mass (infinite when driving straight)."""
+    omega = p.yaw_rate
+    return p.speed * math.sin(beta) / omega if omega != 0 else math.copysign(math.inf, beta)
 
 
-def _unphysical(p: _Problem, z: np.ndarray) -> str:
+def _unphysical(p: _Problem, z: np.ndarray, evaluation: _Evaluation) -> str:
     """Why a root is not the physical one ('' when it is).
 
     A skid turn keeps its turning centre on the contact patch. At large radii and in straight
     driving across a slope the turning centre lies far away by nature, and the vehicle crabs
     with a small side slip instead; beyond MAX_SIDE_SLIP it is sliding down the slope.
     """
-    if _tipping(p, z[2]):
+    if evaluation.tipping:
         return "the vehicle tips: a track or an end of the tracks lifts off"
-    omega, beta = p.yaw_rate, z[2]
-    d = p.speed * math.sin(beta) / omega if omega != 0 else math.copysign(math.inf, beta)
+    beta = float(z[2])
+    d = _turn_centre_offset(p, beta)
     if abs(d) > p.vehicle.contact_length / 2 and abs(beta) > MAX_SIDE_SLIP:
         return (
             f"the turning centre runs off the contact patch (d = {d:+.2f} m) with a side slip of "
             f"{math.degrees(beta):+.1f}°: the vehicle slides sideways"
         )
-    if omega != 0:
-        # skid steering: the outer sprocket turns faster than the inner one
-        speeds = _sprocket_speeds(p, z)
-        outer, inner = (speeds[1], speeds[0]) if p.curvature > 0 else (speeds[0], speeds[1])
+    if p.yaw_rate != 0:
+        # skid steering: the outer track's belt (and sprocket) runs faster than the inner one's
+        left, right = evaluation.tracks[0, _BELT], evaluation.tracks[1, _BELT]
+        outer, inner = (right, left) if p.curvature > 0 else (left, right)
         if outer <= inner:
             return "the outer track does not run faster than the inner one"
     return ""
-
-
-def _sprocket_speeds(p: _Problem, z) -> tuple[float, float]:
-    v, omega, beta = p.speed, p.yaw_rate, z[2]
-    half_gauge = p.vehicle.track_gauge / 2.0
-    r = p.vehicle.sprocket_radius
-    vy = v * math.cos(beta)
-    return (
-        (vy - omega * half_gauge) * math.exp(z[0]) / r,
-        (vy + omega * half_gauge) * math.exp(z[1]) / r,
-    )
 
 
 def _continuation(p: _Problem, start: np.ndarray, steps: int):
     """Walk slope and curvature up from straight driving on flat ground, warm-starting each step."""
     z, success = start, False
     for fraction in np.linspace(1.0 / steps, 1.0, steps):
-        step = _Problem(
+        step = _problem(
             p.vehicle,
             p.soil,
             p.slope * fraction,
@@ -464,82 +602,73 @@ def solve_steady_turn(
     Returns ``converged=False`` with the reason when no physical steady state is found.
     """
     _validate(vehicle, soil, slope, heading, speed, curvature, friction)
-    p = _Problem(
+    p = _problem(
         vehicle, soil, float(slope), float(heading), float(speed), float(curvature), friction
     )
     if initial is not None:
-        start = np.asarray(initial.unknowns if isinstance(initial, SteadyTurn) else initial, float)
-        if start.shape != (3,) or not np.all(np.isfinite(start)):
+        start = np.array(initial.unknowns if isinstance(initial, SteadyTurn) else initial, float)
+        if start.shape != (3,) or not math.isfinite(_max_abs(start)):
             raise ValueError(f"initial: must be a SteadyTurn or 3 finite unknowns, got {initial!r}")
         jacobian = getattr(initial, "jacobian", None)
-        if jacobian is not None:
+        if jacobian is not None and np.shape(jacobian) == (3, 3):
+            jacobian = np.ascontiguousarray(jacobian, dtype=float)
             z, jacobian, success, evaluation = _broyden_from(p, start, jacobian)
-            if success and not _unphysical(p, z):
-                return _result(p, z, "", jacobian, evaluation)
+            if success and not _unphysical(p, z, evaluation):
+                return _result(p, z, "", evaluation, jacobian)
         z, success = _solve_from(p, start)
-        if success and not _unphysical(p, z):
-            return _result(p, z, "")
+        if success:
+            evaluation = _evaluation(p, z)
+            if not _unphysical(p, z, evaluation):
+                return _result(p, z, "", evaluation)
     guess = _initial_guess(p)
     for steps in (1, 4, 12):  # cold start: direct, then continuation from flat straight driving
         z, success = _solve_from(p, guess) if steps == 1 else _continuation(p, guess, steps)
-        reason = _unphysical(p, z) if success else "the solver did not converge"
+        evaluation = _evaluation(p, z)
+        reason = _unphysical(p, z, evaluation) if success else "the solver did not converge"
         if not reason:
             break
-    return _result(p, z, reason)
+    return _result(p, z, reason, evaluation)
 
 
 def _result(
     p: _Problem,
     z: np.ndarray,
     reason: str,
+    evaluation: _Evaluation,
     jacobian: np.ndarray | None = None,
-    evaluation: tuple | None = None,
 ) -> SteadyTurn:
-    residual, details = evaluation if evaluation is not None else _balance(p, z)
     if jacobian is None:
-        jacobian = _jacobian(p, z, residual)
-    residual_max = float(np.max(np.abs(residual)))
+        jacobian = _jacobian(p.packed, z, evaluation.residual)
+    residual_max = evaluation.norm
     if not reason and residual_max > 1e-6:
         reason = f"residual {residual_max:.2e} too large"
-    vehicle = p.vehicle
-    w_left, w_right, beta = (float(value) for value in z)
-    slips = Pair(1 - math.exp(-w_left), 1 - math.exp(-w_right))
-    speeds = _sprocket_speeds(p, z)
-    omega, v = p.yaw_rate, p.speed
-    half_gauge = vehicle.track_gauge / 2.0
+    w_left, w_right, beta = z.tolist()
+    left, right = evaluation.tracks.tolist()
+    r, omega = p.vehicle.sprocket_radius, p.yaw_rate
     if omega != 0:
-        vy = v * math.cos(beta)
-        slip_speeds = (
-            (vy - omega * half_gauge) * (math.exp(w_left) - 1),
-            (vy + omega * half_gauge) * (math.exp(w_right) - 1),
-        )
-        offsets = Pair(-slip_speeds[0] / omega, slip_speeds[1] / omega)
-        d = v * math.sin(beta) / omega
+        offsets = Pair(-left[_SLIP] / omega, right[_SLIP] / omega)
+        d = _turn_centre_offset(p, beta)
     else:
         offsets = Pair(math.inf, math.inf)
         d = 0.0 if abs(beta) < 1e-12 else math.copysign(math.inf, beta)  # no turning centre
-    left, right = details["left"], details["right"]
-    thrust = Pair(left[1], right[1])
     return SteadyTurn(
         slope=p.slope,
         heading=p.heading,
         speed=p.speed,
         curvature=p.curvature,
-        normal_load=Pair(*(float(load) for load in details["loads"])),
-        slip_ratio=slips,
+        normal_load=Pair(left[_LOAD], right[_LOAD]),
+        slip_ratio=Pair(1 - math.exp(-w_left), 1 - math.exp(-w_right)),  # Eq. 15, w = −ln(1 − δ)
         instant_centre_offset=offsets,
         turn_centre_offset=d,
         side_slip=beta,
-        pressure_centre_offset=details["y0"],
-        thrust=thrust,
-        lateral_force=Pair(left[0], right[0]),
-        steering_moment=Pair(left[2], right[2]),
-        compaction_resistance=Pair(*details["resist"]),
-        air_drag=float(details["drag"]),
-        sprocket_torque=Pair(
-            thrust.left * vehicle.sprocket_radius, thrust.right * vehicle.sprocket_radius
-        ),
-        sprocket_speed=Pair(*speeds),
+        pressure_centre_offset=evaluation.y0,
+        thrust=Pair(left[_FY], right[_FY]),
+        lateral_force=Pair(left[_FX], right[_FX]),
+        steering_moment=Pair(left[_MZ], right[_MZ]),
+        compaction_resistance=Pair(left[_RESIST], right[_RESIST]),
+        air_drag=evaluation.drag,
+        sprocket_torque=Pair(left[_FY] * r, right[_FY] * r),
+        sprocket_speed=Pair(left[_BELT] / r, right[_BELT] / r),
         converged=not reason,
         residual=residual_max,
         reason=reason,

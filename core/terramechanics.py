@@ -29,8 +29,24 @@ def compaction_resistance(
             raise ValueError(f"{name}: must be a finite number > 0, got {value!r}")
     if not math.isfinite(normal_load) or normal_load < 0:
         raise ValueError(f"normal_load: must be a finite number >= 0, got {normal_load!r}")
-    n = soil.n
-    modulus = (soil.k_c + track_width * soil.k_phi) ** (1.0 / n)
+    values = (normal_load, contact_length, track_width, soil.k_c, soil.k_phi, soil.n)
+    return compaction_resistance_at(*(float(x) for x in values))
+
+
+@njit(cache=True)
+def compaction_resistance_at(
+    normal_load: float,
+    contact_length: float,
+    track_width: float,
+    k_c: float,
+    k_phi: float,
+    n: float,
+) -> float:
+    """``compaction_resistance`` unchecked, with the soil's Bekker constants.  # Eq. 31
+
+    Compiled: the steady-turn solver calls it at every evaluation of the balance.
+    """
+    modulus = (k_c + track_width * k_phi) ** (1.0 / n)
     return (normal_load / contact_length) ** ((n + 1.0) / n) / ((n + 1.0) * modulus)
 
 
