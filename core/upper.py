@@ -18,6 +18,7 @@ from dataclasses import dataclass, field, replace
 from core.bench_interface import BenchSample
 from core.control import inertia_compensation_torque
 from core.inertia import InertiaSplit, split_inertia
+from core.inertia import _split as _split_inertia  # no input checks: see UpperLayer._split
 from core.pair import Pair
 from core.params import G, SoilParams, VehicleParams
 from core.road_load import SteadyTurn, solve_steady_turn
@@ -28,9 +29,12 @@ from core.steering_input import DEFAULT_STEERING_MAP, SteeringMap, curvature
 MIN_MODEL_SPEED = 0.5  # m/s
 # Time constant of the low-pass on the model's own acceleration fed to the inertia split.
 ACCELERATION_FILTER = 0.05  # s
+# Time constant with which the targets' left-right difference follows the turn's kinematics.
+KINEMATIC_TIME_CONSTANT = 0.2  # s
 FLAG_BAD_SAMPLE = "bad-sample"
 FLAG_NO_STEADY_STATE = "no-steady-state"
 STANDING = Pair(0.0, 0.0)
+_EQUAL_LOADS = Pair(1.0, 1.0)  # without load distribution: half the vehicle per side (Eq. 32)
 
 
 @dataclass(frozen=True)
@@ -144,7 +148,7 @@ class UpperLayer:
         kappa = max(min(kappa, 0.95 * 2 / vehicle.track_gauge), -0.95 * 2 / vehicle.track_gauge)
         heading = terrain.heading + (self._heading_turned if terrain.follow_yaw else 0.0)
 
-        flags: list[str] = []
+        flags: tuple[str, ...] = ()
         turn = solve_steady_turn(
             vehicle,
             cfg.soil,
@@ -157,7 +161,7 @@ class UpperLayer:
         if turn.converged:
             self._turn = turn
         else:
-            flags.append(FLAG_NO_STEADY_STATE)
+            flags = (FLAG_NO_STEADY_STATE,)
             if self._turn is None:
                 return self._hold(sample.time, FLAG_NO_STEADY_STATE)
         turn = self._turn
@@ -172,18 +176,19 @@ class UpperLayer:
             (drive.left - load.left - transfer) / inertia.left,
             (drive.right - load.right + transfer) / inertia.right,
         )
-        target = Pair(
-            max(self._target.left + accel.left * cfg.dt, 0.0),
-            max(self._target.right + accel.right * cfg.dt, 0.0),
+        target = self._tie_to_turn(
+            self._target.left + accel.left * cfg.dt,
+            self._target.right + accel.right * cfg.dt,
+            turn,
+            speed,
         )
         self._update_acceleration(target)
         self._target = target
         self._heading_turned += yaw_rate * cfg.dt if speed > 0 else 0.0
-        compensation = Pair(
-            *(
-                inertia_compensation_torque(t_l, j, j_bench, a)  # Eq. 9
-                for t_l, j, j_bench, a in zip(load, inertia, cfg.bench_inertia, accel, strict=True)
-            )
+        bench = cfg.bench_inertia
+        compensation = Pair(  # Eq. 9
+            inertia_compensation_torque(load.left, inertia.left, bench.left, accel.left),
+            inertia_compensation_torque(load.right, inertia.right, bench.right, accel.right),
         )
         self._last = UpperOutput(
             time=sample.time,
@@ -199,28 +204,57 @@ class UpperLayer:
             heading=heading,
             slip_ratio=turn.slip_ratio,
             normal_load=turn.normal_load,
-            flags=tuple(flags),
+            flags=flags,
         )
         return self._last
 
     def _split(self, turn, sample, road_load, speed, kappa, terrain, heading) -> InertiaSplit:
+        cfg = self.config
         sprocket = self._target
-        if not self.config.load_distribution:
-            sprocket = Pair(*[speed / self.config.vehicle.sprocket_radius] * 2)
-        return inertia_split(
-            self.config.vehicle,
+        if not cfg.load_distribution:
+            sprocket = Pair(*[speed / cfg.vehicle.sprocket_radius] * 2)
+        forces = _split_forces(
+            cfg.vehicle,
             turn,
             road_load,
-            drive_torque=sample.sprocket_torque,
-            speed=speed,
-            acceleration=self._acceleration,
-            curvature=kappa,
-            sprocket_speed=sprocket,
-            slope=terrain.slope,
-            heading=heading,
-            adhesion=terrain.adhesion,
-            load_distribution=self.config.load_distribution,
+            sample.sprocket_torque,
+            terrain.slope,
+            heading,
+            cfg.load_distribution,
         )
+        # What split_inertia would check was checked on entry: the sample (_sample_problem),
+        # slope and heading (the solver); the state comes from the solver and Eq. 7. Only the
+        # terrain's adhesion is still checked (a bad one raises ValueError: a flagged step).
+        return _split_inertia(
+            cfg.vehicle,
+            speed,
+            self._acceleration,
+            kappa,
+            terrain.slope,
+            heading,
+            *forces,
+            sprocket,
+            terrain.adhesion,
+        )
+
+    def _tie_to_turn(self, left: float, right: float, turn: SteadyTurn, speed: float) -> Pair:
+        """Pull the targets' difference to the steady turn's, keeping their mean (Eq. 7's).
+
+        One rigid vehicle whose yaw follows the steering (Eq. 49) has one pair of sprocket
+        speeds per speed: the turn's, slips included (Eqs. 11-12; without load distribution
+        the no-slip pair). Eq. 7 per side with the Eq. 45 transfer keeps the two accelerations
+        consistent (Eqs. 36-37) but not the speeds, so a difference left by a transient would
+        stay for good; it relaxes with KINEMATIC_TIME_CONSTANT instead.
+        """
+        cfg = self.config
+        if cfg.load_distribution:
+            solved = turn.sprocket_speed
+            want = (solved.right - solved.left) * speed / max(speed, MIN_MODEL_SPEED)
+        else:
+            want = turn.curvature * speed * cfg.vehicle.track_gauge / cfg.vehicle.sprocket_radius
+        mean, difference = (left + right) / 2, right - left
+        difference += (want - difference) * cfg.dt / (KINEMATIC_TIME_CONSTANT + cfg.dt)
+        return Pair(max(mean - difference / 2, 0.0), max(mean + difference / 2, 0.0))
 
     def _update_acceleration(self, target: Pair) -> None:
         r, dt = self.config.vehicle.sprocket_radius, self.config.dt
@@ -263,11 +297,9 @@ def inertia_split(
     transfers nothing (F_drag = 0, Eq. 45): the steering couple inside T_l is not inertia.
     Without load distribution the loads count as equal (Eq. 32: half the vehicle per side).
     """
-    r = vehicle.sprocket_radius
-    loads = turn.normal_load if load_distribution else Pair(1.0, 1.0)
-    masses = [vehicle.mass * load / (loads.left + loads.right) for load in loads]  # Eq. 42
-    grade = G * math.sin(slope) * math.cos(heading)
-    resistance = [load / r - m * grade for load, m in zip(road_load, masses, strict=True)]
+    loads, thrust, resistance = _split_forces(
+        vehicle, turn, road_load, drive_torque, slope, heading, load_distribution
+    )
     return split_inertia(
         vehicle,
         speed=speed,
@@ -276,8 +308,28 @@ def inertia_split(
         slope=slope,
         heading=heading,
         normal_load=loads,
-        thrust=[t / r for t in drive_torque],
+        thrust=thrust,
         resistance=resistance,
         sprocket_speed=sprocket_speed,
         adhesion=adhesion,
     )
+
+
+def _split_forces(
+    vehicle: VehicleParams,
+    turn: SteadyTurn,
+    road_load: Pair,
+    drive_torque: Pair,
+    slope: float,
+    heading: float,
+    load_distribution: bool,
+) -> tuple[Pair, Pair, Pair]:
+    """(normal load, thrust, resistance) per side for the split; see ``inertia_split``."""
+    r = vehicle.sprocket_radius
+    loads = turn.normal_load if load_distribution else _EQUAL_LOADS
+    total = loads.left + loads.right
+    masses = (vehicle.mass * loads.left / total, vehicle.mass * loads.right / total)  # Eq. 42
+    grade = G * math.sin(slope) * math.cos(heading)  # downhill pull per kg along the vehicle
+    thrust = Pair(drive_torque[0] / r, drive_torque[1] / r)
+    resistance = Pair(road_load[0] / r - masses[0] * grade, road_load[1] / r - masses[1] * grade)
+    return loads, thrust, resistance

@@ -142,3 +142,23 @@ def test_config_is_validated():
         UpperConfig(V, S, dt=0.0)
     with pytest.raises(ValueError, match="bench_inertia"):
         UpperConfig(V, S, bench_inertia=Pair(-1.0, 1.0))
+
+
+def test_a_left_right_difference_left_by_a_transient_relaxes_to_the_turns_kinematics():
+    """One rigid vehicle has one pair of sprocket speeds per speed and curvature: a difference
+    Eq. 7 alone would keep for good (its sides only see torques) relaxes to the turn's."""
+    turn, _ = straight_start()
+    mean = sum(turn.sprocket_speed) / 2
+    layer = UpperLayer(CONFIG, initial_speed=Pair(mean + 0.3, mean - 0.3))
+    last = cruise(layer, Terrain(), 200)[-1]  # 2 s, ten time constants
+    assert abs(last.target_speed.right - last.target_speed.left) < 0.01
+    assert sum(last.target_speed) / 2 == pytest.approx(mean, rel=2e-3)
+
+    angle = 20 * DEG  # a left turn: the right (outer) sprocket runs faster, slip included
+    outputs = cruise(UpperLayer(CONFIG, initial_speed=Pair(mean, mean)), Terrain(), 300, angle)
+    last = outputs[-1]
+    steady = solve_steady_turn(V, S, slope=0.0, heading=0.0, speed=last.speed,
+                               curvature=last.curvature)
+    difference = last.target_speed.right - last.target_speed.left
+    assert difference == pytest.approx(
+        steady.sprocket_speed.right - steady.sprocket_speed.left, rel=0.02)
