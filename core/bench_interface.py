@@ -6,21 +6,24 @@ The loop (core/loop.py) only talks to these protocols, so the emulated bench in 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Protocol
+from dataclasses import dataclass
+from typing import NamedTuple, Protocol
 
 from core.pair import Pair
 
 
-@dataclass(frozen=True)
-class BenchSample:
-    """One reading of the bench's sensors, in SI units."""
+class BenchSample(NamedTuple):
+    """One reading of the bench's sensors, in SI units.
+
+    A NamedTuple rather than a frozen dataclass: the loop builds one every period and a
+    NamedTuple costs a fraction to build. Read it by field name; it is also a tuple.
+    """
 
     time: float  # s, on the loop's clock
     sprocket_speed: Pair  # rad/s, measured at each sprocket shaft
     sprocket_torque: Pair  # N·m, torque flange: the vehicle's drive torque into each shaft
     steering_angle: float  # rad, steering-wheel angle sensor (positive = left)
-    faults: tuple[str, ...] = field(default_factory=tuple)  # drive or sensor faults, empty if none
+    faults: tuple[str, ...] = ()  # drive or sensor faults, empty if none
 
 
 class Bench(Protocol):

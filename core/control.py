@@ -50,7 +50,9 @@ def _check_flags(obj: object) -> None:
             raise ValueError(f"{f.name}: must be True or False, got {getattr(obj, f.name)!r}")
 
 
-_make_pair = Pair._make  # builds a Pair from a tuple at a third of the cost of Pair(l, r)
+# _tuple_new(Pair, (left, right)) builds a Pair without NamedTuple.__new__'s argument handling,
+# at about a third of the cost of Pair(left, right): the lower layer builds three per step.
+_tuple_new = tuple.__new__
 
 
 def _clip(value: float, limit: float) -> float:
@@ -231,19 +233,21 @@ class SpeedTracker:
     """
 
     __slots__ = (
-        "_inertia", "_bench", "_inv_reach", "_kp", "_ki", "_anti_windup", "_dob", "_q_pole", "_dt",
-        "_max_torque", "integrator", "disturbance_estimate", "command", "_prev_speed",
+        "_inertia", "_friction", "_inv_reach", "_kp", "_dt_ki", "_anti_windup", "_dob", "_q_pole",
+        "_dt", "_max_torque", "integrator", "disturbance_estimate", "command", "_prev_speed",
         "_prev_torque", "_started",
     )  # fmt: skip
 
     def __init__(self, gains: SpeedTrackingGains, bench: BenchModel, dt: float = 0.001) -> None:
         _check_dt(dt)
-        self._bench = bench
         self._inertia = bench.inertia
+        # None when the model has no friction (the loop's bench model): saves two calls a step
+        has_friction = bench.viscous_friction != 0.0 or bench.coulomb_friction != 0.0
+        self._friction = bench.friction_torque if has_friction else None
         self._max_torque = bench.max_torque
         self._inv_reach = 1.0 / gains.reach_time
         self._kp = gains.kp
-        self._ki = gains.ki
+        self._dt_ki = dt * gains.ki
         self._anti_windup = gains.anti_windup
         self._dob = gains.dob_enabled
         self._q_pole = _low_pass_pole(gains.dob_cutoff_hz, dt)
@@ -261,27 +265,26 @@ class SpeedTracker:
 
     def step(self, target_next: float, speed: float, sprocket_torque: float) -> float:
         """Torque command (N·m, positive brakes) for target ω*(n+1), measured ω(n) and T_e(n)."""
-        inertia = self._inertia
+        inertia, friction = self._inertia, self._friction
         if self._dob and self._started:
+            prev_speed = self._prev_speed
             mean_torque = 0.5 * (sprocket_torque + self._prev_torque)
-            mean_speed = 0.5 * (speed + self._prev_speed)
-            acceleration = (speed - self._prev_speed) / self._dt
-            raw = (
-                mean_torque - self.command - inertia * acceleration
-                - self._bench.friction_torque(mean_speed)
-            )  # fmt: skip
+            acceleration = (speed - prev_speed) / self._dt
+            raw = mean_torque - self.command - inertia * acceleration
+            if friction is not None:
+                raw -= friction(0.5 * (speed + prev_speed))  # at the interval's mean speed
             self.disturbance_estimate = raw + self._q_pole * (self.disturbance_estimate - raw)
         error = target_next - speed
-        feedforward = (
-            sprocket_torque - inertia * error * self._inv_reach - self._bench.friction_torque(speed)
-        )  # Eq. 8 with a_r = (ω* − ω)/Δt
+        feedforward = sprocket_torque - inertia * error * self._inv_reach
+        if friction is not None:
+            feedforward -= friction(speed)  # Eq. 8 with a_r = (ω* − ω)/Δt
         wanted = feedforward - self.disturbance_estimate - (self._kp * error + self.integrator)
         limit = self._max_torque
         command = limit if wanted > limit else -limit if wanted < -limit else wanted
         # I enters u with a minus sign: a positive error lowers u. Anti-windup: no integration
         # in a step where the command clips and the error would push it further out.
         if not self._anti_windup or command == wanted or (wanted > limit) == (error > 0.0):
-            self.integrator += self._dt * self._ki * error  # forward Euler
+            self.integrator += self._dt_ki * error  # forward Euler
         self.command = command
         self._prev_speed = speed
         self._prev_torque = sprocket_torque
@@ -384,9 +387,12 @@ class CrossCoupler:
 
     def step(self, target: Pair, speed: Pair) -> float:
         """The correction c (rad/s) for this step; 0 when the coupler is switched off."""
+        return self.correct(sync_error(target, speed))
+
+    def correct(self, error: float) -> float:
+        """``step`` for a sync error ε (rad/s) already computed."""
         if not self._enabled:
             return 0.0
-        error = sync_error(target, speed)
         proportional = self._kp * error
         integrator = self.integrator + self._ki_dt * error  # backward Euler
         limit = self._max
@@ -396,7 +402,8 @@ class CrossCoupler:
             elif error < 0.0 and proportional + integrator < -limit:
                 integrator = min(self.integrator, max(integrator, -limit - proportional))
         self.integrator = integrator
-        self.correction = _clip(proportional + integrator, limit)
+        total = proportional + integrator
+        self.correction = limit if total > limit else -limit if total < -limit else total
         return self.correction
 
 
@@ -448,7 +455,7 @@ class LowerLayer:
     def disturbance_estimate(self) -> Pair:
         """d̂ per side (N·m) of the speed trackers' observers."""
         left, right = self._trackers
-        return Pair(left.disturbance_estimate, right.disturbance_estimate)
+        return _tuple_new(Pair, (left.disturbance_estimate, right.disturbance_estimate))
 
     def set_road_load(self, road_load_torque: Pair, equivalent_inertia: Pair) -> None:
         """Torque mode: the road load T_l (N·m) and J_equ (kg·m²) per side for the next steps."""
@@ -469,40 +476,39 @@ class LowerLayer:
 
     def speed_references(self, target: Pair, measured_speed: Pair) -> Pair:
         """Stage 1: sync error and cross-coupling; returns ω_ref = (ω_l* − c, ω_r* + c)."""
-        if not math.isfinite(target[0] + target[1] + measured_speed[0] + measured_speed[1]):
+        target_l, target_r = target
+        speed_l, speed_r = measured_speed
+        if not math.isfinite(target_l + target_r + speed_l + speed_r):
             _raise_non_finite(target=target, measured_speed=measured_speed)
-        self.sync_error = sync_error(target, measured_speed)
-        c = self._coupler.step(target, measured_speed) if self._speed_mode else 0.0
+        error = (speed_l - target_l) - (speed_r - target_r)  # sync_error(), written out
+        self.sync_error = error
+        c = self._coupler.correct(error) if self._speed_mode else 0.0
         self.correction = c
-        self.speed_reference = _make_pair((target[0] - c, target[1] + c))
-        return self.speed_reference
+        self.speed_reference = reference = _tuple_new(Pair, (target_l - c, target_r + c))
+        return reference
 
     def torque_commands(self, reference: Pair, measured_speed: Pair, measured_torque: Pair) -> Pair:
         """Stage 2: each side's command from its speed reference (speed mode) or from Eq. 9
         with the road load of ``set_road_load`` (torque mode; the reference is not used)."""
-        if not math.isfinite(
-            reference[0] + reference[1] + measured_speed[0] + measured_speed[1]
-            + measured_torque[0] + measured_torque[1]
-        ):  # fmt: skip
+        reference_l, reference_r = reference
+        speed_l, speed_r = measured_speed
+        torque_l, torque_r = measured_torque
+        if not math.isfinite(reference_l + reference_r + speed_l + speed_r + torque_l + torque_r):
             _raise_non_finite(
                 reference=reference, measured_speed=measured_speed, measured_torque=measured_torque
             )
         if self._speed_mode:
             left, right = self._trackers
-            command = _make_pair((
-                left.step(reference[0], measured_speed[0], measured_torque[0]),
-                right.step(reference[1], measured_speed[1], measured_torque[1]),
-            ))  # fmt: skip
+            command_l = left.step(reference_l, speed_l, torque_l)
+            command_r = right.step(reference_r, speed_r, torque_r)
         else:
             if self._road_load is None or self._equivalent_inertia is None:
                 raise RuntimeError("torque mode: call set_road_load() before step()")
             left, right = self._torque_controllers
             load, inertia = self._road_load, self._equivalent_inertia
-            command = _make_pair((
-                left.step(load[0], inertia[0], measured_speed[0]),
-                right.step(load[1], inertia[1], measured_speed[1]),
-            ))  # fmt: skip
-        self.torque_command = command
+            command_l = left.step(load[0], inertia[0], speed_l)
+            command_r = right.step(load[1], inertia[1], speed_r)
+        self.torque_command = command = _tuple_new(Pair, (command_l, command_r))
         return command
 
 

@@ -28,7 +28,9 @@ integrates the plant from its last time to ``clock.now()`` in fixed substeps, wi
 friction) is integrated exactly (matrix exponential, computed once); the Coulomb term is taken
 linearly implicit, so the step is stable for any smoothing speed. The state lives on the substep
 grid: a read between grid points reports the state at the last grid point (at most one substep
-old). Delays and event times are rounded to the substep.
+old). Delays and event times are rounded to the substep. The substeps and the sensor model are
+compiled with numba (``cache=True``: compiled once per machine, then loaded from ``__pycache__``);
+the driver and the events stay in Python.
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
+from numba import njit
 from scipy.linalg import expm
 
 from core.bench_interface import BenchSample, Clock
@@ -49,8 +52,11 @@ SIDES = ("left", "right")
 CHANNELS = ("speed", "torque")
 _NOISE_BLOCK = 4096  # normals drawn at a time; four are used per read()
 
-DriverInput = Callable[[float], tuple[float, float, float]]
-"""t -> (target vehicle speed m/s, steering-wheel angle rad, target yaw rate rad/s)."""
+DriverInput = Callable[[float, float], tuple[float, float, float]]
+"""(t, vehicle speed m/s) -> (target vehicle speed m/s, steering-wheel angle rad, target sprocket
+speed difference ω_r − ω_l rad/s). The vehicle speed is the sprockets' mean r·ω, what the
+driver's dashboard shows. The steering-wheel angle is only reported (the bench's angle sensor);
+the drive unit steers by the speed difference (a steering transmission's job)."""
 
 TorqueEstimate = float | Pair | tuple[float, float]
 Feedforward = TorqueEstimate | Callable[[float], TorqueEstimate]
@@ -290,12 +296,13 @@ class TrueState(NamedTuple):
 # --- the plant -------------------------------------------------------------------------------
 
 
-def _step_coefficients(side: SideParams, drive_time_constant: float, h: float) -> tuple:
+def _step_coefficients(side: SideParams, drive_time_constant: float, h: float) -> np.ndarray:
     """Exact zero-order-hold discretisation of one side's linear dynamics over a substep h.
 
     States x = (T_m, T_e, ω), inputs (u, T_e command, T_ext); Eq. 8 with T_d's viscous part:
     dT_m/dt = (u - T_m)/τ_m, dT_e/dt = (T_ec - T_e)/τ_e, J dω/dt = T_e - T_m - T_ext - b·ω.
-    Also returns the Coulomb constants used by the linearly implicit friction step.
+    Also returns the Coulomb constants used by the linearly implicit friction step; the order
+    is the one ``_shaft_substep`` unpacks.
     """
     tau_m, tau_e = side.motor.time_constant, drive_time_constant
     inertia, b = side.shaft.inertia, side.shaft.viscous_friction
@@ -308,13 +315,101 @@ def _step_coefficients(side: SideParams, drive_time_constant: float, h: float) -
     phi, gam = e[:3, :3], e[:3, 3:]
     t_c, inv_ws = side.shaft.coulomb_friction, 1.0 / side.shaft.coulomb_smoothing_speed
     gain_ext = -float(gam[2, 2])  # dω per N·m of T_ext held over the substep (> 0)
-    linear = (
+    return np.array([
         phi[0, 0], gam[0, 0],  # T_m row
         phi[1, 1], gam[1, 1],  # T_e row
         phi[2, 0], phi[2, 1], phi[2, 2], gam[2, 0], gam[2, 1], gam[2, 2],  # ω row
-    )
-    # plain floats: numpy scalars would make the hot loop several times slower
-    return (*(float(c) for c in linear), t_c, inv_ws, gain_ext * t_c * inv_ws)
+        t_c, inv_ws, gain_ext * t_c * inv_ws,
+    ])  # fmt: skip
+
+
+# The substeps run compiled: at two substeps per loop period, the Python loop cost more than all
+# the rest of read() and write(). The driver and the events change inputs and stay in Python;
+# the kernel runs the stretches between them with every input held. Without fastmath numba
+# evaluates each expression in the written order, so the results are the plain-Python ones.
+#
+# Everything the kernels touch lives in one array, EmulatedBench._sides, one row per side,
+# because each array argument adds ~0.1 µs to a numba call. Its columns:
+_TM, _TE, _W, _TEC, _U, _EXT, _U_STOP = range(7)  # T_m, T_e, ω, T_e command, u, T_ext, u at stop
+_COEF = 7  # the 13 coefficients of _step_coefficients
+_SPEED_SENSOR, _TORQUE_SENSOR = 20, 23  # (offset, σ, step) of each sensor
+_BUF = 26  # from here to the row's end: the ring buffer of commands (the command path)
+
+
+@njit(cache=True)
+def _shaft_substep(row, u):
+    """One substep of one side's row with motor input u: Eq. 8, exact for the linear part, the
+    Coulomb term linearly implicit."""
+    mm, mu, ee, ec, wm, we, ww, wu, wc, wx, t_c, inv_ws, gain = row[_COEF:_SPEED_SENSOR]
+    tm, te, w, tec = row[_TM], row[_TE], row[_W], row[_TEC]
+    th = math.tanh(w * inv_ws)
+    wn = wm * tm + we * te + ww * w + wu * u + wc * tec + wx * (row[_EXT] + t_c * th)
+    row[_TM] = mm * tm + mu * u
+    row[_TE] = ee * te + ec * tec
+    row[_W] = w + (wn - w) / (1.0 + gain * (1.0 - th * th))
+    row[_U] = u
+
+
+@njit(cache=True)
+def _substeps(k, k_end, cmd_l, cmd_r, delay_l, delay_r, stop_k, ramp_steps, sides):
+    """Substeps k .. k_end - 1 of both sides with the commands and all other inputs held.
+
+    delay_x: that side's command path in substeps; stop_k: the substep of stop(), -1 while
+    running; ramp_steps: the stop ramp's length.
+    """
+    n = sides.shape[1] - _BUF
+    while k < k_end:
+        i = _BUF + k % n
+        sides[0, i] = cmd_l
+        sides[1, i] = cmd_r
+        if stop_k < 0:
+            u_l = sides[0, _BUF + (k - delay_l) % n]
+            u_r = sides[1, _BUF + (k - delay_r) % n]
+        else:  # quick stop in the drives: linear ramp of the setpoint, then disabled
+            frac = max(0.0, 1.0 - (k - stop_k) / ramp_steps)
+            u_l, u_r = sides[0, _U_STOP] * frac, sides[1, _U_STOP] * frac
+        _shaft_substep(sides[0], u_l)
+        _shaft_substep(sides[1], u_r)
+        k += 1
+        if stop_k >= 0 and k - stop_k >= ramp_steps:
+            sides[0, _TM] = 0.0  # drives disabled: no torque at all
+            sides[1, _TM] = 0.0
+
+
+@njit(cache=True)
+def _reading(value, sensor, z):
+    """value + offset + σ·z of a sensor (offset, σ, step), rounded to the nearest step (a step
+    of 0: no rounding)."""
+    raw = value + sensor[0] + sensor[1] * z
+    step = sensor[2]
+    return np.floor(raw / step + 0.5) * step if step > 0 else raw
+
+
+@njit(cache=True)
+def _measure(sides, noise, j):
+    """((speed l, r), (torque l, r)) as the sensors read them, with the normals noise[j .. j+3]."""
+    left, right = sides[0], sides[1]
+    speed = (_reading(left[_W], left[_SPEED_SENSOR:], noise[j]),
+             _reading(right[_W], right[_SPEED_SENSOR:], noise[j + 1]))
+    torque = (_reading(left[_TE], left[_TORQUE_SENSOR:], noise[j + 2]),
+              _reading(right[_TE], right[_TORQUE_SENSOR:], noise[j + 3]))
+    return speed, torque
+
+
+def _side_row(side: SideParams, drive_time_constant: float, h: float, speed: float,
+              drive_torque: float, command: float, nbuf: int) -> np.ndarray:
+    """A side's row of EmulatedBench._sides: at ``speed`` with the drive torque settled, the motor
+    torque at ``command`` and the command path (``nbuf`` substeps) full of it."""
+    row = np.zeros(_BUF + nbuf)
+    row[_TM] = row[_U] = command
+    row[_TE] = row[_TEC] = drive_torque
+    row[_W] = speed
+    row[_COEF:_SPEED_SENSOR] = _step_coefficients(side, drive_time_constant, h)
+    s = side.sensors
+    row[_SPEED_SENSOR:_TORQUE_SENSOR] = s.speed_bias, s.speed_noise, s.speed_quantum
+    row[_TORQUE_SENSOR:_BUF] = s.torque_bias, s.torque_noise, s.torque_quantum
+    row[_BUF:] = command
+    return row
 
 
 def _as_pair(value: float | Pair | tuple[float, float], name: str) -> Pair:
@@ -334,15 +429,20 @@ def _split_torque(value: TorqueEstimate) -> tuple[float, float]:
     return 0.5 * value, 0.5 * value
 
 
+# Pair, BenchSample and TrueState straight from a tuple: a third of the cost of calling the
+# NamedTuple, which matters at one sample per loop period.
+_tuple_new = tuple.__new__
+
+
 class EmulatedBench:
     """An emulated dual-side bench satisfying core.bench_interface.Bench on a given clock.
 
-    ``driver_input`` (t -> target speed, steering-wheel angle, target yaw rate) drives the
-    stand-in vehicle; with None the drive unit produces exactly ``feedforward`` (open loop, for
-    tests of the plant). ``feedforward`` is the driver's torque estimate: a constant or a function
-    of t, a total (split equally) or a per-side Pair. ``initial_motor_torque`` None starts the
-    bench in equilibrium at ``initial_speed`` (motor torque = drive torque - friction), so a run
-    can start at speed; the command path is pre-filled with it. ``seed`` makes noise repeatable.
+    ``driver_input`` (see DriverInput) drives the stand-in vehicle; with None the drive unit
+    produces exactly ``feedforward`` (open loop, for tests of the plant). ``feedforward`` is the
+    driver's torque estimate: a constant or a function of t, a total (split equally) or a
+    per-side Pair. ``initial_motor_torque`` None starts the bench in equilibrium at
+    ``initial_speed`` (motor torque = drive torque - friction), so a run can start at speed; the
+    command path is pre-filled with it. ``seed`` makes noise repeatable.
     """
 
     def __init__(
@@ -365,63 +465,56 @@ class EmulatedBench:
         self._inv_h = 1.0 / self._h
         self._k = math.floor(clock.now() * self._inv_h + 1e-6)  # substeps integrated so far
         self._init_plant(_as_pair(initial_speed, "initial_speed"), initial_motor_torque)
-        self._init_command_path()
         self._init_sensors(seed)
         self._events: list[tuple] = []  # heap of (step, seq, kind, side, value)
+        self._next_event_k: float = math.inf  # step of the first event, inf if none
         self._seq = 0
         for disturbance in disturbances:
             self.inject(disturbance)
+        # compile or load the kernels now rather than in the first period of a real-time run
+        _substeps(self._k, self._k, self._cmd_l, self._cmd_r, self._delay_l, self._delay_r,
+                  self._stop_k, self._ramp_steps, self._sides)
+        _measure(self._sides, np.zeros(4), 0)
 
     # construction helpers
 
     def _init_plant(self, speed: Pair, initial_motor_torque: float | Pair | None) -> None:
         veh = self.params.vehicle
-        self._coef = tuple(
-            _step_coefficients(self.params.side(i), veh.time_constant, self._h) for i in (0, 1)
-        )
-        self._w = list(speed)
         t0 = self._k * self._h
-        self._tec = list(self._clamp_drive(*_split_torque(self._feedforward_at(t0)), *speed))
-        self._te = list(self._tec)
+        tec = self._clamp_drive(*_split_torque(self._feedforward_at(t0)), *speed)
         if initial_motor_torque is None:
-            motor = [self._tec[i] - self._friction(i, speed[i]) for i in (0, 1)]
+            motor = [tec[i] - self._friction(i, speed[i]) for i in (0, 1)]
         else:
             motor = list(_as_pair(initial_motor_torque, "initial_motor_torque"))
-        self._motor_limits = tuple(self.params.side(i).motor.max_torque for i in (0, 1))
-        self._cmd = [max(-lim, min(lim, m)) for m, lim in zip(motor, self._motor_limits,
-                                                              strict=True)]
-        self._tm = list(self._cmd)
-        self._u = list(self._cmd)
-        self._ext = [0.0, 0.0]
+        # floats: the kernel takes the commands, and an int would make numba compile again
+        self._motor_limits = tuple(float(self.params.side(i).motor.max_torque) for i in (0, 1))
+        self._cmd_l, self._cmd_r = (max(-lim, min(lim, m)) for m, lim in
+                                    zip(motor, self._motor_limits, strict=True))
+        self._transport_steps = [
+            round(self.params.side(i).motor.transport_delay * self._inv_h) for i in (0, 1)
+        ]
+        self._max_extra_steps = round(self.params.max_command_delay * self._inv_h)
+        nbuf = max(self._transport_steps) + self._max_extra_steps + 1
+        commands = (self._cmd_l, self._cmd_r)
+        self._sides = np.array([
+            _side_row(self.params.side(i), veh.time_constant, self._h, speed[i], tec[i],
+                      commands[i], nbuf)
+            for i in (0, 1)
+        ])  # fmt: skip
+        self._delay_l, self._delay_r = self._transport_steps
+        self._stop_k = -1  # substep at which stop() was called, -1 while running
+        self._ramp_steps = max(1, round(self.params.stop_ramp_time * self._inv_h))
+        self.stop_time: float | None = None
         self._speed_int = 0.0  # driver's integrated speed error (m)
         self._steer_int = 0.0  # driver's integrated Δω error (rad)
         self._steering_angle = 0.0
         self._driver_steps = max(1, round(veh.driver_period * self._inv_h))
         self._next_driver_k = self._k
-        self._stop_k = -1  # substep at which stop() was called, -1 while running
-        self._u_at_stop = (0.0, 0.0)
-        self.stop_time: float | None = None
-
-    def _init_command_path(self) -> None:
-        self._transport_steps = [
-            round(self.params.side(i).motor.transport_delay * self._inv_h) for i in (0, 1)
-        ]
-        self._max_extra_steps = round(self.params.max_command_delay * self._inv_h)
-        self._nbuf = max(self._transport_steps) + self._max_extra_steps + 1
-        self._buf = [[self._cmd[i]] * self._nbuf for i in (0, 1)]
-        self._delay_steps = list(self._transport_steps)
 
     def _init_sensors(self, seed: int | None) -> None:
         self._rng = np.random.default_rng(seed)
-        self._noise: list[float] = []
+        self._noise = np.empty(0)  # a block of normals, four used per read()
         self._noise_i = 0
-        # channels in the order speed left, speed right, torque left, torque right
-        sensors = (self.params.left.sensors, self.params.right.sensors)
-        self._sensor_offset = [s.speed_bias for s in sensors] + [s.torque_bias for s in sensors]
-        self._sensor_sigma = [s.speed_noise for s in sensors] + [s.torque_noise for s in sensors]
-        self._sensor_quantum = [s.speed_quantum for s in sensors] + [
-            s.torque_quantum for s in sensors
-        ]
         self._faults: tuple[str, ...] = ()
 
     # disturbances
@@ -455,22 +548,25 @@ class EmulatedBench:
     def _schedule(self, step: int, kind: str, side: int, value: object) -> None:
         self._seq += 1  # ties at one step keep injection order; values are never compared
         heapq.heappush(self._events, (step, self._seq, kind, side, value))
-
-    def _next_event_step(self) -> float:
-        return self._events[0][0] if self._events else math.inf
+        self._next_event_k = self._events[0][0]
 
     def _apply_events(self, k: int) -> None:
         while self._events and self._events[0][0] <= k:
             _, _, kind, side, value = heapq.heappop(self._events)
             if kind == "pulse":
-                self._ext[side] += value
+                self._sides[side, _EXT] += value
             elif kind == "delay":
-                self._delay_steps[side] = self._transport_steps[side] + value
+                if side:
+                    self._delay_r = self._transport_steps[1] + value
+                else:
+                    self._delay_l = self._transport_steps[0] + value
             elif kind == "fault":
                 if value not in self._faults:
                     self._faults = self._faults + (value,)
-            else:  # a SensorBias adds to the configured bias of its channel
-                self._sensor_offset[2 * CHANNELS.index(kind) + side] += value
+            else:  # a SensorBias adds to the configured bias (offset) of its channel
+                sensor = _SPEED_SENSOR if kind == "speed" else _TORQUE_SENSOR
+                self._sides[side, sensor] += value
+        self._next_event_k = self._events[0][0] if self._events else math.inf
 
     # the vehicle under test
 
@@ -503,10 +599,10 @@ class EmulatedBench:
         if self._driver_input is None:
             return self._clamp_drive(ff_l, ff_r, w_l, w_r)
         veh = self.params.vehicle
-        target_speed, self._steering_angle, target_yaw_rate = self._driver_input(t)
-        r, gauge = veh.sprocket_radius, veh.track_gauge
-        speed_err = target_speed - r * (w_l + w_r) / 2
-        dw_err = target_yaw_rate * gauge / r - (w_r - w_l)  # kinematic Δω* = yaw rate·B/r
+        speed = veh.sprocket_radius * (w_l + w_r) / 2
+        target_speed, self._steering_angle, target_difference = self._driver_input(t, speed)
+        speed_err = target_speed - speed
+        dw_err = target_difference - (w_r - w_l)
         total = ff_l + ff_r + veh.speed_kp * speed_err + veh.speed_ki * self._speed_int
         diff = ff_r - ff_l + veh.steer_kp * dw_err + veh.steer_ki * self._steer_int
         want_l, want_r = (total - diff) / 2, (total + diff) / 2
@@ -528,76 +624,31 @@ class EmulatedBench:
         if not ((dw_err > 0 and widening) or (dw_err < 0 and narrowing)):
             self._steer_int += dw_err * dt
 
+    def _update_driver(self, k: int) -> None:
+        """The driver's update at substep k: drive-torque commands from the speeds now."""
+        w_l, w_r = self._sides[:, _W].tolist()
+        self._sides[:, _TEC] = self._drive(k * self._h, w_l, w_r)
+        self._next_driver_k += self._driver_steps
+
     # integration
 
     def _advance_to(self, t: float) -> None:
-        """Integrate from the last substep to the last grid point <= t (inputs held)."""
-        k = self._k
+        """Integrate from the last substep to the last grid point <= t (inputs held): in Python
+        at the driver's updates and the events, compiled in between (in a 1 kHz loop, one
+        stretch of two substeps per period)."""
         k_end = math.floor(t * self._inv_h + 1e-6)
-        if k_end > k:
-            self._integrate(k, k_end)
-        if self._next_event_step() <= self._k:
-            self._apply_events(self._k)
-
-    def _integrate(self, k: int, k_end: int) -> None:
-        # Hot loop (≈ 2 substeps per loop period): both sides inlined on local floats.
-        (lmm, lmu, lee, lec, lwm, lwe, lww, lwu, lwc, lwx, ltc, liws, lgk) = self._coef[0]
-        (rmm, rmu, ree, rec, rwm, rwe, rww, rwu, rwc, rwx, rtc, riws, rgk) = self._coef[1]
-        tml, tmr = self._tm
-        tel, ter = self._te
-        wl, wr = self._w
-        tecl, tecr = self._tec
-        cmdl, cmdr = self._cmd
-        ul, ur = self._u
-        bufl, bufr = self._buf
-        n = self._nbuf
-        dl, dr = self._delay_steps
-        xl, xr = self._ext
-        next_ev = self._next_event_step()
-        next_drv = self._next_driver_k
-        stop_k, ramp_steps = self._stop_k, self._ramp_steps()
-        u0l, u0r = self._u_at_stop
-        h = self._h
-        tanh = math.tanh
+        k = self._k
         while k < k_end:
-            if k >= next_ev:
+            if k >= self._next_event_k:
                 self._apply_events(k)
-                xl, xr = self._ext
-                dl, dr = self._delay_steps
-                next_ev = self._next_event_step()
-            if k >= next_drv:
-                tecl, tecr = self._drive(k * h, wl, wr)
-                next_drv += self._driver_steps
-            i = k % n
-            bufl[i] = cmdl
-            bufr[i] = cmdr
-            if stop_k < 0:
-                ul = bufl[(k - dl) % n]
-                ur = bufr[(k - dr) % n]
-            else:  # quick stop in the drives: linear ramp of the setpoint, then disabled
-                frac = max(0.0, 1.0 - (k - stop_k) / ramp_steps)
-                ul, ur = u0l * frac, u0r * frac
-            # Eq. 8 per side, exact for the linear part; Coulomb term linearly implicit
-            th = tanh(wl * liws)
-            wn = lwm * tml + lwe * tel + lww * wl + lwu * ul + lwc * tecl + lwx * (xl + ltc * th)
-            tml = lmm * tml + lmu * ul
-            tel = lee * tel + lec * tecl
-            wl += (wn - wl) / (1.0 + lgk * (1.0 - th * th))
-            th = tanh(wr * riws)
-            wn = rwm * tmr + rwe * ter + rww * wr + rwu * ur + rwc * tecr + rwx * (xr + rtc * th)
-            tmr = rmm * tmr + rmu * ur
-            ter = ree * ter + rec * tecr
-            wr += (wn - wr) / (1.0 + rgk * (1.0 - th * th))
-            k += 1
-            if stop_k >= 0 and k - stop_k >= ramp_steps:
-                tml = tmr = 0.0  # drives disabled: no torque at all
-        self._k = k
-        self._tm, self._te, self._w = [tml, tmr], [tel, ter], [wl, wr]
-        self._tec, self._u = [tecl, tecr], [ul, ur]
-        self._next_driver_k = next_drv
-
-    def _ramp_steps(self) -> int:
-        return max(1, round(self.params.stop_ramp_time * self._inv_h))
+            if k >= self._next_driver_k:
+                self._update_driver(k)
+            stretch_end = min(k_end, self._next_event_k, self._next_driver_k)
+            _substeps(k, stretch_end, self._cmd_l, self._cmd_r, self._delay_l, self._delay_r,
+                      self._stop_k, self._ramp_steps, self._sides)
+            k = self._k = stretch_end
+        if self._next_event_k <= k:
+            self._apply_events(k)
 
     # the Bench protocol
 
@@ -605,19 +656,14 @@ class EmulatedBench:
         """Sensors at clock.now(): speed and flange torque per side, steering-wheel angle."""
         now = self._clock.now()
         self._advance_to(now)
-        if self._noise_i + 4 > len(self._noise):
-            self._noise = self._rng.standard_normal(_NOISE_BLOCK).tolist()
-            self._noise_i = 0
-        z, j = self._noise, self._noise_i
+        j = self._noise_i
+        if j + 4 > len(self._noise):
+            self._noise = self._rng.standard_normal(_NOISE_BLOCK)
+            j = 0
         self._noise_i = j + 4
-        off, sig, w, te = self._sensor_offset, self._sensor_sigma, self._w, self._te
-        raw = (w[0] + off[0] + sig[0] * z[j], w[1] + off[1] + sig[1] * z[j + 1],
-               te[0] + off[2] + sig[2] * z[j + 2], te[1] + off[3] + sig[3] * z[j + 3])
-        # quantise to the nearest step of each channel (a step of 0: no quantisation)
-        s_l, s_r, t_l, t_r = [math.floor(x / q + 0.5) * q if q > 0 else x
-                              for x, q in zip(raw, self._sensor_quantum, strict=True)]
-        speed, torque = Pair(s_l, s_r), Pair(t_l, t_r)
-        return BenchSample(now, speed, torque, self._steering_angle, self._faults)
+        speed, torque = _measure(self._sides, self._noise, j)
+        return _tuple_new(BenchSample, (now, _tuple_new(Pair, speed), _tuple_new(Pair, torque),
+                                        self._steering_angle, self._faults))
 
     def write(self, torque_command: Pair) -> None:
         """Load-motor commands (N·m at the sprocket, > 0 opposes forward rotation), held from
@@ -626,11 +672,14 @@ class EmulatedBench:
         if self._stop_k >= 0:
             return
         left, right = torque_command
-        for name, value in (("left", left), ("right", right)):
-            if not math.isfinite(value):
-                raise ValueError(f"torque_command.{name}: must be finite, got {value!r}")
+        if not math.isfinite(left + right):  # one test for both; then find the culprit
+            for name, value in (("left", left), ("right", right)):
+                if not math.isfinite(value):
+                    raise ValueError(f"torque_command.{name}: must be finite, got {value!r}")
         lim_l, lim_r = self._motor_limits
-        self._cmd = [max(-lim_l, min(lim_l, float(left))), max(-lim_r, min(lim_r, float(right)))]
+        left, right = float(left), float(right)  # see _motor_limits
+        self._cmd_l = lim_l if left > lim_l else -lim_l if left < -lim_l else left
+        self._cmd_r = lim_r if right > lim_r else -lim_r if right < -lim_r else right
 
     def stop(self) -> None:
         """Quick stop: each drive ramps its torque setpoint linearly to zero within
@@ -639,7 +688,7 @@ class EmulatedBench:
         if self._stop_k >= 0:
             return
         self._stop_k = self._k
-        self._u_at_stop = tuple(self._u)
+        self._sides[:, _U_STOP] = self._sides[:, _U]
         self.stop_time = self._k * self._h
 
     @property
@@ -649,12 +698,8 @@ class EmulatedBench:
     def true_state(self) -> TrueState:
         """The noiseless state at clock.now() (on the substep grid)."""
         self._advance_to(self._clock.now())
-        return TrueState(
-            time=self._k * self._h,
-            speed=Pair(*self._w),
-            motor_torque=Pair(*self._tm),
-            drive_torque=Pair(*self._te),
-            motor_input=Pair(*self._u),
-            disturbance_torque=Pair(*self._ext),
-            stopped=self.stopped,
-        )
+        left, right = self._sides[:, :_COEF].tolist()  # the state columns
+        # speed, motor torque, drive torque, motor input, disturbance: TrueState's field order
+        pairs = [_tuple_new(Pair, (left[c], right[c])) for c in (_W, _TM, _TE, _U, _EXT)]
+        # straight from a tuple, like read(): the CAN emulation takes one every period
+        return _tuple_new(TrueState, (self._k * self._h, *pairs, self.stopped))

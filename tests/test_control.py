@@ -164,6 +164,15 @@ def test_feedforward_is_eq8_solved_for_the_load_torque() -> None:
     assert u == pytest.approx(expected, abs=1e-9)  # 9000 − 1250 − 152.5 − 100 = 7497.5
 
 
+@pytest.mark.parametrize(("viscous", "coulomb"), [(3.0, 0.0), (0.0, 100.0), (0.0, 0.0)])
+def test_feedforward_subtracts_whichever_friction_the_model_has(
+    viscous: float, coulomb: float
+) -> None:
+    bench = BenchModel(inertia=50.0, viscous_friction=viscous, coulomb_friction=coulomb)
+    u = SpeedTracker(SpeedTrackingGains(reach_time=0.02), bench).step(18.0, 17.5, 9000.0)
+    assert u == pytest.approx(9000.0 - 50.0 * 0.5 / 0.02 - (viscous * 17.5 + coulomb), abs=1e-9)
+
+
 def test_tracking_converges_after_a_target_step() -> None:
     """Step 17.5 → 18.5 rad/s: within 1 % of the step (0.01 rad/s) 0.12 s after it, and stays;
     the speed rises like a first-order lag with time constant ≈ reach_time (25 ms)."""
@@ -308,6 +317,15 @@ def test_cross_coupler_integrator_stops_at_the_clamp() -> None:
     assert c == pytest.approx(0.5, abs=1e-12)
     assert coupler.integrator == pytest.approx(0.5 - 0.22, abs=1e-12)
     assert coupler.step(Pair(0.0, 0.0), Pair(0.0, 0.0)) == pytest.approx(0.28)  # at once
+
+
+def test_cross_coupler_correct_is_step_for_the_same_sync_error() -> None:
+    gains = CrossCouplingGains(max_correction=0.3)
+    by_speeds, by_error = CrossCoupler(gains), CrossCoupler(gains)
+    for error in np.concatenate([np.full(300, 0.2), np.linspace(0.2, -0.4, 200)]):
+        c = by_speeds.step(Pair(0.0, 0.0), Pair(float(error), 0.0))
+        assert by_error.correct(float(error)) == c
+    assert by_error.integrator == by_speeds.integrator != 0.0
 
 
 def test_cross_coupler_switched_off_does_nothing() -> None:

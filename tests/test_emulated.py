@@ -8,7 +8,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from core.bench_interface import VirtualClock
+from core.bench_interface import BenchSample, VirtualClock
 from core.pair import Pair
 from drivers.emulated import (
     CommandDelay,
@@ -210,7 +210,7 @@ def test_drive_fault_is_reported_from_its_start() -> None:
 def test_same_seed_same_samples_other_seed_other_noise() -> None:
     def run(seed: int) -> list:
         clock = VirtualClock()
-        bench = EmulatedBench(clock, driver_input=lambda t: (3.0, 0.0, 0.05), seed=seed)
+        bench = EmulatedBench(clock, driver_input=lambda t, v: (3.0, 0.0, 0.05), seed=seed)
         out = []
         for n in range(1, 2_001):
             clock.wait_until(n * 0.001)
@@ -225,17 +225,34 @@ def test_same_seed_same_samples_other_seed_other_noise() -> None:
     assert np.mean(speeds != other_speeds) > 0.9
 
 
+def test_samples_are_bench_samples_of_pairs() -> None:
+    clock = VirtualClock()
+    bench = EmulatedBench(clock, params(), feedforward=Pair(4e3, 6e3), initial_speed=10.0,
+                          disturbances=[DriveFault("left", start=0.0)])
+    clock.wait_until(0.001)
+    sample = bench.read()
+    assert type(sample) is BenchSample
+    assert type(sample.sprocket_speed) is Pair and type(sample.sprocket_torque) is Pair
+    assert sample.time == 0.001 and sample.steering_angle == 0.0
+    assert sample.faults == ("drive_fault:left",)
+    assert sample.sprocket_speed == pytest.approx((10.0, 10.0), abs=1e-9)
+    assert sample.sprocket_torque.right == pytest.approx(6e3, abs=1e-9)
+    assert BenchSample(time=0.0, sprocket_speed=Pair(0.0, 0.0), sprocket_torque=Pair(0.0, 0.0),
+                       steering_angle=0.0).faults == ()
+
+
 # --- vehicle under test ----------------------------------------------------------------------
 
 
-def test_driver_reaches_target_speed_and_yaw_rate_against_constant_load() -> None:
+def test_driver_reaches_target_speed_and_speed_difference_against_constant_load() -> None:
+    dw_target = 0.1 * 3.5 / 0.286  # Δω* of a 0.1 rad/s yaw rate without slip
     clock = VirtualClock()
-    bench = EmulatedBench(clock, driver_input=lambda t: (5.0, 0.2, 0.1), feedforward=3_000.0)
+    bench = EmulatedBench(clock, driver_input=lambda t, v: (5.0, 0.2, dw_target),
+                          feedforward=3_000.0)
     load = Pair(2_000.0, 2_000.0)
     final = drive_loop(bench, clock, 20.0, command=load)[-1]
     speed = 0.286 * (final.speed.left + final.speed.right) / 2
     assert speed == pytest.approx(5.0, abs=0.01)
-    dw_target = 0.1 * 3.5 / 0.286  # kinematic Δω* = yaw rate·B/r
     assert final.speed.right - final.speed.left == pytest.approx(dw_target, rel=0.01)
     # steady state of Eq. 8: drive torque = load + viscous + Coulomb friction
     for side in (0, 1):
@@ -250,7 +267,7 @@ def test_drive_unit_limits_and_anti_windup() -> None:
     clock = VirtualClock()
     bench = EmulatedBench(clock, params(shaft=replace(FRICTIONLESS, inertia=1_500.0),
                                         vehicle=vehicle),
-                          driver_input=lambda t: (5.0, 0.0, 0.0))
+                          driver_input=lambda t, v: (5.0, 0.0, 0.0))
     states = drive_loop(bench, clock, 30.0, command=Pair(500.0, 500.0))
     drive = np.array([s.drive_torque.left for s in states])
     omega = np.array([s.speed.left for s in states])
@@ -262,6 +279,52 @@ def test_drive_unit_limits_and_anti_windup() -> None:
     # without anti-windup the integrator would carry it to ~7.2 m/s
     assert speed.max() < 5.0 * 1.005
     assert speed[-1] == pytest.approx(5.0, abs=0.005)
+
+
+def test_extra_reads_between_writes_leave_the_plant_unchanged() -> None:
+    """The plant lives on the substep grid: how often it is read (and so how the time is cut
+    into stretches between the driver's updates and the events) changes nothing."""
+    rng = np.random.default_rng(3)
+
+    def run(extra_reads: bool) -> list:
+        clock = VirtualClock()
+        bench = EmulatedBench(  # near its targets: the driver's PI is active, not clamped
+            clock, driver_input=lambda t, v: (4.0, 0.1, 0.3), feedforward=Pair(1_000.0, 1_200.0),
+            disturbances=[TorquePulse("left", 800.0, start=0.2013, duration=0.1),
+                          CommandDelay("right", delay=0.02, start=0.3071)],  # off-grid
+            initial_speed=Pair(13.8, 14.2),
+        )  # fmt: skip
+        states = []
+        for n in range(1, 151):  # a new command every 3 ms, off the driver's 10 ms grid
+            if extra_reads:
+                for t in np.sort(rng.uniform((n - 1) * 0.003, n * 0.003, 3)):
+                    clock.wait_until(float(t))
+                    bench.read()
+            clock.wait_until(n * 0.003)
+            bench.write(Pair(1_000.0 + 10.0 * n, 1_200.0 - 5.0 * n))
+            states.append(bench.true_state())
+        return states
+
+    states = run(extra_reads=False)
+    assert run(extra_reads=True) == states
+    drive = np.array([s.drive_torque for s in states])
+    assert np.ptp(drive, axis=0).min() > 100.0  # the driver moved the drive torques
+    assert np.abs(drive).max() < 20_000.0  # and not into a limit
+
+
+def test_integer_commands_and_limits_act_like_floats() -> None:
+    def final_state(command: Pair, max_torque: float) -> object:
+        clock = VirtualClock()
+        bench = EmulatedBench(clock, params(motor=LoadMotorParams(max_torque=max_torque)))
+        for n in range(1, 101):
+            clock.wait_until(n * 0.001)
+            bench.read()
+            bench.write(command)
+        return bench.true_state()
+
+    as_ints = final_state(Pair(5_000, 30_000), 20_000)  # type: ignore[arg-type]
+    assert as_ints == final_state(Pair(5_000.0, 30_000.0), 20_000.0)
+    assert as_ints.motor_input == (5_000.0, 20_000.0)
 
 
 # --- stop ------------------------------------------------------------------------------------
