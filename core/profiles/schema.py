@@ -199,9 +199,11 @@ class SteeringConfig(_Frozen):
 
 
 class ControlConfig(_Frozen):
-    """Lower/upper layer options. Tracking gains are placeholders for the lower layer to tune:
-    tracking_kp in N·m per rad/s, tracking_ki in N·m per rad, max_torque per side at the
-    sprocket (N·m)."""
+    """Upper/lower layer options. The tracking gains are those of core.control's speed tracker
+    (see SpeedTrackingGains for why these values): tracking_reach_time in s, tracking_kp in N·m
+    per rad/s on top of the feedforward's J_b/reach_time, tracking_ki in N·m per rad,
+    bench_inertia the J_b (kg·m², at the sprocket) the controllers assume, max_torque the load
+    motor's limit per side at the sprocket (N·m)."""
 
     cross_coupling: bool = True
     ccc_kp: NonNegative = 2.2  # Eq. 51: C_cross(s) = (2.2 s + 15)/s
@@ -209,9 +211,11 @@ class ControlConfig(_Frozen):
     mode: Literal["speed", "torque"] = "speed"
     upper_rate_hz: Positive = 100.0
     lower_rate_hz: Positive = 1000.0
-    tracking_kp: NonNegative = 2000.0
-    tracking_ki: NonNegative = 20000.0
-    dob_cutoff_hz: Positive = 20.0
+    tracking_reach_time: Positive = 0.025
+    tracking_kp: NonNegative = 0.0
+    tracking_ki: NonNegative = 500.0
+    dob_cutoff_hz: Positive = 1.0
+    bench_inertia: Positive = 40.0
     max_torque: Positive = 30000.0
 
     @model_validator(mode="after")

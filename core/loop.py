@@ -1,0 +1,332 @@
+"""The two-layer loop (paper §5, Figure 8): one test profile run against one bench.
+
+Every lower-layer period (1 kHz by default) the loop waits for its deadline on the clock, reads
+the bench, checks the safety limits, runs the lower layer (cross-coupling, then per-side speed
+tracking) and writes the load-motor torque commands. Every ``lower_steps_per_upper`` periods
+(100 Hz by default) it first runs the upper layer, which turns the sample and the profile's
+terrain into the next target sprocket speeds. Both the clock and the bench are passed in, so the
+same loop runs in virtual time against the emulated bench and in real time against CAN drives.
+
+A profile's command delay is applied here, on the delayed side's speed-reference path between
+the two lower-layer stages: the side then tracks its target that much later (paper Figure 10B).
+Torque pulses and sensor biases belong to the bench (the emulator injects them), adhesion to
+the terrain the upper layer sees.
+
+Every period records one row of ``CHANNELS``; rows are handed out in blocks (``on_block``) while
+the run goes on and kept for the result unless ``keep_trace=False``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from core.bench_interface import Bench, BenchSample, Clock
+from core.control import (
+    BenchModel,
+    CrossCouplingGains,
+    LowerLayer,
+    LowerLayerConfig,
+    SpeedTrackingGains,
+)
+from core.pair import Pair
+from core.profiles import MAX_DELAY_SAMPLES, CommandDelay, ProfileState, TestProfile
+from core.safety import SafetyLimits, check_sample
+from core.upper import FLAG_BAD_SAMPLE, FLAG_NO_STEADY_STATE, Terrain, UpperConfig, UpperLayer
+
+# (name, unit) of each recorded channel, in row order: first what changes every lower-layer
+# period, then what the upper layer holds between its steps. Per-side channels end in _l / _r.
+CHANNELS: tuple[tuple[str, str], ...] = (
+    ("time", "s"),
+    ("speed_l", "rad/s"),  # measured sprocket speed
+    ("speed_r", "rad/s"),
+    ("torque_l", "N·m"),  # measured drive torque T_e (torque flange)
+    ("torque_r", "N·m"),
+    ("steering_angle", "rad"),  # measured steering-wheel angle
+    ("reference_l", "rad/s"),  # speed reference after cross-coupling (and any delay)
+    ("reference_r", "rad/s"),
+    ("command_l", "N·m"),  # load-motor torque command, positive brakes
+    ("command_r", "N·m"),
+    ("sync_error", "rad/s"),  # (ω_l − ω_l*) − (ω_r − ω_r*)
+    ("correction", "rad/s"),  # cross-coupling output c (Eq. 51)
+    ("disturbance_l", "N·m"),  # disturbance observer estimate d̂
+    ("disturbance_r", "N·m"),
+    # held between upper-layer steps
+    ("target_speed_l", "rad/s"),  # ω*, the upper layer's target (Eq. 7)
+    ("target_speed_r", "rad/s"),
+    ("road_load_l", "N·m"),  # T_l per side (Eq. 6)
+    ("road_load_r", "N·m"),
+    ("inertia_l", "kg·m²"),  # J_equ per side (Eqs. 41/43/48)
+    ("inertia_r", "kg·m²"),
+    ("vehicle_speed", "m/s"),  # the virtual vehicle's speed
+    ("profile_speed", "m/s"),  # the profile's target vehicle speed
+    ("curvature", "1/m"),
+    ("yaw_rate", "rad/s"),
+    ("heading", "rad"),  # heading against the slope's fall line
+    ("slope", "rad"),
+    ("slip_l", "1"),
+    ("slip_r", "1"),
+    ("normal_load_l", "N"),
+    ("normal_load_r", "N"),
+    ("transfer_force", "N"),  # F_drag between the sides (Eq. 45)
+    ("delay_l", "s"),  # reference-path delay in force
+    ("delay_r", "s"),
+    ("flags", "bits"),  # FLAG_BITS
+)
+CHANNEL_NAMES = tuple(name for name, _ in CHANNELS)
+CHANNEL_UNITS = dict(CHANNELS)
+FLAG_BITS = {FLAG_BAD_SAMPLE: 1, FLAG_NO_STEADY_STATE: 2}
+
+Trace = dict[str, np.ndarray]
+StopRequest = Callable[[], str | None]
+"""Polled every upper step: None to go on, or why to stop ("abort: ..." or "estop: ...")."""
+
+
+@dataclass(frozen=True)
+class Event:
+    time: float  # s, on the loop's clock
+    kind: str  # "start", "end", "limit_trip", "fault", "abort", "estop", "upper_flag"
+    message: str
+
+
+@dataclass
+class LoopResult:
+    status: str  # "completed", "aborted" or "failed"
+    end_time: float  # s, the last recorded period
+    events: list[Event] = field(default_factory=list)
+    trace: Trace | None = None  # None when keep_trace=False
+
+
+def lower_layer_config(
+    profile: TestProfile, cross_coupling: bool | None = None
+) -> LowerLayerConfig:
+    """The lower layer as the profile's control options configure it."""
+    control = profile.control
+    enabled = control.cross_coupling if cross_coupling is None else cross_coupling
+    return LowerLayerConfig(
+        dt=control.lower_period,
+        mode=control.mode,
+        bench=BenchModel(inertia=control.bench_inertia, max_torque=control.max_torque),
+        tracking=SpeedTrackingGains(
+            reach_time=control.tracking_reach_time,
+            kp=control.tracking_kp,
+            ki=control.tracking_ki,
+            dob_cutoff_hz=control.dob_cutoff_hz,
+        ),
+        cross_coupling=CrossCouplingGains(enabled=enabled, kp=control.ccc_kp, ki=control.ccc_ki),
+    )
+
+
+def upper_config(profile: TestProfile) -> UpperConfig:
+    inertia = profile.control.bench_inertia
+    return UpperConfig(
+        vehicle=profile.vehicle.to_params(),
+        soil=profile.soil.to_params(),
+        steering=profile.steering.to_map(),
+        dt=profile.control.upper_period,
+        bench_inertia=Pair(inertia, inertia),
+    )
+
+
+class _DelayLine:
+    """The last MAX_DELAY_SAMPLES speed references of one side, to hand one out late."""
+
+    def __init__(self) -> None:
+        self._buffer = [math.nan] * (MAX_DELAY_SAMPLES + 1)
+        self._index = 0
+
+    def push(self, value: float, delay_steps: int) -> float:
+        size = len(self._buffer)
+        self._index = (self._index + 1) % size
+        self._buffer[self._index] = value
+        if delay_steps <= 0:
+            return value
+        late = self._buffer[(self._index - delay_steps) % size]
+        return value if math.isnan(late) else late  # before the buffer fills: no older value
+
+
+class _HeadingTracker:
+    """θ(t) = heading + ψ(t) − ψ(heading_since) on follow-yaw segments, else the fixed heading
+    (see ProfileState); ψ(heading_since) is the yaw when the loop first sees that start time."""
+
+    def __init__(self) -> None:
+        self._since = math.nan
+        self._yaw_at_since = 0.0
+
+    def terrain(self, state: ProfileState, yaw_angle: float) -> Terrain:
+        heading = state.heading
+        if state.heading_mode == "follow-yaw":
+            if state.heading_since != self._since:
+                self._since, self._yaw_at_since = state.heading_since, yaw_angle
+            heading += yaw_angle - self._yaw_at_since
+        return Terrain(slope=state.slope, heading=heading, adhesion=state.adhesion)
+
+
+def run_loop(
+    profile: TestProfile,
+    bench: Bench,
+    clock: Clock,
+    *,
+    cross_coupling: bool | None = None,
+    lower_config: LowerLayerConfig | None = None,
+    safety: SafetyLimits | None = None,
+    stop_request: StopRequest | None = None,
+    on_block: Callable[[list[tuple]], None] | None = None,
+    block_steps: int = 100,
+    on_event: Callable[[Event], None] | None = None,
+    progress: Callable[[float], None] | None = None,
+    keep_trace: bool = True,
+) -> LoopResult:
+    """Run ``profile`` on ``bench`` from clock time 0 to the profile's duration.
+
+    ``cross_coupling`` overrides the profile's switch; ``lower_config`` replaces the lower layer
+    the profile configures (for experiments on the controllers). Rows (tuples in CHANNELS
+    order) reach ``on_block`` every ``block_steps`` periods and at the end; events reach
+    ``on_event`` as they happen; ``progress`` gets the simulated time once per upper step.
+    Any safety trip, bench fault or stop request stops the bench (torque ramps to zero) and
+    ends the run with an event; the data up to that moment is kept. An exception inside the
+    loop also stops the bench first.
+    """
+    lower = lower_config or lower_layer_config(profile, cross_coupling)
+    run = _Run(profile, bench, clock, lower, safety or SafetyLimits(), on_event)
+    rows: list[tuple] = []
+    block: list[tuple] = []
+    try:
+        status = run.execute(stop_request, progress, _recorder(rows, block, on_block,
+                                                                block_steps, keep_trace))
+    except Exception as exc:
+        bench.stop()
+        run.emit("fault", f"loop error: {type(exc).__name__}: {exc}")
+        status = "failed"
+        raise
+    finally:
+        if on_block is not None and block:
+            on_block(list(block))
+    result = LoopResult(status, run.last_time, run.events)
+    if keep_trace:
+        result.trace = rows_to_trace(rows)
+    return result
+
+
+def _recorder(rows, block, on_block, block_steps, keep_trace) -> Callable[[tuple], None]:
+    def record(row: tuple) -> None:
+        if keep_trace:
+            rows.append(row)
+        if on_block is not None:
+            block.append(row)
+            if len(block) >= block_steps:
+                on_block(list(block))
+                block.clear()
+
+    return record
+
+
+def rows_to_trace(rows: list[tuple]) -> Trace:
+    """Recorded rows as one float array per channel."""
+    table = np.array(rows, dtype=float).reshape(-1, len(CHANNEL_NAMES))
+    return {name: table[:, i].copy() for i, name in enumerate(CHANNEL_NAMES)}
+
+
+class _Run:
+    """The state of one run; ``execute`` is the loop itself."""
+
+    def __init__(self, profile, bench, clock, lower_config, safety, on_event) -> None:
+        self.profile, self.bench, self.clock, self.safety = profile, bench, clock, safety
+        self.on_event = on_event
+        self.events: list[Event] = []
+        self.last_time = 0.0
+        r = profile.vehicle.sprocket_radius
+        start = profile.initial_speed / r
+        self.upper = UpperLayer(upper_config(profile), initial_speed=Pair(start, start))
+        self.lower = LowerLayer(lower_config)
+        self.delays = (_DelayLine(), _DelayLine())
+        self.heading = _HeadingTracker()
+        self.yaw_angle = 0.0
+        self.flags_seen: set[str] = set()
+
+    def emit(self, kind: str, message: str) -> None:
+        event = Event(self.last_time, kind, message)
+        self.events.append(event)
+        if self.on_event is not None:
+            self.on_event(event)
+
+    def execute(self, stop_request, progress, record) -> str:
+        profile, lower = self.profile, self.lower
+        control = profile.control
+        dt, per_upper = control.lower_period, control.lower_steps_per_upper
+        steps = round(profile.duration / dt)
+        ccc = "on" if lower.config.cross_coupling.enabled else "off"
+        self.emit("start", f"{profile.name}: {profile.duration:g} s, cross-coupling {ccc}")
+        # the hot path: one pass per lower-layer period, names bound once
+        wait, read, write = self.clock.wait_until, self.bench.read, self.bench.write
+        references, commands = lower.speed_references, lower.torque_commands
+        delayed = any(isinstance(d, CommandDelay) for d in profile.disturbances)
+        delay_l, delay_r = (line.push for line in self.delays)
+        safety = self.safety
+        target = held = None
+        steps_l = steps_r = 0
+        for k in range(steps):
+            t = k * dt
+            wait(t)
+            sample = read()
+            self.last_time = t
+            trip = check_sample(sample, safety, lower.sync_error, t)
+            if trip:
+                return self._end("failed", *trip)
+            if k % per_upper == 0:
+                if stop_request is not None and (reason := stop_request()):
+                    return self._end(*_stop_kind(reason))
+                target, held, (steps_l, steps_r) = self._upper_step(sample, t)
+                if progress is not None:
+                    progress(t)
+            speed, torque = sample.sprocket_speed, sample.sprocket_torque
+            reference = references(target, speed)
+            if delayed:
+                reference = Pair(delay_l(reference[0], steps_l), delay_r(reference[1], steps_r))
+            command = commands(reference, speed, torque)
+            write(command)
+            dob = lower.disturbance_estimate
+            record((
+                t, speed[0], speed[1], torque[0], torque[1], sample.steering_angle,
+                reference[0], reference[1], command[0], command[1], lower.sync_error,
+                lower.correction, dob[0], dob[1], *held,
+            ))  # fmt: skip
+        return self._end("completed", "end", f"completed at {self.last_time:.3f} s")
+
+    def _upper_step(self, sample: BenchSample, t: float) -> tuple[Pair, tuple, tuple]:
+        """One upper-layer step: (targets, the channels it holds, delay in periods per side)."""
+        profile, dt = self.profile, self.profile.control.lower_period
+        state = profile.state_at(min(t, profile.duration))
+        delay = profile.disturbances_at(t).delay
+        delay_steps = (round(delay[0] / dt), round(delay[1] / dt))
+        out = self.upper.step(sample, self.heading.terrain(state, self.yaw_angle))
+        self.yaw_angle += out.yaw_rate * profile.control.upper_period
+        if profile.control.mode == "torque":
+            self.lower.set_road_load(out.road_load, out.inertia)
+        flags = 0
+        for flag in out.flags:
+            flags |= FLAG_BITS.get(flag, 0)
+            if flag not in self.flags_seen:
+                self.flags_seen.add(flag)
+                self.emit("upper_flag", f"upper layer: {flag} first at {t:.3f} s")
+        held = (
+            *out.target_speed, *out.road_load, *out.inertia, out.speed, state.speed,
+            out.curvature, out.yaw_rate, out.heading, state.slope, *out.slip_ratio,
+            *out.normal_load, out.transfer_force, delay_steps[0] * dt, delay_steps[1] * dt, flags,
+        )  # fmt: skip
+        return out.target_speed, held, delay_steps
+
+    def _end(self, status: str, kind: str, message: str) -> str:
+        self.bench.stop()
+        self.emit(kind, message)
+        if kind != "end":
+            self.emit("end", f"{status} at {self.last_time:.3f} s")
+        return status
+
+
+def _stop_kind(reason: str) -> tuple[str, str, str]:
+    kind = "estop" if reason.startswith("estop") else "abort"
+    return "aborted", kind, reason
