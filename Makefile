@@ -4,11 +4,22 @@ VENV  := .venv
 # The stamp lives inside .venv, so deleting .venv also forces a re-install.
 STAMP := $(VENV)/.install-stamp
 
-.PHONY: run test install
+WEB   := web/node_modules/.install-stamp
 
-# Create the venv if missing and install the project (editable) with its pinned deps.
-# Re-runs only when pyproject.toml is newer than the stamp.
-install: $(STAMP)
+.PHONY: run test install system
+
+# Everything the project needs: the venv with the pinned Python deps, the console's JS deps
+# from the lock file, and Debian's chromium for the browser tests.
+install: $(STAMP) $(WEB) system
+
+# Debian's chromium (the browser tests drive /usr/bin/chromium); apt-get runs as root.
+system:
+	@command -v chromium >/dev/null || { apt-get update && apt-get install -y --no-install-recommends chromium; }
+
+# npm ci installs exactly the lock file's versions.
+$(WEB): web/package-lock.json
+	cd web && npm ci --no-audit --no-fund
+	touch $@
 
 $(STAMP): pyproject.toml
 	test -x $(VENV)/bin/python || python3 -m venv $(VENV)
@@ -16,13 +27,13 @@ $(STAMP): pyproject.toml
 	touch $@
 
 # The main job. For now: the paper's Figure 6; later this will start the server.
-run: $(STAMP)
+run: install
 	$(VENV)/bin/trackbench figures fig6 --out out/fig6
 
 # Lint, then the whole test suite. pytest exits 5 when it collects no tests; a suite with no
 # tests is broken, so that is turned into a failure with a clear message (make itself would only
 # report "Error 5", and callers of make see every failure as exit 2 anyway).
-test: $(STAMP)
+test: install
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/pytest -q; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "pytest collected no tests" >&2; exit 1; fi; \
