@@ -18,8 +18,14 @@ from matplotlib.figure import Figure
 from tqdm import tqdm
 
 from app.simulate import HeadlessRun, run_headless
-from core.metrics import relative_error_pct
+from core.bench_interface import VirtualClock
+from core.control import LowerLayer
+from core.loop import lower_layer_config
+from core.metrics import relative_error_pct, step_response_times
+from core.pair import Pair
 from core.profiles import preset
+from drivers.emulated import EmulatedBench
+from drivers.profile_bench import emulator_params
 
 KMH = 3.6  # km/h per m/s
 
@@ -117,6 +123,38 @@ def table_1(run: HeadlessRun) -> list[tuple]:
     return rows
 
 
+def response_verification(
+    profile_name: str = "load-steering-test", steps: int = 40, hold: float = 0.25, seed: int = 0
+) -> np.ndarray:
+    """Response times (ms) of the bench's speed loop, verified as the paper does before Figure
+    14: the emulated bench at the test's cruise speed, each side's speed reference stepped by
+    ±0.5 or ±1 rad/s every ``hold`` s, while the vehicle's drive torque fluctuates (5 ± 3 kN·m
+    at 1.3 Hz). A response time is the time to cover 63.2 % of a step (a first-order time
+    constant); the loop and gains are the profile's."""
+    profile = preset(profile_name)
+    base = profile.segments[-1].speed / profile.vehicle.sprocket_radius
+    clock = VirtualClock()
+    bench = EmulatedBench(
+        clock, emulator_params(profile),
+        feedforward=lambda t: 5_000.0 + 3_000.0 * math.sin(2 * math.pi * 1.3 * t),
+        initial_speed=base, seed=seed,
+    )  # fmt: skip
+    lower = LowerLayer(lower_layer_config(profile))
+    dt = profile.control.lower_period
+    pattern = [0.5, -0.5, 1.0, -1.0]
+    n = round(steps * hold / dt)
+    time, reference, measured = np.zeros(n), np.zeros((n, 2)), np.zeros((n, 2))
+    for k in range(n):
+        clock.wait_until(k * dt)
+        sample = bench.read()
+        offset = pattern[int(k * dt / hold) % len(pattern)]
+        ref = Pair(base + offset, base - offset)
+        bench.write(lower.torque_commands(ref, sample.sprocket_speed, sample.sprocket_torque))
+        time[k], reference[k], measured[k] = k * dt, ref, sample.sprocket_speed
+    times = [step_response_times(time, reference[:, i], measured[:, i]) for i in (0, 1)]
+    return np.concatenate(times) * 1000
+
+
 # --- running and writing ---------------------------------------------------------------------
 
 CASES: dict[str, tuple[str, bool]] = {  # key -> (preset, compared with and without CCC)
@@ -193,23 +231,38 @@ def write_report(out_dir: Path, progress: bool = True) -> list[Path]:
         runs = run_cases(lambda name: (bar.set_postfix_str(name), bar.update()))
     paths = [_plot_case(key, case_runs, out_dir) for key, case_runs in runs.items()]
     report = out_dir / "report.md"
-    report.write_text("\n".join(report_lines(runs)) + "\n")
+    report.write_text("\n".join(report_lines(runs, response_verification())) + "\n")
     return [report, *paths]
 
 
-def report_lines(runs: dict[str, dict[bool, HeadlessRun]]) -> list[str]:
+def report_lines(runs: dict[str, dict[bool, HeadlessRun]], steps_ms: np.ndarray) -> list[str]:
     fig14 = runs["fig14"][True]
     response = fig14.metrics["response_time_ms"]
-    lines = [
+    window = fig14.profile.stable_window
+    a, b = runs["fig10a"], runs["fig10b"]
+    ratio_a = _max_abs(a[False], "sync_error", 13.75, 15.25) / _max_abs(
+        a[True], "sync_error", 13.75, 15.25)
+    ratio_b = _max_abs(b[False], "sync_error", 10.0, 20.0) / _max_abs(
+        b[True], "sync_error", 10.0, 20.0)
+    return [
         "# Closed-loop reproduction: Figures 10A, 10B, 12, 14 and Table 1",
         "",
         "Made by `trackbench reproduce --out DIR`: every number below is measured on a trace of",
         "the two-layer loop against the emulated bench in virtual time (1 kHz lower, 100 Hz upper",
-        "layer). CCC: cross-coupling compensation (Eq. 51).",
+        "layer), from the presets of the same names (`docs/test-runs.md`). CCC: cross-coupling",
+        "compensation (Eq. 51). No gain or parameter was tuned to meet the paper's digits; the",
+        "controller gains are argued in `core/control.py` from the bench's dynamics.",
         "",
         "## Figure 10A: 500 N·m pulse on the left (straight, 5 m/s)",
         "",
         *_comparison_table(figure_10a(runs["fig10a"])),
+        "",
+        f"Read over 13.75-15.25 s. Cross-coupling shrinks the sides' relative deviation "
+        f"{ratio_a:.1f}×",
+        "(paper: 7.5×). The size of both numbers depends on",
+        "the bench (its inertia, the load motor's lag) and the tracker's gains, none of which the",
+        "paper gives: our tracker answers with a 25 ms time constant and its disturbance observer",
+        "is slow (1 Hz) so that the coupling, not each side alone, handles a one-sided pulse.",
         "",
         "![Figure 10A](fig10a.png)",
         "",
@@ -217,36 +270,62 @@ def report_lines(runs: dict[str, dict[bool, HeadlessRun]]) -> list[str]:
         "",
         *_comparison_table(figure_10b(runs["fig10b"])),
         "",
+        "The lasting deviation is the physics of the case: a side that tracks 0.1 s late on a",
+        "1 m/s² ramp lags a·τ/r = 0.35 rad/s, and the paper reads 0.38. Cross-coupling drives it",
+        f"to zero in both; the peak shrinks {ratio_b:.1f}× (paper: 5×). The paper's peak "
+        "(1.20 rad/s) comes from its \"change of driving",
+        "torque\", whose abruptness it does not give; our driver ramps its torque through a PI,",
+        "so our peak is close to the lasting value.",
+        "",
         "![Figure 10B](fig10b.png)",
         "",
         "## Figure 12: circular ramp, 2000 N·m pulse on the inner side at 30 s",
         "",
         *_comparison_table(figure_12(runs["fig12"])),
         "",
+        "Read over 30-32 s. Cross-coupling lets the outer side move with the inner one, so the",
+        "inner fluctuation and the deviation both shrink, as in the paper; ours are larger",
+        "because a 2000 N·m pulse on our 50 kg·m² shaft is a harder push than on the paper's",
+        "bench (its inertia is not given) and our slow observer leaves more of it to the",
+        "coupling.",
+        "",
         "![Figure 12](fig12.png)",
         "",
-        "## Table 1: load steering test, stable phase "
-        f"{fig14.profile.stable_window[0]:g}-{fig14.profile.stable_window[1]:g} s",
+        f"## Table 1: load steering test, stable phase {window[0]:g}-{window[1]:g} s",
         "",
         "| | paper theoretical | paper measured | paper error % | ours theoretical "
         "| ours measured | ours error % |",
         "|---|---|---|---|---|---|---|",
-    ]
-    for row in table_1(fig14):
-        lines.append("| " + " | ".join(_fmt(v) for v in row) + " |")
-    lines += [
+        *("| " + " | ".join(_fmt(v) for v in row) + " |" for row in table_1(fig14)),
         "",
-        "Speeds are r·ω in km/h, torques in kN·m.",
+        "Speeds are r·ω in km/h, torques in kN·m; error = |mean measured − mean theoretical| /",
+        "mean theoretical. Both stay under 2.5 %, as the paper claims. Ours are far smaller: the",
+        "emulated sensors have noise but no bias, and noise averages out over 20 s; the paper",
+        "puts its own errors down to the left sensors' sampling errors (a profile can add a",
+        "`sensor-bias` to see that). The theoretical torques differ in kind: on the §3 clayey",
+        "soil the model's compaction resistance is tiny (k_φ = 692.5 kN/m^(n+2) gives ~2 cm",
+        "sinkage), so on a 50 m turn the steering moment dominates and the inner (left) track",
+        "brakes while the outer drives. The paper's 9.2 / 13.2 kN·m, both driving, need a",
+        "rolling resistance of about 0.29 of the weight: its test ground (not given) was not",
+        "that soil.",
         "",
         "## Response time (Figure 14C)",
         "",
-        "| | paper | ours |",
-        "|---|---|---|",
-        f"| mean (ms) | 25.4 | {_fmt(response['mean'])} |",
-        f"| max (ms) | 68 | {_fmt(response['max'])} |",
+        "| | paper | ours: step verification | ours: lag during the test |",
+        "|---|---|---|---|",
+        f"| mean (ms) | 25.4 | {_fmt(float(np.nanmean(steps_ms)))} | {_fmt(response['mean'])} |",
+        f"| max (ms) | 68 | {_fmt(float(np.nanmax(steps_ms)))} | {_fmt(response['max'])} |",
         "",
-        f"Ours over {response['windows']} windows of the load steering test (see core/metrics.py).",
+        f"Step verification: {steps_ms.size} steps of the speed reference (±0.5 and ±1 rad/s",
+        "around the test's cruise speed, both sides) while the vehicle's drive torque fluctuates",
+        "(5 ± 3 kN·m at 1.3 Hz); a response time is the time to 63.2 % of the step. It sits just",
+        "above the tracker's 25 ms reach time (the load motor's 3 ms lag and 1 ms transport delay",
+        "add to it); the paper's mean is 25.4 ms. Our maximum stays low because the emulated",
+        "bench is linear: the paper's 68 ms come from \"periods of significant torque",
+        "fluctuations\" on a real drive line. Lag during the test: the lag τ that best fits",
+        f"ω(t) ≈ ω*(t − τ) over {response['windows']} half-second windows of the load steering",
+        "test (`core/metrics.py`); it is small because on long ramps the tracker's integrator",
+        "takes the lag out. The paper does not say how it measured its response time.",
         "",
         "![Figure 14](fig14.png)",
     ]
-    return lines

@@ -86,6 +86,24 @@ def response_lags(trace: dict[str, np.ndarray], dt: float) -> np.ndarray:
     return np.array(lags)
 
 
+def step_response_times(
+    time: np.ndarray, reference: np.ndarray, measured: np.ndarray, fraction: float = 0.632
+) -> np.ndarray:
+    """For each step of ``reference``, the time (s) until ``measured`` has covered ``fraction``
+    of it (0.632: the time constant of a first-order response); NaN if it never does before
+    the next step."""
+    steps = np.flatnonzero(np.diff(reference) != 0) + 1
+    ends = np.append(steps[1:], reference.size)
+    out = []
+    for start, end in zip(steps, ends, strict=True):
+        before, after = measured[start - 1], reference[start]
+        level = before + fraction * (after - before)
+        sign = np.sign(after - before)
+        reached = np.flatnonzero(sign * (measured[start:end] - level) >= 0)
+        out.append(time[start + reached[0]] - time[start - 1] if reached.size else math.nan)
+    return np.array(out)
+
+
 def run_metrics(
     trace: dict[str, np.ndarray], profile: TestProfile, status: str = "completed"
 ) -> dict[str, Any]:
