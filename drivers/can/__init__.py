@@ -1,0 +1,19 @@
+"""CAN bench: CiA 402 load drives (canopen), DBC sensor frames (cantools), emulated nodes."""
+
+from drivers.can.bench import CanBench, CanBenchConfig, CanBenchError, CanStats, StopReport
+from drivers.can.bus_load import FrameLoad, bus_load, check_bus_load, frame_bits
+from drivers.can.emulated_nodes import EmulatedCanNodes, emulated_can_bench
+
+__all__ = [
+    "CanBench",
+    "CanBenchConfig",
+    "CanBenchError",
+    "CanStats",
+    "EmulatedCanNodes",
+    "FrameLoad",
+    "StopReport",
+    "bus_load",
+    "check_bus_load",
+    "emulated_can_bench",
+    "frame_bits",
+]

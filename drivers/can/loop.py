@@ -1,0 +1,141 @@
+"""The two-layer loop (core/loop.py) over CAN: emulated nodes for a profile, the bench config.
+
+``can_bench_for(profile, clock)`` is ``drivers.profile_bench.emulated_bench_for`` over CAN: the
+same plant (stand-in driver, disturbances, start state, seed) behind the emulated CiA 402 drives
+and sensor node on python-can's virtual bus, and a CanBench talking to them on ``clock``::
+
+    clock = RealTimeClock(profile.control.lower_period)
+    with can_bench_for(profile, clock) as (bench, nodes):
+        with clock.run(reset_time=True):  # the loop counts its deadlines from t = 0
+            result = run_loop(profile, bench, clock)
+
+Clocks. The CAN bench timestamps on the loop's clock, which a run restarts at 0 (the bench
+takes that, see drivers/can/bench.py). The plant has a clock of its own that reads 0 until the
+loop's first command goes out and real time from then on, so plant time is loop time: the
+plant waits at the profile's start state (at speed, in equilibrium) while the nodes come up
+and the bench holds the drives at zero torque, and the loop's first cycle, late by its first
+upper-layer step (a few ms), does not leave the vehicle running against zero load meanwhile.
+As in the in-process run, the loop's first command acts from t = 0.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+from typing import Any
+
+from core.bench_interface import Clock
+from core.pair import Pair
+from core.profiles import TestProfile
+from drivers.can.bench import CanBench, CanBenchConfig
+from drivers.can.emulated_nodes import EmulatedCanNodes, emulated_can_bench
+from drivers.emulated import EmulatorParams
+from drivers.profile_bench import emulated_bench_for
+
+# set by the profile (one SYNC per lower-layer period), never by a bench's configuration
+PROFILE_FIELDS = ("loop_rate",)
+
+
+class PlantClock:
+    """Time of an emulated plant: 0 until ``start()``, then seconds of real time since."""
+
+    def __init__(self) -> None:
+        self._origin: float | None = None
+
+    @property
+    def started(self) -> bool:
+        return self._origin is not None
+
+    def start(self) -> None:
+        if self._origin is None:
+            self._origin = time.perf_counter()
+
+    def now(self) -> float:
+        origin = self._origin
+        return 0.0 if origin is None else time.perf_counter() - origin
+
+    def wait_until(self, t: float) -> None:
+        while (left := t - self.now()) > 0 and self.started:
+            time.sleep(left)
+
+
+class _LoopCanBench(CanBench):
+    """A CanBench whose first write() starts the plant's clock (before the SYNC that applies
+    it goes out, so the plant integrates from t = 0 with that command)."""
+
+    def __init__(self, config: CanBenchConfig, clock: Clock, plant_clock: PlantClock) -> None:
+        self.plant_clock = plant_clock
+        super().__init__(config, clock)
+
+    def write(self, torque_command: Pair) -> None:
+        self.plant_clock.start()
+        super().write(torque_command)
+
+
+def loop_config(profile: TestProfile, config: CanBenchConfig) -> CanBenchConfig:
+    """``config`` with the loop rate of the profile's lower layer (one SYNC per period)."""
+    return dataclasses.replace(config, loop_rate=profile.control.lower_rate_hz)
+
+
+def config_from_dict(data: Mapping[str, Any], **overrides: Any) -> CanBenchConfig:
+    """A CanBenchConfig from a bench's JSON configuration (field names as in CanBenchConfig).
+
+    ``overrides`` replace fields (e.g. the loop rate of a run's profile). An unknown field, a
+    ``loop_rate`` (the profile sets it) or a bad value raise a ValueError naming the field.
+    """
+    if not isinstance(data, Mapping):
+        raise ValueError(f"bench config: must be a JSON object, got {type(data).__name__}")
+    known = {f.name for f in dataclasses.fields(CanBenchConfig)}
+    for name in data:
+        if name in PROFILE_FIELDS:
+            raise ValueError(f"bench config: {name!r} is set by the test profile "
+                             f"(control.lower_rate_hz), not by the bench")
+        if name not in known:
+            raise ValueError(f"bench config: unknown field {name!r}; known fields: "
+                             f"{', '.join(sorted(known - set(PROFILE_FIELDS)))}")
+    try:
+        return CanBenchConfig(**{**data, **overrides})
+    except TypeError as exc:  # a value of a type the checks cannot compare
+        raise ValueError(f"bench config: {exc}") from exc
+
+
+@contextmanager
+def can_bench_for(
+    profile: TestProfile,
+    clock: Clock,
+    config: CanBenchConfig | None = None,
+    *,
+    params: EmulatorParams | None = None,
+    seed: int | None = None,
+    **node_options: Any,
+) -> Iterator[tuple[CanBench, EmulatedCanNodes]]:
+    """A CanBench on ``clock`` and emulated nodes backed by ``emulated_bench_for(profile,
+    plant_clock, params, seed)``, ready for ``run_loop(profile, bench, clock)``; both closed on
+    exit. The plant's clock is a PlantClock (``bench.plant_clock``) that the bench's first
+    write() starts (see the module docstring).
+
+    ``config`` defaults to CanBenchConfig on the virtual interface (a fresh channel unless it
+    names one); its loop rate is the profile's. ``node_options`` go to EmulatedCanNodes.
+    """
+    config = loop_config(profile, config or CanBenchConfig(interface="virtual", channel=""))
+    plant_clock = PlantClock()
+    plant = emulated_bench_for(profile, plant_clock, params, seed)
+    factory = functools.partial(_LoopCanBench, plant_clock=plant_clock)
+    with emulated_can_bench(plant, clock, config, bench_factory=factory,
+                            **node_options) as (bench, nodes):
+        yield bench, nodes
+
+
+def can_metrics(bench: CanBench) -> dict[str, float | int | bool]:
+    """The CAN side of a run's metrics: round trip, lost and error frames, bus load, stop."""
+    stats = bench.stats()
+    metrics: dict[str, float | int | bool] = {
+        f"can_{name}": value for name, value in dataclasses.asdict(stats).items()}
+    report = bench.stop_report
+    if report is not None:
+        metrics["can_stop_duration"] = report.duration
+        metrics["can_drives_disabled"] = all(report.disabled)
+    return metrics
