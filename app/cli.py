@@ -8,11 +8,18 @@ handlers so that ``trackbench --help`` stays fast.
 from __future__ import annotations
 
 import argparse
+import getpass
 import importlib
+import json
+import os
 import sys
 from pathlib import Path
+from typing import Any
 
 from app import __version__
+
+DATABASE_HELP = ("database URL (default $TRACKBENCH_DATABASE, else sqlite:///var/trackbench.db); "
+                 "PostgreSQL works too")
 
 # Figure name on the command line -> (module, writer function).
 FIGURES = {
@@ -32,6 +39,168 @@ def cmd_figures(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_simulate(args: argparse.Namespace) -> int:
+    """Run a test headless against the emulated bench; exit 0 if it passed, 1 if not."""
+    from app.simulate import json_safe, simulate
+
+    out = Path(args.out) if args.out else None
+    run, paths = simulate(args.profile, out, cross_coupling=False if args.no_ccc else None,
+                          show_progress=not args.no_progress)
+    if args.json:
+        print(json.dumps(json_safe(run.metrics)))
+    else:
+        for path in paths:
+            print(path)
+        verdict = "passed" if run.metrics["passed"] else "FAILED"
+        print(f"{run.profile.name}: {verdict}", *run.metrics["failures"], sep="\n  ",
+              file=sys.stderr)
+    return 0 if run.metrics["passed"] else 1
+
+
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    """Run the paper's closed-loop cases and write the side-by-side report."""
+    from app.reproduce import write_report
+
+    for path in write_report(Path(args.out), progress=not args.no_progress):
+        print(path)
+    return 0
+
+
+# --- server, users, database, worker, campaigns -------------------------------------------------
+
+ENV_HOST = "TRACKBENCH_HOST"
+ENV_PORT = "TRACKBENCH_PORT"
+ENV_WORKER_LISTEN = "TRACKBENCH_WORKER_LISTEN"  # HOST:PORT the server takes workers on
+ENV_LOCAL_WORKERS = "TRACKBENCH_LOCAL_WORKERS"  # "0": spawn no local workers (compose)
+ENV_BENCH = "TRACKBENCH_BENCH"
+ENV_CONNECT = "TRACKBENCH_CONNECT"
+ENV_SERVER = "TRACKBENCH_SERVER"
+
+
+def _address(text: str, option: str) -> tuple[str, int]:
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 <= int(port) < 65536:
+        raise ValueError(f"{option}: expected HOST:PORT, got {text!r}")
+    return host.strip("[]"), int(port)
+
+
+def _worker_key() -> bytes | None:
+    from app.worker import WORKER_KEY_ENV
+
+    key = os.environ.get(WORKER_KEY_ENV)
+    return key.encode() if key else None
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    """Start the server (REST API, live WebSocket) and its bench workers."""
+    from app.server import serve
+
+    serve(args.host, args.port, args.database,
+          worker_address=_address(args.worker_listen, "--worker-listen"),
+          authkey=_worker_key(), spawn_local_workers=not args.no_local_workers)
+    return 0
+
+
+def _read_password(from_stdin: bool) -> str:
+    if from_stdin:
+        password = sys.stdin.readline().rstrip("\r\n")
+    else:
+        password = getpass.getpass("password: ")
+        if getpass.getpass("again: ") != password:
+            raise ValueError("password: the two entries differ")
+    if not password:
+        raise ValueError("password: empty (pipe it in with --password-stdin)")
+    return password
+
+
+def cmd_users_add(args: argparse.Namespace) -> int:
+    """Add a user to the database (migrated first if needed)."""
+    from app.storage import database_url, make_engine, make_sessionmaker, session_scope, upgrade
+    from app.storage.auth import create_user
+
+    password = _read_password(args.password_stdin)
+    url = database_url(args.database)
+    upgrade(url)
+    engine = make_engine(url)
+    try:
+        with session_scope(make_sessionmaker(engine)) as session:
+            create_user(session, args.name, args.role, password)
+    finally:
+        engine.dispose()
+    print(f"added user {args.name!r} ({args.role})")
+    return 0
+
+
+def cmd_db_upgrade(args: argparse.Namespace) -> int:
+    """Migrate the database to the newest schema (creates a fresh one)."""
+    from app.storage import current_revision, database_url, upgrade
+
+    url = database_url(args.database)
+    upgrade(url)
+    print(f"database at revision {current_revision(url)}")
+    return 0
+
+
+def cmd_worker(args: argparse.Namespace) -> int:
+    """Run a bench worker that connects to a server (key from $TRACKBENCH_WORKER_KEY)."""
+    import logging
+
+    from app.worker import WORKER_KEY_ENV, main
+
+    if not args.bench or not args.connect:
+        raise ValueError(f"--bench and --connect are needed (or ${ENV_BENCH}, ${ENV_CONNECT})")
+    key = _worker_key()
+    if key is None:
+        raise ValueError(f"the environment variable {WORKER_KEY_ENV} (the shared key) is not set")
+    logging.basicConfig(level=logging.INFO,
+                        format=f"worker {args.bench}: %(levelname)s %(message)s")
+    return main(args.bench, _address(args.connect, "--connect"), key)
+
+
+def _client(args: argparse.Namespace) -> Any:  # an app.client.Client
+    from app.client import TOKEN_ENV, Client
+
+    if not args.server:
+        raise ValueError(f"--server: the server's URL is needed (or ${ENV_SERVER})")
+    if args.user:
+        return Client.login(args.server, args.user, _read_password(args.password_stdin))
+    token = os.environ.get(TOKEN_ENV)
+    if not token:
+        raise ValueError(f"log in with --user NAME --password-stdin, or set ${TOKEN_ENV}")
+    return Client(args.server, token)
+
+
+def cmd_campaign_run(args: argparse.Namespace) -> int:
+    """Queue a campaign from a spec file, follow it, print the metrics table.
+
+    Exit 0 if every run completed and passed, 1 if not."""
+    from tqdm import tqdm
+
+    from app.client import ApiError, load_campaign_spec, metrics_table, submit_campaign
+
+    spec = load_campaign_spec(args.spec)
+    with _client(args) as client:
+        try:
+            campaign = submit_campaign(client, spec)
+        except ApiError as exc:
+            raise ValueError(f"the server refused the campaign: {exc}") from None
+        total = len(campaign["runs"])
+        print(f"campaign {campaign['id']} {campaign['name']!r}: {total} run(s) queued",
+              file=sys.stderr)
+        with tqdm(total=total, unit="run", disable=args.no_progress, leave=False,
+                  desc=campaign["name"]) as bar:
+            def update(state: dict) -> None:
+                ended = sum(n for s, n in state["states"].items() if s not in ("queued",
+                                                                               "running"))
+                bar.update(ended - bar.n)
+                bar.set_postfix_str(", ".join(f"{s} {n}" for s, n in state["states"].items()))
+
+            campaign = client.follow_campaign(campaign["id"], update, poll=args.poll)
+    print(metrics_table(campaign))
+    ok = all(run["state"] == "completed" and run["passed"] for run in campaign["runs"])
+    return 0 if ok else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="trackbench",
@@ -48,6 +217,76 @@ def build_parser() -> argparse.ArgumentParser:
         "--doc", metavar="FILE", help="also write the comparison into this Markdown document"
     )
     p.set_defaults(handler=cmd_figures)
+
+    p = commands.add_parser("simulate", help="run a test headless against the emulated bench")
+    p.add_argument("profile", metavar="PRESET_OR_FILE",
+                   help="a preset name (straight, pulse-disturbance, delay-disturbance, "
+                        "ramp-steering, load-steering-test) or a JSON/YAML profile file")
+    p.add_argument("--no-ccc", action="store_true", help="switch cross-coupling off")
+    p.add_argument("--out", metavar="DIR", help="output directory (default out/<profile name>)")
+    p.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
+    p.add_argument("--no-progress", action="store_true", help="do not show a progress bar")
+    p.set_defaults(handler=cmd_simulate)
+
+    p = commands.add_parser(
+        "reproduce", help="run the paper's Figure 10A/10B/12/14 and Table 1 cases, write a report"
+    )
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    p.add_argument("--no-progress", action="store_true", help="do not show a progress bar")
+    p.set_defaults(handler=cmd_reproduce)
+
+    p = commands.add_parser("serve", help="start the server and its bench workers")
+    p.add_argument("--host", default=os.environ.get(ENV_HOST, "127.0.0.1"),
+                   help=f"address to listen on (default 127.0.0.1, or ${ENV_HOST})")
+    p.add_argument("--port", type=int, default=os.environ.get(ENV_PORT, "8000"),
+                   help=f"HTTP port (default 8000, or ${ENV_PORT})")
+    p.add_argument("--database", metavar="URL", help=DATABASE_HELP)
+    p.add_argument("--worker-listen", metavar="HOST:PORT",
+                   default=os.environ.get(ENV_WORKER_LISTEN, "127.0.0.1:0"),
+                   help="where bench workers connect (default 127.0.0.1 on a free port, "
+                        f"or ${ENV_WORKER_LISTEN})")
+    p.add_argument("--no-local-workers", action="store_true",
+                   default=os.environ.get(ENV_LOCAL_WORKERS, "1") == "0",
+                   help="start no worker processes: workers connect on their own "
+                        f"(or ${ENV_LOCAL_WORKERS}=0)")
+    p.set_defaults(handler=cmd_serve)
+
+    p = commands.add_parser("users", help="manage users")
+    users = p.add_subparsers(dest="users_command", metavar="ACTION", required=True)
+    q = users.add_parser("add", help="add a user")
+    q.add_argument("name", help="the user name")
+    q.add_argument("--role", required=True, choices=("viewer", "operator", "admin"))
+    q.add_argument("--password-stdin", action="store_true",
+                   help="read the password from the first line of standard input")
+    q.add_argument("--database", metavar="URL", help=DATABASE_HELP)
+    q.set_defaults(handler=cmd_users_add)
+
+    p = commands.add_parser("db", help="manage the database")
+    db = p.add_subparsers(dest="db_command", metavar="ACTION", required=True)
+    q = db.add_parser("upgrade", help="migrate to the newest schema (creates a fresh database)")
+    q.add_argument("--database", metavar="URL", help=DATABASE_HELP)
+    q.set_defaults(handler=cmd_db_upgrade)
+
+    p = commands.add_parser("worker", help="run a bench worker that connects to a server")
+    p.add_argument("--bench", default=os.environ.get(ENV_BENCH),
+                   help=f"the bench it drives (or ${ENV_BENCH})")
+    p.add_argument("--connect", metavar="HOST:PORT", default=os.environ.get(ENV_CONNECT),
+                   help=f"the server's worker address (or ${ENV_CONNECT})")
+    p.set_defaults(handler=cmd_worker)
+
+    p = commands.add_parser("campaign", help="scripted campaigns on a server")
+    campaign = p.add_subparsers(dest="campaign_command", metavar="ACTION", required=True)
+    q = campaign.add_parser("run", help="queue a campaign from SPEC.yaml, follow it, print "
+                                        "the metrics table")
+    q.add_argument("spec", metavar="SPEC.yaml", help="the campaign (see docs/server.md)")
+    q.add_argument("--server", metavar="URL", default=os.environ.get(ENV_SERVER),
+                   help=f"e.g. http://127.0.0.1:8000 (or ${ENV_SERVER})")
+    q.add_argument("--user", help="log in as this user (else the token in $TRACKBENCH_TOKEN)")
+    q.add_argument("--password-stdin", action="store_true",
+                   help="read the password from standard input")
+    q.add_argument("--poll", type=float, default=0.5, help="seconds between status polls")
+    q.add_argument("--no-progress", action="store_true", help="do not show a progress bar")
+    q.set_defaults(handler=cmd_campaign_run)
 
     return parser
 

@@ -1,0 +1,47 @@
+"""The REST and WebSocket API under ``/api`` (FastAPI routers; ``app.server`` mounts them).
+
+Modules: ``deps`` (session, user, roles), ``errors`` (error answers), ``schemas`` (bodies),
+``auth`` (log-in, users), ``library`` (vehicles, soils, benches), ``profiles`` (presets,
+versioned profiles, preview), ``runs`` (runs, events, bench e-stop), ``campaigns`` (sweeps),
+``traces`` and ``exports`` (trace queries, file exports), ``live_ws`` (the live WebSocket).
+"""
+
+from __future__ import annotations
+
+from alembic.runtime.migration import MigrationContext
+from fastapi import APIRouter, Request
+from sqlalchemy import select
+
+from app import __version__
+from app.api import auth, campaigns, library, live_ws, profiles, runs, traces
+from app.api.schemas import HealthOut
+from app.storage import Bench
+
+API_PREFIX = "/api"
+
+
+def health(request: Request) -> HealthOut:
+    """No token needed: for load balancers and the compose healthcheck."""
+    state = request.app.state
+    with state.engine.connect() as connection:
+        revision = MigrationContext.configure(connection).get_current_revision()
+        rows = connection.execute(select(Bench.name, Bench.enabled).order_by(Bench.id)).all()
+    benches: dict[str, str] = {}
+    for name, enabled in rows:
+        benches[name] = "offline"  # a disabled bench is not asked about (see app.api.library)
+        if enabled:
+            try:
+                benches[name] = state.scheduler.bench_status(name)["state"]
+            except KeyError:
+                pass
+    return HealthOut(status="ok", version=__version__, database_revision=revision,
+                     benches=benches)
+
+
+def build_router() -> APIRouter:
+    router = APIRouter(prefix=API_PREFIX)
+    router.add_api_route("/health", health, methods=["GET"], response_model=HealthOut,
+                         tags=["health"], summary="Server health (no token needed)")
+    for module in (auth, profiles, library, runs, campaigns, traces, live_ws):
+        router.include_router(module.router)
+    return router

@@ -1,0 +1,71 @@
+"""Request dependencies: the database session, the scheduler, the current user and roles.
+
+A request gets one session; routes commit explicitly once everything succeeded, and the session
+is closed (uncommitted work rolled back) when the request ends, so an error stores nothing.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from typing import Annotated, Any
+
+from fastapi import Depends, Request
+from fastapi.security import OAuth2PasswordBearer
+from sqlalchemy.orm import Session
+
+from app.api.errors import forbidden, unauthorized
+from app.storage import Role, User, user_for_token
+
+TOKEN_URL = "/api/auth/token"
+ROLE_RANK = {Role.VIEWER: 0, Role.OPERATOR: 1, Role.ADMIN: 2}
+
+# auto_error=False: a missing token gets our 401 message, not FastAPI's generic one.
+oauth2_scheme = OAuth2PasswordBearer(tokenUrl=TOKEN_URL, auto_error=False)
+
+
+def get_session(request: Request) -> Iterator[Session]:
+    with request.app.state.sessions() as session:
+        yield session
+
+
+def get_scheduler(request: Request) -> Any:
+    return request.app.state.scheduler
+
+
+SessionDep = Annotated[Session, Depends(get_session)]
+SchedulerDep = Annotated[Any, Depends(get_scheduler)]
+
+
+def user_from_token(session: Session, token: str | None) -> User:
+    """The token's user; 401 (with the reason) if there is no token or it is not valid."""
+    if not token:
+        unauthorized(f"not authenticated: send 'Authorization: Bearer <token>' (from {TOKEN_URL})")
+    user = user_for_token(session, token)
+    if user is None:
+        unauthorized("invalid token: unknown, expired or revoked (log in again)")
+    return user
+
+
+def has_role(user: User, role: Role) -> bool:
+    return ROLE_RANK[user.role] >= ROLE_RANK[role]
+
+
+def require(role: Role) -> Callable[..., User]:
+    """A dependency that returns the current user if their role is at least ``role``."""
+
+    def dependency(
+        session: SessionDep, token: Annotated[str | None, Depends(oauth2_scheme)]
+    ) -> User:
+        user = user_from_token(session, token)
+        if not has_role(user, role):
+            forbidden(f"forbidden: this needs the {role.value} role (user {user.name!r} is "
+                      f"{user.role.value})")
+        return user
+
+    dependency.__name__ = f"require_{role.value}"
+    return dependency
+
+
+Viewer = Annotated[User, Depends(require(Role.VIEWER))]
+Operator = Annotated[User, Depends(require(Role.OPERATOR))]
+Admin = Annotated[User, Depends(require(Role.ADMIN))]

@@ -1,0 +1,97 @@
+"""Errors the API answers with, one helper per status code, and the OpenAPI docs of them.
+
+Every error body is ``{"detail": ...}``: a message for 401/403/404/409, and for 422 the list of
+pydantic-style errors (``loc``, ``msg``, ``type``) that FastAPI itself gives for schema
+violations, so a client reads bad input the same way whoever found it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, NoReturn
+
+from fastapi import FastAPI, HTTPException, Request, Response, status
+from fastapi.exception_handlers import http_exception_handler
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from pydantic import BaseModel
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+
+class ErrorOut(BaseModel):
+    """The body of a 401, 403, 404 or 409 answer."""
+
+    detail: str
+
+
+def _doc(description: str) -> dict[str, Any]:
+    return {"model": ErrorOut, "description": description}
+
+
+UNAUTHORIZED = {401: _doc("no token, or an invalid or expired one")}
+FORBIDDEN = {403: _doc("the user's role may not do this")}
+NOT_FOUND = {404: _doc("no such resource")}
+CONFLICT = {409: _doc("not possible in the resource's current state")}
+AUTHED = UNAUTHORIZED | FORBIDDEN  # every route behind a role
+
+
+def not_found(what: str) -> NoReturn:
+    """404 with ``what`` (e.g. "run 7") in the message."""
+    raise HTTPException(status.HTTP_404_NOT_FOUND, f"{what} not found")
+
+
+def conflict(message: str) -> NoReturn:
+    raise HTTPException(status.HTTP_409_CONFLICT, message)
+
+
+def unauthorized(message: str) -> NoReturn:
+    raise HTTPException(
+        status.HTTP_401_UNAUTHORIZED, message, headers={"WWW-Authenticate": "Bearer"}
+    )
+
+
+def forbidden(message: str) -> NoReturn:
+    raise HTTPException(status.HTTP_403_FORBIDDEN, message)
+
+
+def error_item(loc: Sequence[str | int], message: str, value: Any = None) -> dict[str, Any]:
+    """One pydantic-style error: where (``loc``), what (``msg``), and the offending input."""
+    return {"type": "value_error", "loc": tuple(loc), "msg": message, "input": value}
+
+
+def invalid(loc: Sequence[str | int], message: str, value: Any = None) -> NoReturn:
+    """422 for one bad field, in the same shape as FastAPI's own validation errors."""
+    raise RequestValidationError([error_item(loc, message, value)])
+
+
+def invalid_many(errors: Sequence[dict[str, Any]]) -> NoReturn:
+    raise RequestValidationError(list(errors))
+
+
+def profile_errors(
+    prefix: Sequence[str | int], errors: Sequence[tuple[str, str]]
+) -> list[dict[str, Any]]:
+    """A ``ProfileError``'s (dotted path, message) list as errors located under ``prefix``."""
+    items = []
+    for path, message in errors:
+        parts: list[str | int] = [int(p) if p.isdigit() else p for p in path.split(".")]
+        if path == "(document)":
+            parts = []
+        items.append(error_item([*prefix, *parts], message))
+    return items
+
+
+_PARSE_ERROR = "There was an error parsing the body"  # FastAPI's 400 for undecodable bytes
+
+
+async def _http_error(request: Request, exc: StarletteHTTPException) -> Response:
+    """FastAPI's own answers, except that an unparsable body is a 422 like any bad input."""
+    if exc.status_code == 400 and exc.detail == _PARSE_ERROR:
+        item = error_item(("body",), "the body could not be parsed: send UTF-8 encoded JSON "
+                                     "(or form fields where a form is expected)")
+        return JSONResponse({"detail": [{**item, "type": "json_invalid"}]}, status_code=422)
+    return await http_exception_handler(request, exc)
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    app.add_exception_handler(StarletteHTTPException, _http_error)

@@ -1,0 +1,105 @@
+"""A run's full-rate trace as a file: CSV, Parquet, MATLAB .mat or MDF4 (ASAM, via asammdf).
+
+Every format carries the time (s, float64), every channel in the trace's dtype, and the units
+(CSV: in the header as ``name [unit]``; Parquet: field metadata; .mat: a ``units`` struct;
+MDF4: the channel unit). CSV, Parquet and MDF4 are written batch by batch (``iter_trace``), so
+a long run does not have to fit in memory; .mat is written in one go (scipy's ``savemat``
+takes whole arrays).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+from scipy.io import savemat
+from sqlalchemy import Engine
+
+from app.storage import TraceData, iter_trace, read_full_trace, trace_info
+from core.loop import CHANNEL_UNITS
+
+MEDIA_TYPES = {
+    "csv": "text/csv",
+    "parquet": "application/vnd.apache.parquet",
+    "mat": "application/x-matlab-data",
+    "mf4": "application/octet-stream",
+}
+BATCH_SAMPLES = 65536
+
+
+def unit(channel: str) -> str:
+    return CHANNEL_UNITS.get(channel, "")
+
+
+def data_channels(channels: tuple[str, ...]) -> list[str]:
+    """The stored channels without ``time`` (it is the time axis in every format)."""
+    return [c for c in channels if c != "time"]
+
+
+def _batches(engine: Engine, run_id: int, channels: list[str]) -> Iterator[TraceData]:
+    return iter_trace(engine, run_id, channels, batch_samples=BATCH_SAMPLES)
+
+
+def write_csv(engine: Engine, run_id: int, path: Path, meta: dict[str, Any]) -> None:
+    channels = data_channels(trace_info(engine, run_id).channels)
+    header = ",".join(f"{name} [{unit(name)}]" for name in ["time", *channels])
+    with path.open("w", encoding="utf-8", newline="") as file:
+        file.write(header + "\n")
+        for batch in _batches(engine, run_id, channels):
+            table = np.column_stack([batch.time, *(batch.channels[c] for c in channels)])
+            np.savetxt(file, table, delimiter=",", fmt="%.9g")
+
+
+def write_parquet(engine: Engine, run_id: int, path: Path, meta: dict[str, Any]) -> None:
+    info = trace_info(engine, run_id)
+    channels = data_channels(info.channels)
+    value_type = pa.from_numpy_dtype(info.dtype)
+    fields = [pa.field("time", pa.float64(), metadata={"unit": "s"})]
+    fields += [pa.field(c, value_type, metadata={"unit": unit(c)}) for c in channels]
+    schema = pa.schema(fields, metadata={"trackbench": json.dumps(meta)})
+    with pq.ParquetWriter(path, schema) as writer:
+        for batch in _batches(engine, run_id, channels):
+            columns = [pa.array(batch.time)] + [pa.array(batch.channels[c]) for c in channels]
+            writer.write_table(pa.table(columns, schema=schema))
+
+
+def write_mat(engine: Engine, run_id: int, path: Path, meta: dict[str, Any]) -> None:
+    trace = read_full_trace(engine, run_id)
+    channels = data_channels(tuple(trace.channels))
+    content: dict[str, Any] = {"time": trace.time}
+    content |= {c: trace.channels[c] for c in channels}
+    content["units"] = {c: unit(c) for c in ["time", *channels]}
+    content["run"] = {k: json.dumps(v) if isinstance(v, dict) else v for k, v in meta.items()
+                      if v is not None}
+    savemat(path, content, do_compression=True, oned_as="column")
+
+
+def write_mf4(engine: Engine, run_id: int, path: Path, meta: dict[str, Any]) -> None:
+    from asammdf import MDF, Signal  # heavy import: only when someone exports MDF
+
+    channels = data_channels(trace_info(engine, run_id).channels)
+    with MDF(version="4.10") as mdf:
+        mdf.header.comment = json.dumps(meta)
+        group = None
+        for batch in _batches(engine, run_id, channels):
+            if group is None:
+                signals = [Signal(batch.channels[c], batch.time, name=c, unit=unit(c))
+                           for c in channels]
+                group = mdf.append(signals, comment=f"trackbench run {run_id}")
+            else:
+                mdf.extend(group, [(batch.time, None)]
+                           + [(batch.channels[c], None) for c in channels])
+        mdf.save(path, overwrite=True)
+
+
+WRITERS: dict[str, Callable[[Engine, int, Path, dict[str, Any]], None]] = {
+    "csv": write_csv,
+    "parquet": write_parquet,
+    "mat": write_mat,
+    "mf4": write_mf4,
+}

@@ -1,0 +1,193 @@
+"""The library: vehicles and soils (operators keep them), benches (admins keep them)."""
+
+
+from typing import Any
+
+from fastapi import APIRouter, status
+from pydantic import BaseModel, ValidationError
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from app.api.deps import Admin, Operator, SchedulerDep, SessionDep, Viewer
+from app.api.errors import (
+    AUTHED,
+    CONFLICT,
+    NOT_FOUND,
+    conflict,
+    error_item,
+    invalid,
+    invalid_many,
+    not_found,
+)
+from app.api.schemas import (
+    BenchIn,
+    BenchOut,
+    BenchStatusOut,
+    BenchUpdate,
+    Id,
+    LibraryOut,
+    Name,
+    SoilIn,
+    VehicleIn,
+)
+from app.storage import Bench, Event, Run, Soil, Vehicle
+from core.profiles import SoilSpec, VehicleSpec
+
+router = APIRouter()
+
+Item = type[Vehicle] | type[Soil]
+
+
+def _validated_params(spec: type[BaseModel], params: dict[str, Any]) -> dict[str, Any]:
+    """The params as the profile schema normalises them; 422 naming each bad field."""
+    try:
+        return spec.model_validate(params).model_dump(mode="json")
+    except ValidationError as exc:
+        invalid_many([error_item(("body", "params", *e["loc"]), e["msg"], e.get("input"))
+                      for e in exc.errors()])
+
+
+def _check_unique(
+    session: Session, model: Item | type[Bench], name: str, own_id: int | None
+) -> None:
+    existing = session.scalar(select(model.id).where(model.name == name))
+    if existing is not None and existing != own_id:
+        invalid(("body", "name"), f"a {model.__tablename__[:-1]} named {name!r} already exists",
+                name)
+
+
+def _get(session: Session, model: Item, item_id: int) -> Any:
+    item = session.get(model, item_id)
+    if item is None:
+        not_found(f"{model.__tablename__[:-1]} {item_id}")
+    return item
+
+
+def _library_routes(model: Item, body_model: type[VehicleIn] | type[SoilIn],
+                    spec: type[BaseModel], path: str) -> None:
+    noun = model.__tablename__[:-1]
+    tag = [model.__tablename__]
+
+    @router.get(f"/{path}", response_model=list[LibraryOut], tags=tag, summary=f"List {path}",
+                responses=AUTHED, name=f"list_{path}")
+    def list_items(user: Viewer, session: SessionDep) -> list[Any]:
+        return list(session.scalars(select(model).order_by(model.id)))
+
+    @router.post(f"/{path}", response_model=LibraryOut, status_code=status.HTTP_201_CREATED,
+                 tags=tag, summary=f"Add a {noun}", responses=AUTHED, name=f"add_{noun}")
+    def add_item(body: body_model, user: Operator, session: SessionDep) -> Any:  # type: ignore[valid-type]
+        params = _validated_params(spec, body.params)
+        _check_unique(session, model, body.name, None)
+        item = model(name=body.name, description=body.description, params=params)
+        session.add(item)
+        session.commit()
+        return item
+
+    @router.get(f"/{path}/{{item_id}}", response_model=LibraryOut, tags=tag,
+                summary=f"One {noun}", responses=AUTHED | NOT_FOUND, name=f"get_{noun}")
+    def get_item(item_id: Id, user: Viewer, session: SessionDep) -> Any:
+        return _get(session, model, item_id)
+
+    @router.put(f"/{path}/{{item_id}}", response_model=LibraryOut, tags=tag,
+                summary=f"Replace a {noun}", responses=AUTHED | NOT_FOUND, name=f"put_{noun}")
+    def put_item(item_id: Id, body: body_model, user: Operator, session: SessionDep) -> Any:  # type: ignore[valid-type]
+        item = _get(session, model, item_id)
+        params = _validated_params(spec, body.params)
+        _check_unique(session, model, body.name, item.id)
+        item.name, item.description, item.params = body.name, body.description, params
+        session.commit()
+        return item
+
+    @router.delete(f"/{path}/{{item_id}}", status_code=status.HTTP_204_NO_CONTENT, tags=tag,
+                   summary=f"Delete a {noun}", responses=AUTHED | NOT_FOUND,
+                   name=f"delete_{noun}")
+    def delete_item(item_id: Id, user: Operator, session: SessionDep) -> None:
+        session.delete(_get(session, model, item_id))
+        session.commit()
+
+
+_library_routes(Vehicle, VehicleIn, VehicleSpec, "vehicles")
+_library_routes(Soil, SoilIn, SoilSpec, "soils")
+
+
+# --- benches -----------------------------------------------------------------------------------
+
+
+def bench_status(scheduler: Any, name: str) -> BenchStatusOut:
+    try:
+        return BenchStatusOut(**scheduler.bench_status(name))
+    except KeyError:  # a bench the scheduler has not met (added since it started)
+        return BenchStatusOut(state="offline")
+
+
+def bench_out(scheduler: Any, bench: Bench) -> BenchOut:
+    # A disabled bench is not asked about: asking makes the scheduler take it up.
+    status = bench_status(scheduler, bench.name) if bench.enabled else \
+        BenchStatusOut(state="offline")
+    return BenchOut(
+        id=bench.id, name=bench.name, kind=bench.kind, config=bench.config,
+        description=bench.description, enabled=bench.enabled, created_at=bench.created_at,
+        status=status,
+    )
+
+
+def get_bench(session: Session, name: str) -> Bench:
+    bench = session.scalar(select(Bench).where(Bench.name == name))
+    if bench is None:
+        not_found(f"bench {name!r}")
+    return bench
+
+
+bench_tag = ["benches"]
+
+
+@router.get("/benches", response_model=list[BenchOut], tags=bench_tag,
+            summary="List benches with their state", responses=AUTHED)
+def list_benches(user: Viewer, session: SessionDep, scheduler: SchedulerDep) -> list[BenchOut]:
+    return [bench_out(scheduler, b) for b in session.scalars(select(Bench).order_by(Bench.id))]
+
+
+@router.post("/benches", response_model=BenchOut, status_code=status.HTTP_201_CREATED,
+             tags=bench_tag, summary="Add a bench (the scheduler takes it up within seconds)",
+             responses=AUTHED)
+def add_bench(body: BenchIn, user: Admin, session: SessionDep, scheduler: SchedulerDep) -> BenchOut:
+    _check_unique(session, Bench, body.name, None)
+    bench = Bench(**body.model_dump())
+    session.add(bench)
+    session.commit()
+    return bench_out(scheduler, bench)
+
+
+@router.get("/benches/{name}", response_model=BenchOut, tags=bench_tag,
+            summary="One bench with its state", responses=AUTHED | NOT_FOUND)
+def bench_detail(name: Name, user: Viewer, session: SessionDep,
+                 scheduler: SchedulerDep) -> BenchOut:
+    return bench_out(scheduler, get_bench(session, name))
+
+
+@router.patch("/benches/{name}", response_model=BenchOut, tags=bench_tag,
+              summary="Change a bench's description, config or enabled flag",
+              responses=AUTHED | NOT_FOUND)
+def update_bench(name: Name, body: BenchUpdate, user: Admin, session: SessionDep,
+                 scheduler: SchedulerDep) -> BenchOut:
+    bench = get_bench(session, name)
+    for field, value in body.model_dump(exclude_none=True).items():
+        setattr(bench, field, value)
+    session.commit()
+    return bench_out(scheduler, bench)
+
+
+@router.delete("/benches/{name}", status_code=status.HTTP_204_NO_CONTENT, tags=bench_tag,
+               summary="Delete a disabled bench that never ran anything",
+               responses=AUTHED | NOT_FOUND | CONFLICT)
+def delete_bench(name: Name, user: Admin, session: SessionDep) -> None:
+    bench = get_bench(session, name)
+    if bench.enabled:
+        conflict(f"bench {name!r} is enabled: disable it first (PATCH enabled=false)")
+    runs = session.scalar(select(func.count(Run.id)).where(Run.bench_id == bench.id))
+    events = session.scalar(select(func.count(Event.id)).where(Event.bench_id == bench.id))
+    if runs or events:
+        conflict(f"bench {name!r} has {runs} run(s) and {events} event(s) on record; "
+                 "disable it instead")
+    session.delete(bench)
+    session.commit()

@@ -1,0 +1,249 @@
+"""Runs: queue, list, status, start, abort, events, metrics; bench e-stop and reset."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter, Query, status
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from app.api.deps import Operator, SchedulerDep, SessionDep, Viewer
+from app.api.errors import AUTHED, CONFLICT, NOT_FOUND, conflict, not_found
+from app.api.library import bench_out, get_bench
+from app.api.profiles import resolve_version
+from app.api.schemas import BenchOut, EventOut, Id, Name, RunCreate, RunOut, RunPage
+from app.api.schemas import TraceSummaryOut as TraceSummary
+from app.storage import (
+    FINAL_STATES,
+    Bench,
+    Event,
+    EventKind,
+    ProfileVersion,
+    Run,
+    RunState,
+    Trace,
+    User,
+)
+
+router = APIRouter()
+DEFAULT_BENCH = "emulated"
+
+
+def actor(user: User) -> str:
+    """How the scheduler is told who did something: the user's name."""
+    return user.name
+
+
+def get_run(session: Session, run_id: int) -> Run:
+    run = session.get(Run, run_id)
+    if run is None:
+        not_found(f"run {run_id}")
+    return run
+
+
+def run_out(session: Session, run: Run) -> RunOut:
+    trace = session.scalar(select(Trace).where(Trace.run_id == run.id))
+    parameters = {k: v for k, v in (run.parameters or {}).items() if k != "hold"}
+    version = run.profile_version
+    return RunOut(
+        id=run.id, state=run.state, bench=run.bench.name, profile_id=version.profile_id,
+        profile_name=version.profile.name, profile_version=version.version,
+        campaign_id=run.campaign_id, realtime=run.realtime,
+        hold=bool((run.parameters or {}).get("hold")), parameters=parameters,
+        created_at=run.created_at, started_at=run.started_at, finished_at=run.finished_at,
+        created_by=run.created_by.name if run.created_by else None, passed=run.passed,
+        message=run.message, metrics=run.metrics,
+        trace=None if trace is None else TraceSummary(
+            channels=list(trace.channels), n_samples=trace.n_samples, t_first=trace.t_first,
+            t_last=trace.t_last, complete=trace.complete),
+    )
+
+
+def choose_bench(session: Session, name: str | None) -> Bench:
+    """The named bench, else ``emulated``, else the first enabled one; 409 if disabled."""
+    if name is not None:
+        bench = get_bench(session, name)
+    else:
+        bench = session.scalar(select(Bench).where(Bench.name == DEFAULT_BENCH)) or \
+            session.scalar(select(Bench).where(Bench.enabled.is_(True)).order_by(Bench.id))
+        if bench is None:
+            conflict("no bench is configured: add one (POST /api/benches) or name one")
+    if not bench.enabled:
+        conflict(f"bench {bench.name!r} is disabled")
+    return bench
+
+
+def new_run(
+    version: ProfileVersion, bench: Bench, user: User, *, realtime: bool, hold: bool,
+    parameters: dict[str, Any] | None = None,
+) -> Run:
+    params = dict(parameters or {})
+    if hold:
+        params["hold"] = True
+    return Run(profile_version=version, bench=bench, realtime=realtime, parameters=params,
+               created_by=user)
+
+
+def refreshed(session: Session, run: Run) -> Run:
+    """``run`` as the scheduler left it (it writes through its own sessions)."""
+    session.commit()  # ends the read snapshot, so the next read sees other writers' commits
+    session.refresh(run)
+    return run
+
+
+@router.post("/runs", response_model=RunOut, status_code=status.HTTP_201_CREATED, tags=["runs"],
+             summary="Queue a run of a preset or a stored profile",
+             responses=AUTHED | NOT_FOUND | CONFLICT)
+def create_run(body: RunCreate, user: Operator, session: SessionDep,
+               scheduler: SchedulerDep) -> RunOut:
+    """The run keeps the exact profile version. It starts when its bench is free, in queue
+    order, unless ``hold`` (then ``POST /api/runs/{id}/start`` starts it)."""
+    bench = choose_bench(session, body.bench)
+    version = resolve_version(session, body.preset, body.profile_id, body.version)
+    run = new_run(version, bench, user, realtime=body.realtime, hold=body.hold)
+    session.add(run)
+    session.commit()
+    scheduler.queue(run.id)
+    return run_out(session, refreshed(session, run))
+
+
+@router.get("/runs", response_model=RunPage, tags=["runs"], summary="List runs, newest first",
+            responses=AUTHED)
+def list_runs(
+    user: Viewer, session: SessionDep,
+    state: RunState | None = None,
+    bench: Name | None = None,
+    campaign_id: Id | None = None,
+    limit: int = Query(50, ge=1, le=1000),
+    offset: int = Query(0, ge=0, le=2**31 - 1),
+) -> RunPage:
+    query = select(Run)
+    if state is not None:
+        query = query.where(Run.state == state)
+    if bench is not None:
+        query = query.join(Run.bench).where(Bench.name == bench)
+    if campaign_id is not None:
+        query = query.where(Run.campaign_id == campaign_id)
+    total = session.scalar(select(func.count()).select_from(query.subquery())) or 0
+    runs = session.scalars(query.order_by(Run.id.desc()).limit(limit).offset(offset))
+    return RunPage(total=total, items=[run_out(session, r) for r in runs])
+
+
+@router.get("/runs/{run_id}", response_model=RunOut, tags=["runs"],
+            summary="A run: state, profile version, metrics, trace size",
+            responses=AUTHED | NOT_FOUND)
+def run_detail(run_id: Id, user: Viewer, session: SessionDep) -> RunOut:
+    return run_out(session, get_run(session, run_id))
+
+
+@router.post("/runs/{run_id}/start", response_model=RunOut, tags=["runs"],
+             summary="Start a held or queued run now", responses=AUTHED | NOT_FOUND | CONFLICT)
+def start_run(run_id: Id, user: Operator, session: SessionDep,
+              scheduler: SchedulerDep) -> RunOut:
+    """409 if the run is not queued, or its bench is running another run or is e-stopped."""
+    from app.scheduler import BenchBusy
+
+    run = get_run(session, run_id)
+    if run.state is not RunState.QUEUED:
+        conflict(f"run {run_id} is {run.state.value}: only a queued run can be started")
+    try:
+        scheduler.start(run_id, actor(user))
+    except BenchBusy as exc:
+        conflict(f"bench {run.bench.name!r} cannot start run {run_id} now: {exc}")
+    except ValueError as exc:
+        conflict(str(exc))
+    return run_out(session, refreshed(session, run))
+
+
+@router.post("/runs/{run_id}/abort", response_model=RunOut, tags=["runs"],
+             summary="Abort a queued or running run", responses=AUTHED | NOT_FOUND | CONFLICT)
+def abort_run(run_id: Id, user: Operator, session: SessionDep,
+              scheduler: SchedulerDep) -> RunOut:
+    """A queued run ends aborted at once; a running one is stopped by its worker (the bench
+    ramps its torque down) and ends aborted with its data, shortly after this returns."""
+    run = get_run(session, run_id)
+    if run.state in FINAL_STATES:
+        conflict(f"run {run_id} is {run.state.value}: only a queued or running run can be "
+                 "aborted")
+    try:
+        scheduler.abort(run_id, actor(user))
+    except ValueError as exc:
+        conflict(str(exc))
+    return run_out(session, refreshed(session, run))
+
+
+def event_out(event: Event) -> EventOut:
+    return EventOut(
+        id=event.id, run_id=event.run_id, bench=event.bench.name if event.bench else None,
+        time=event.time, run_time=event.run_time, kind=event.kind, message=event.message,
+        user=event.user.name if event.user else None, data=event.data,
+    )
+
+
+def _events(session: Session, where: Any, kind: EventKind | None, after: int,
+            limit: int) -> list[EventOut]:
+    query = select(Event).where(where, Event.id > after)
+    if kind is not None:
+        query = query.where(Event.kind == kind)
+    return [event_out(e) for e in session.scalars(query.order_by(Event.id).limit(limit))]
+
+
+@router.get("/runs/{run_id}/events", response_model=list[EventOut], tags=["runs"],
+            summary="A run's events (state changes, limit trips, faults, operator actions)",
+            responses=AUTHED | NOT_FOUND)
+def run_events(
+    run_id: Id, user: Viewer, session: SessionDep, kind: EventKind | None = None,
+    after_id: int = Query(0, ge=0, le=2**62, description="only events with a larger id"),
+    limit: int = Query(1000, ge=1, le=10000),
+) -> list[EventOut]:
+    get_run(session, run_id)
+    return _events(session, Event.run_id == run_id, kind, after_id, limit)
+
+
+@router.get("/runs/{run_id}/metrics", response_model=dict[str, Any], tags=["runs"],
+            summary="A finished run's metrics and pass/fail (null until it ends)",
+            responses=AUTHED | NOT_FOUND)
+def run_metrics(run_id: Id, user: Viewer, session: SessionDep) -> dict[str, Any]:
+    run = get_run(session, run_id)
+    return {"run_id": run.id, "state": run.state.value, "passed": run.passed,
+            "metrics": run.metrics}
+
+
+# --- bench control -----------------------------------------------------------------------------
+
+
+@router.post("/benches/{name}/estop", response_model=BenchOut, tags=["benches"],
+             summary="Emergency stop: stop the bench now and latch it until reset",
+             responses=AUTHED | NOT_FOUND)
+def estop(name: Name, user: Operator, session: SessionDep, scheduler: SchedulerDep) -> BenchOut:
+    bench = get_bench(session, name)
+    try:
+        scheduler.estop(name, actor(user))
+    except KeyError:
+        not_found(f"bench {name!r} (no worker has registered it)")
+    return bench_out(scheduler, bench)
+
+
+@router.post("/benches/{name}/reset", response_model=BenchOut, tags=["benches"],
+             summary="Release an e-stopped bench", responses=AUTHED | NOT_FOUND | CONFLICT)
+def reset(name: Name, user: Operator, session: SessionDep, scheduler: SchedulerDep) -> BenchOut:
+    bench = get_bench(session, name)
+    try:
+        scheduler.reset(name, actor(user))
+    except KeyError:
+        not_found(f"bench {name!r} (no worker has registered it)")
+    except ValueError as exc:
+        conflict(str(exc))
+    return bench_out(scheduler, bench)
+
+
+@router.get("/benches/{name}/events", response_model=list[EventOut], tags=["benches"],
+            summary="A bench's events (e-stops, resets, worker faults, its runs' events)",
+            responses=AUTHED | NOT_FOUND)
+def bench_events(
+    name: Name, user: Viewer, session: SessionDep, kind: EventKind | None = None,
+    after_id: int = Query(0, ge=0, le=2**62), limit: int = Query(1000, ge=1, le=10000),
+) -> list[EventOut]:
+    bench = get_bench(session, name)
+    return _events(session, Event.bench_id == bench.id, kind, after_id, limit)

@@ -1,0 +1,133 @@
+"""Trace queries (a time window of some channels at a given resolution) and exports."""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+from fastapi import APIRouter, Query, Request
+from fastapi.responses import FileResponse, JSONResponse
+from sqlalchemy.orm import Session
+from starlette.background import BackgroundTask
+
+from app.api.deps import SessionDep, Viewer
+from app.api.errors import AUTHED, CONFLICT, NOT_FOUND, conflict, invalid
+from app.api.exports import MEDIA_TYPES, WRITERS, data_channels, unit
+from app.api.runs import get_run
+from app.api.schemas import ExportFormat, Id, TraceOut
+from app.storage import TraceInfo, read_trace, trace_info
+
+router = APIRouter(tags=["traces"])
+Time = Annotated[float | None, Query(allow_inf_nan=False, description="s since the run start")]
+
+
+def stored_trace(session: Session, run_id: int) -> TraceInfo:
+    """The trace header of an existing run; 404 for an unknown run, 409 if it has no trace."""
+    run = get_run(session, run_id)
+    try:
+        return trace_info(session, run_id)
+    except ValueError:
+        conflict(f"run {run_id} is {run.state.value} and has no trace yet")
+
+
+def parse_channels(text: str | None, info: TraceInfo) -> list[str]:
+    """Comma-separated channel names (all when None); 422 naming unknown ones."""
+    available = data_channels(info.channels)
+    if text is None:
+        return available
+    names = [name.strip() for name in text.split(",") if name.strip() and name.strip() != "time"]
+    if not names:
+        invalid(("query", "channels"), "name at least one channel (comma-separated)", text)
+    unknown = [name for name in names if name not in available]
+    if unknown:
+        invalid(("query", "channels"), f"unknown channel(s) {', '.join(map(repr, unknown))}; "
+                f"run {info.run_id} has {', '.join(available)}", text)
+    return names
+
+
+def check_window(info: TraceInfo, start: float | None, end: float | None) -> None:
+    if start is not None and end is not None and start > end:
+        invalid(("query", "start"), f"start ({start} s) is after end ({end} s)", start)
+    if start is None and end is None:
+        return
+    if info.n_samples == 0 or info.t_first is None or info.t_last is None:
+        conflict(f"run {info.run_id} has no samples yet: no time window to cut")
+    span = f"run {info.run_id} has samples from {info.t_first} s to {info.t_last} s"
+    if start is not None and start > info.t_last:
+        invalid(("query", "start"), f"start ({start} s) is after the end of the trace: {span}",
+                start)
+    if end is not None and end < info.t_first:
+        invalid(("query", "end"), f"end ({end} s) is before the start of the trace: {span}", end)
+
+
+def _json_values(values: np.ndarray) -> list[float | None]:
+    out = values.tolist()
+    if not np.isfinite(values).all():
+        out = [v if math.isfinite(v) else None for v in out]
+    return out
+
+
+@router.get("/runs/{run_id}/trace", response_model=TraceOut,
+            summary="Time window of some channels, min/max-downsampled to at most `points`",
+            responses=AUTHED | NOT_FOUND | CONFLICT)
+def trace(
+    run_id: Id, user: Viewer, session: SessionDep,
+    channels: str | None = Query(None, description="comma-separated names (default: all)"),
+    start: Time = None, end: Time = None,
+    points: int = Query(2000, ge=2, le=100_000, description="at most this many per channel"),
+) -> JSONResponse:
+    """Works while the run runs (everything flushed so far, i.e. up to about a second ago).
+    Downsampling keeps each bucket's minimum and maximum in their order, so peaks survive."""
+    info = stored_trace(session, run_id)
+    names = parse_channels(channels, info)
+    check_window(info, start, end)
+    try:
+        data = read_trace(session, run_id, names, start, end, points)
+    except ValueError as exc:  # anything the checks above did not foresee is still bad input
+        invalid(("query",), str(exc))
+    body = {
+        "run_id": run_id,
+        "time": _json_values(data.time),
+        "channels": {name: _json_values(data.channels[name]) for name in names},
+        "units": {name: unit(name) for name in ["time", *names]},
+        "downsampled": data.downsampled,
+        "n_samples": info.n_samples,
+    }
+    # Built by hand: validating ~10⁵ floats through the response model would cost more than
+    # the query itself. The shape is TraceOut's (a test checks it against the schema).
+    return JSONResponse(body)
+
+
+@router.get(
+    "/runs/{run_id}/export",
+    summary="The run's full-rate trace as a CSV, Parquet, .mat or MF4 file",
+    responses=AUTHED | NOT_FOUND | CONFLICT | {
+        200: {"description": "the file", "content": {t: {} for t in MEDIA_TYPES.values()}}},
+    response_class=FileResponse,
+)
+def export(
+    run_id: Id, request: Request, user: Viewer, session: SessionDep,
+    format: Annotated[ExportFormat, Query(description="csv, parquet, mat or mf4")],
+) -> FileResponse:
+    run = get_run(session, run_id)
+    info = stored_trace(session, run_id)
+    if info.n_samples == 0:
+        conflict(f"run {run_id} has no samples yet")
+    version = run.profile_version
+    meta = {"run_id": run.id, "state": run.state.value, "bench": run.bench.name,
+            "profile": version.profile.name, "profile_version": version.version,
+            "n_samples": info.n_samples, "complete": info.complete}
+    handle, name = tempfile.mkstemp(prefix=f"trackbench-run{run_id}-", suffix=f".{format}")
+    os.close(handle)
+    path = Path(name)
+    try:
+        WRITERS[format](request.app.state.engine, run_id, path, meta)
+    except BaseException:
+        path.unlink(missing_ok=True)
+        raise
+    return FileResponse(path, media_type=MEDIA_TYPES[format],
+                        filename=f"run-{run_id}.{format}", background=BackgroundTask(path.unlink))

@@ -1,0 +1,176 @@
+"""The test-management server: the FastAPI app, its start-up and shut-down, and ``serve``.
+
+``create_app`` migrates the database to the newest schema, creates the first admin when there
+is no user yet (printing the one-time password), starts the scheduler (which starts one worker
+per bench) and mounts the API under ``/api``; the OpenAPI docs are at ``/docs``.
+``serve`` runs it with uvicorn; ``ServerThread`` runs it in a background thread (tests,
+benchmarks, notebooks).
+"""
+
+from __future__ import annotations
+
+import secrets
+import socket
+import sys
+import threading
+from collections.abc import AsyncIterator, Callable
+from contextlib import asynccontextmanager
+from typing import Any
+
+import uvicorn
+from fastapi import FastAPI
+from sqlalchemy import Engine, func, select
+
+from app import __version__
+from app.api import API_PREFIX, build_router
+from app.api.errors import install_error_handlers
+from app.storage import (
+    Role,
+    User,
+    create_user,
+    make_engine,
+    make_sessionmaker,
+    session_scope,
+    upgrade,
+)
+from app.storage import database_url as resolve_url
+
+ADMIN_NAME = "admin"
+
+DESCRIPTION = """Test management for a dual-side load-simulation bench for tracked vehicles.
+
+Log in with `POST /api/auth/token` (OAuth2 password form); send the token as
+`Authorization: Bearer <token>`. Roles: **viewer** reads, **operator** also runs tests, aborts,
+e-stops and keeps profiles, vehicles and soils, **admin** also keeps benches and users.
+Live frames: WebSocket `/api/runs/{id}/live?token=...&rate=HZ` (see docs/server.md).
+"""
+
+
+def bootstrap_admin(engine: Engine, login_url: str | None = None,
+                    out: Callable[[str], Any] = print) -> str | None:
+    """On a database without users, create ``admin`` with a random password and print it once.
+
+    Returns the password (None if there were users). Nothing secret is stored but its hash.
+    """
+    sessions = make_sessionmaker(engine)
+    with session_scope(sessions) as session:
+        if session.scalar(select(func.count(User.id))):
+            return None
+        password = secrets.token_urlsafe(12)
+        create_user(session, ADMIN_NAME, Role.ADMIN, password)
+    where = f" at {login_url}" if login_url else ""
+    out(f"trackbench: first start, created the user {ADMIN_NAME!r} with the password "
+        f"{password}\n  log in{where}; this password is shown only once (change it with "
+        f"PATCH {API_PREFIX}/users/{{id}}, add users with `trackbench users add`)")
+    return password
+
+
+def create_app(
+    database_url: str | None = None,
+    *,
+    scheduler: Any = None,
+    worker_address: tuple[str, int] = ("127.0.0.1", 0),
+    authkey: bytes | None = None,
+    spawn_local_workers: bool = True,
+    login_url: str | None = None,
+    migrate: bool = True,
+) -> FastAPI:
+    """The app on ``database_url`` (default: $TRACKBENCH_DATABASE, else var/trackbench.db).
+
+    ``scheduler``: a ready-made scheduler (started and stopped with the app); by default an
+    ``app.scheduler.Scheduler`` on the app's engine with ``worker_address``, ``authkey`` and
+    ``spawn_local_workers``. ``login_url`` is printed with the first admin's password.
+    """
+    url = resolve_url(database_url)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        if migrate:
+            upgrade(url)
+        engine = make_engine(url)
+        app.state.engine = engine
+        app.state.sessions = make_sessionmaker(engine)
+        bootstrap_admin(engine, login_url)
+        app.state.scheduler = scheduler or _default_scheduler(
+            engine, worker_address, authkey, spawn_local_workers)
+        app.state.scheduler.start()
+        try:
+            yield
+        finally:
+            app.state.scheduler.stop()
+            engine.dispose()
+
+    app = FastAPI(
+        title="trackbench", version=__version__, description=DESCRIPTION, lifespan=lifespan,
+        openapi_url=f"{API_PREFIX}/openapi.json", docs_url="/docs", redoc_url=None,
+    )
+    app.state.database_url = url
+    app.include_router(build_router())
+    install_error_handlers(app)
+    return app
+
+
+def _default_scheduler(engine: Engine, address: tuple[str, int], authkey: bytes | None,
+                       spawn_local_workers: bool) -> Any:
+    from app.scheduler import Scheduler
+
+    return Scheduler(engine, worker_address=address, authkey=authkey,
+                     spawn_local_workers=spawn_local_workers)
+
+
+def serve(host: str = "127.0.0.1", port: int = 8000, database_url: str | None = None,
+          **options: Any) -> None:
+    """Run the server with uvicorn until interrupted; ``options`` go to ``create_app``."""
+    shown = "localhost" if host in ("0.0.0.0", "::") else host
+    url = f"http://{shown}:{port}"
+    app = create_app(database_url, login_url=f"{url}/docs", **options)
+    print(f"trackbench {__version__}: serving on {url} (API {url}{API_PREFIX}, docs {url}/docs)",
+          file=sys.stderr, flush=True)
+    uvicorn.run(app, host=host, port=port, log_level="info", ws="websockets-sansio")
+
+
+class ServerThread:
+    """Uvicorn serving ``app`` on ``host`` and a free port, in a daemon thread.
+
+    Use as a context manager: ``with ServerThread(app) as server: httpx.get(server.url + ...)``.
+    Start-up (migrations, scheduler) has finished when ``__enter__`` returns.
+    """
+
+    def __init__(self, app: FastAPI, host: str = "127.0.0.1", port: int = 0,
+                 startup_timeout: float = 60.0) -> None:
+        self._socket = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        self._socket.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self._socket.bind((host, port))
+        self.host, self.port = self._socket.getsockname()[:2]
+        self.url = f"http://{self.host}:{self.port}"
+        config = uvicorn.Config(app, log_level="warning", ws="websockets-sansio",
+                                lifespan="on")
+        self.server = uvicorn.Server(config)
+        self._thread = threading.Thread(target=self._run, name="uvicorn", daemon=True)
+        self._timeout = startup_timeout
+
+    def _run(self) -> None:
+        self.server.run(sockets=[self._socket])
+
+    def start(self) -> ServerThread:
+        self._thread.start()
+        deadline = threading.Event()
+        for _ in range(int(self._timeout / 0.02)):
+            if self.server.started or not self._thread.is_alive():
+                break
+            deadline.wait(0.02)
+        if not self.server.started:
+            self.stop()
+            raise RuntimeError(f"the server did not start within {self._timeout} s")
+        return self
+
+    def stop(self) -> None:
+        self.server.should_exit = True
+        self._thread.join(timeout=30)
+        self._socket.close()
+
+    def __enter__(self) -> ServerThread:
+        return self.start()
+
+    def __exit__(self, *_: Any) -> None:
+        self.stop()

@@ -1,0 +1,470 @@
+"""The bench worker: the paper's real-time control computer, one process per bench.
+
+It connects to the server (``multiprocessing.connection``, authenticated with a shared key, so
+it can run on another machine), says hello with its bench name and runs one test at a time:
+the two-layer loop (core/loop.py) against the bench's drives on a ``RealTimeClock`` for a
+real-time run, else on a ``VirtualClock`` (as fast as possible). The bench's kind (BenchSpec):
+
+- ``emulated``: the in-process emulated bench (drivers/profile_bench.py), either clock;
+- ``can``: CiA 402 drives and DBC sensors on a real bus (drivers/can/), configured by the bench's
+  config JSON (CanBenchConfig's fields: interface, channel, bitrate, node ids, ...);
+- ``emulated-can``: the same CAN bench against emulated nodes on python-can's virtual bus
+  (drivers/can/loop.py), for demos and CI.
+
+A CAN bench runs in real time only (a run asked for as fast as possible runs in real time, and
+an event says so). The kind and config come from the server — the welcome's info or a start's
+options, ``{"kind": ..., "config": {...}}`` — or, for a server that sends neither, from the
+worker's command line (``--kind``, ``--config``); the default is ``emulated``.
+
+Protocol (pickled tuples):
+
+- worker → server: ``("hello", bench, info)`` (info: pid, host and the kind it was started
+  with); ``("heartbeat",)`` after a second with nothing
+  else to send; per run ``("started", run_id, t0)`` (t0: ``time.time()`` at loop time 0 of a
+  real-time run, else None), ``("frames", run_id, rows)`` every ``frame_interval`` s of loop
+  time (rows in ``CHANNEL_NAMES`` order), ``("event", run_id, time, kind, message)``, and
+  ``("done", run_id, status, metrics_or_None)`` (a real-time run's lateness, RealTimeClock's
+  ``as_metrics()``, and on a CAN bench the ``can_*`` counters of drivers/can/loop.can_metrics).
+- server → worker: ``("start", run_id, profile_dict, realtime[, options])`` (options:
+  ``{"frame_interval": s, "bench": {"kind": ..., "config": {...}}}``, each optional),
+  ``("abort", run_id, user)``, ``("estop", user)``, ``("shutdown",)``. The server answers the
+  hello with ``("welcome", info)`` (info: ``{"bench": name}``, optionally ``"kind"`` and
+  ``"config"``) or ``("reject", reason)``.
+
+Two threads keep the loop away from the network: a reader sets what the loop's
+``stop_request`` returns (polled every upper step, 10 ms), a sender pickles and sends what the
+loop queues (the loop never waits on a socket). If the connection breaks, the running test is
+stopped (the bench ramps its torque down) and the worker exits.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import queue
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import ExitStack, contextmanager
+from dataclasses import dataclass, field, replace
+from multiprocessing.connection import Client, Connection
+from pathlib import Path
+from typing import Any
+
+from core.bench_interface import Bench, Clock, VirtualClock
+from core.loop import Event, run_loop
+from core.profiles import TestProfile, preset, profile_from_dict
+from core.realtime_clock import RealTimeClock
+from drivers.can import CanBench, CanBenchConfig
+from drivers.can.loop import can_bench_for, can_metrics, config_from_dict, loop_config
+from drivers.profile_bench import bench_disturbances, emulated_bench_for
+
+logger = logging.getLogger(__name__)
+
+WORKER_KEY_ENV = "TRACKBENCH_WORKER_KEY"
+FRAME_INTERVAL = 0.05  # s of loop time per frames message
+HEARTBEAT_INTERVAL = 1.0  # s without anything to send before a heartbeat
+CONNECT_TIMEOUT = 30.0  # s to keep retrying a refused connection (the server starting up)
+HELLO_TIMEOUT = 10.0  # s to wait for the server's answer to the hello
+BENCH_KINDS = ("emulated", "can", "emulated-can")
+CAN_KINDS = ("can", "emulated-can")
+
+
+@dataclass(frozen=True)
+class BenchSpec:
+    """The bench a worker drives: its ``kind`` (BENCH_KINDS) and ``config`` (the bench's config
+    JSON: CanBenchConfig's fields for a CAN kind, nothing for ``emulated``). ValueError naming
+    the problem for a bad one."""
+
+    kind: str = "emulated"
+    config: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.kind not in BENCH_KINDS:
+            raise ValueError(f"bench kind: must be one of {', '.join(BENCH_KINDS)}, "
+                             f"got {self.kind!r}")
+        if not isinstance(self.config, Mapping):
+            raise ValueError(f"bench config: must be a JSON object, got "
+                             f"{type(self.config).__name__}")
+        if self.kind == "emulated" and self.config:
+            raise ValueError(f"bench config: the emulated bench takes none, got "
+                             f"{', '.join(map(repr, self.config))}")
+        if self.kind == "emulated-can" and self.config.get("interface", "virtual") != "virtual":
+            raise ValueError(f"bench config: interface of an emulated-can bench must be "
+                             f"'virtual', got {self.config['interface']!r}")
+        if self.kind in CAN_KINDS:
+            self.can_config()  # fail now, not when a run starts
+
+    def can_config(self, loop_rate: float | None = None) -> CanBenchConfig:
+        """The CanBenchConfig of a CAN kind (emulated-can: the virtual bus, a fresh channel
+        unless the config names one)."""
+        defaults = {"interface": "virtual", "channel": ""} if self.kind == "emulated-can" else {}
+        config = config_from_dict({**defaults, **self.config})
+        return config if loop_rate is None else replace(config, loop_rate=loop_rate)
+
+    @classmethod
+    def from_info(cls, info: object, default: BenchSpec | None = None) -> BenchSpec:
+        """The spec a server sent (``{"kind": ..., "config": {...}}``), else ``default``."""
+        if isinstance(info, Mapping) and info.get("kind") is not None:
+            return cls(info["kind"], info.get("config") or {})
+        return default if default is not None else cls()
+
+
+def parse_address(text: str) -> tuple[str, int]:
+    """``HOST:PORT`` as a (host, port) tuple; ValueError naming the problem."""
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ValueError(f"--connect: expected HOST:PORT, got {text!r}")
+    return host.strip("[]"), int(port)
+
+
+class _Worker:
+    """One connection's worth of worker: the reader and sender threads and the run loop."""
+
+    def __init__(self, conn: Connection, bench_name: str, bench: BenchSpec | None = None,
+                 ) -> None:
+        self.conn = conn
+        self.bench_name = bench_name
+        self.bench = bench or BenchSpec()
+        self.commands: queue.Queue[tuple | None] = queue.Queue()
+        self.outbox: queue.Queue[tuple | None] = queue.Queue()
+        self.lost = threading.Event()
+        self.shutdown = False
+        self._lock = threading.Lock()
+        self._starts = 0  # start commands received so far (each run's sequence number)
+        self._estop: tuple[int, str] | None = None  # (runs it stops: seq <= this, reason)
+        self._aborts: dict[int, str] = {}  # run id -> reason
+
+    # threads
+
+    def read_commands(self) -> None:
+        while True:
+            try:
+                message = self.conn.recv()
+            except (EOFError, OSError) as exc:
+                self._lose(f"connection to the server closed ({type(exc).__name__})")
+                return
+            if not self._command(message):
+                return
+
+    def _command(self, message: tuple) -> bool:
+        kind = message[0] if isinstance(message, tuple) and message else None
+        with self._lock:
+            if kind == "start":
+                self._starts += 1
+                self.commands.put((self._starts, *message[1:]))
+            elif kind == "abort":
+                self._aborts[message[1]] = f"abort: by {message[2]}"
+            elif kind == "estop":
+                self._estop = (self._starts, f"estop: by {message[1]}")
+            elif kind == "shutdown":
+                self.shutdown = True
+                self._estop = (self._starts, "abort: worker shutting down")
+                self.commands.put(None)
+                return False
+            else:
+                logger.warning("ignoring an unknown command %r", kind)
+        return True
+
+    def send_messages(self) -> None:
+        while True:
+            try:
+                message = self.outbox.get(timeout=HEARTBEAT_INTERVAL)
+            except queue.Empty:
+                message = ("heartbeat",)
+            if message is None:
+                return
+            try:
+                self.conn.send(message)
+            except (OSError, ValueError) as exc:
+                self._lose(f"sending to the server failed ({type(exc).__name__}: {exc})")
+                return
+
+    def _lose(self, reason: str) -> None:
+        if not self.lost.is_set():
+            if not self.shutdown:
+                logger.error("%s", reason)
+            self.lost.set()
+            self.commands.put(None)
+
+    def send(self, message: tuple) -> None:
+        if not self.lost.is_set():
+            self.outbox.put(message)
+
+    def stop_request(self, seq: int, run_id: int) -> Callable[[], str | None]:
+        def why() -> str | None:
+            if self.lost.is_set():
+                return "abort: connection to the server lost"
+            estop = self._estop
+            if estop is not None and seq <= estop[0]:
+                return estop[1]
+            return self._aborts.get(run_id)
+
+        return why
+
+    # runs
+
+    def serve(self) -> int:
+        threads = [threading.Thread(target=self.read_commands, name="worker-reader", daemon=True),
+                   threading.Thread(target=self.send_messages, name="worker-sender", daemon=True)]
+        for thread in threads:
+            thread.start()
+        while True:
+            command = self.commands.get()
+            if command is None:
+                break
+            self.execute(*command)
+        self.outbox.put(None)
+        threads[1].join(timeout=5.0)
+        return 0 if self.shutdown else 1
+
+    def execute(self, seq: int, run_id: int, spec: dict, realtime: bool,
+                options: dict | None = None) -> None:
+        options = options or {}
+        try:
+            profile = profile_from_dict(spec)
+        except ValueError as exc:
+            self.send(("event", run_id, 0.0, "fault", f"invalid profile: {exc}"))
+            self.send(("done", run_id, "failed", None))
+            return
+        try:
+            bench = BenchSpec.from_info(options.get("bench"), self.bench)
+        except ValueError as exc:
+            self.send(("event", run_id, 0.0, "fault", f"invalid bench configuration: {exc}"))
+            self.send(("done", run_id, "failed", None))
+            return
+        frame_interval = float(options.get("frame_interval", FRAME_INTERVAL))
+        status, lateness = run_test(
+            profile, realtime, self.send_for(run_id), self.stop_request(seq, run_id),
+            frame_interval=frame_interval, bench=bench,
+        )
+        self.send(("done", run_id, status, lateness))
+        with self._lock:
+            self._aborts.pop(run_id, None)
+
+    def send_for(self, run_id: int) -> Callable[[tuple], None]:
+        def send(message: tuple) -> None:
+            self.send((message[0], run_id, *message[1:]))
+
+        return send
+
+
+class _RealTimeRun:
+    """The clock of a real-time run, for the loop, the emulated plant and the CAN bench alike.
+
+    The ``RealTimeClock``'s run (time 0, GC out of the cycle, real-time scheduling) starts at
+    the loop's first wait, so setting up the bench and the loop is not counted as lateness;
+    until then the clock reads time 0 (an emulated plant waits at its start state).
+    """
+
+    def __init__(self, period: float, on_start: Callable[[float], None]) -> None:
+        self.clock = RealTimeClock(period=period)
+        self.on_start = on_start
+        self.started = False
+
+    def now(self) -> float:
+        return self.clock.now() if self.started else 0.0
+
+    def wait_until(self, t: float) -> None:
+        if not self.started:
+            self.clock.start_run(reset_time=True)
+            self.started = True
+            self.on_start(time.time() - self.clock.now())
+        self.clock.wait_until(t)
+
+    def end(self) -> dict[str, Any] | None:
+        return self.clock.end_run().as_metrics() if self.started else None
+
+
+def run_test(
+    profile: TestProfile,
+    realtime: bool,
+    send: Callable[[tuple], None],
+    stop_request: Callable[[], str | None] | None = None,
+    *,
+    frame_interval: float = FRAME_INTERVAL,
+    bench: BenchSpec | None = None,
+) -> tuple[str, dict[str, Any] | None]:
+    """Run ``profile`` on a fresh ``bench`` (default: emulated); return (status, metrics or
+    None): a real-time run's lateness, and on a CAN bench its ``can_*`` counters.
+
+    ``send`` gets ``("started", t0)``, ``("frames", rows)`` and ``("event", time, kind,
+    message)`` tuples as they happen (the run id is the caller's to add).
+    """
+    spec = bench or BenchSpec()
+    dt = profile.control.lower_period
+    block_steps = max(1, round(frame_interval / dt))
+    notes = _bench_notes(spec, profile, realtime)
+    clock: _RealTimeRun | VirtualClock
+    if realtime or spec.kind in CAN_KINDS:
+        clock = _RealTimeRun(dt, lambda t0: send(("started", t0)))
+    else:
+        clock = VirtualClock()
+        send(("started", None))
+    for note in notes:
+        send(("event", 0.0, "start", note))
+
+    def event(e: Event) -> None:
+        send(("event", e.time, e.kind, e.message))
+
+    metrics: dict[str, Any] = {}
+    try:
+        with ExitStack() as stack:
+            try:
+                device = stack.enter_context(open_bench(spec, profile, clock))
+            except Exception as exc:
+                logger.exception("could not set up the %s bench", spec.kind)
+                send(("event", 0.0, "fault", f"bench setup failed: {type(exc).__name__}: {exc}"))
+                return "failed", None
+            try:
+                result = run_loop(
+                    profile, device, clock, stop_request=stop_request,
+                    on_block=lambda rows: send(("frames", rows)), block_steps=block_steps,
+                    on_event=event, keep_trace=False,
+                )  # fmt: skip
+                status = result.status
+            except Exception:  # run_loop stopped the bench and sent a fault event already
+                logger.exception("run failed")
+                status = "failed"
+            if isinstance(device, CanBench):
+                metrics = can_metrics(device)
+    finally:
+        lateness = clock.end() if isinstance(clock, _RealTimeRun) else None
+    return status, None if lateness is None else {**lateness, **metrics}
+
+
+def _bench_notes(spec: BenchSpec, profile: TestProfile, realtime: bool) -> list[str]:
+    """What the operator should know about this bench and run before it starts."""
+    notes = []
+    if spec.kind in CAN_KINDS and not realtime:
+        notes.append(f"{spec.kind} bench: runs in real time only, not as fast as possible")
+    if spec.kind == "can" and bench_disturbances(profile):
+        notes.append("can bench: the profile's torque pulses and sensor biases are emulator "
+                     "disturbances and are not applied on a real bench")
+    return notes
+
+
+@contextmanager
+def open_bench(spec: BenchSpec, profile: TestProfile, clock: Clock) -> Iterator[Bench]:
+    """The bench of ``spec`` set up for ``profile`` on ``clock``; closed (CAN) on exit."""
+    if spec.kind == "emulated":
+        yield emulated_bench_for(profile, clock)
+    elif spec.kind == "can":
+        with CanBench(loop_config(profile, spec.can_config()), clock) as bench:
+            yield bench
+    else:
+        with can_bench_for(profile, clock, spec.can_config()) as (bench, _):
+            yield bench
+
+
+def warm_up() -> None:
+    """A 50 ms run in virtual time: numba's cache load and first-call costs before a real run."""
+    profile = preset("straight").replace(
+        duration=0.05, segments=[{"start": 0.0, "end": 0.05, "speed": 5.0}], stable_phase=None
+    )
+    clock = VirtualClock()
+    run_loop(profile, emulated_bench_for(profile, clock), clock, keep_trace=False)
+
+
+def connect(address: tuple[str, int], authkey: bytes, timeout: float) -> Connection:
+    """Connect, retrying a refused connection for ``timeout`` s (the server may be starting)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return Client(address, authkey=authkey)
+        except (ConnectionRefusedError, FileNotFoundError):
+            if time.monotonic() >= deadline:
+                raise
+            time.sleep(0.5)
+
+
+def main(
+    bench_name: str,
+    address: tuple[str, int],
+    authkey: bytes,
+    *,
+    connect_timeout: float = CONNECT_TIMEOUT,
+    bench: BenchSpec | None = None,
+) -> int:
+    """Serve ``bench_name`` for the server at ``address`` until it says shutdown (exit 0) or
+    the connection is lost (1); 2 if it cannot connect or is rejected. The worker warms up
+    first, so that it is ready for a run when it says hello. ``bench`` is the bench's kind
+    and config if the server's welcome does not say (default: emulated)."""
+    warm_up()
+    try:
+        conn = connect(address, authkey, connect_timeout)
+    except OSError as exc:
+        logger.error("cannot connect to %s:%d: %s", *address, exc)
+        return 2
+    except Exception as exc:  # multiprocessing.AuthenticationError: a wrong key
+        logger.error("server at %s:%d refused the connection: %s", *address, exc)
+        return 2
+    with conn:
+        conn.send(("hello", bench_name, {"pid": os.getpid(), "host": os.uname().nodename,
+                                         "kind": (bench or BenchSpec()).kind}))
+        try:
+            reply = conn.recv() if conn.poll(HELLO_TIMEOUT) else ("no answer to the hello",)
+        except (EOFError, OSError) as exc:
+            reply = (f"connection closed ({type(exc).__name__})",)
+        if reply[0] != "welcome":
+            logger.error("server did not take bench %r: %s", bench_name, reply)
+            return 2
+        try:
+            spec = BenchSpec.from_info(reply[1] if len(reply) > 1 else None, bench)
+        except ValueError as exc:  # each run then fails with this reason
+            logger.error("bench %r: the server's bench configuration is invalid: %s",
+                         bench_name, exc)
+            spec = bench
+        worker = _Worker(conn, bench_name, spec)
+        logger.info("bench %r (%s): connected to %s:%d", bench_name,
+                    (spec or BenchSpec()).kind, *address)
+        return worker.serve()
+
+
+def bench_spec_from_args(kind: str | None, config: str | None) -> BenchSpec | None:
+    """``--kind`` and ``--config`` (JSON text or ``@FILE``) as a BenchSpec; None if neither."""
+    if kind is None and config is None:
+        return None
+    data: Any = {}
+    if config is not None:
+        text = config
+        if config.startswith("@"):
+            try:
+                text = Path(config[1:]).read_text()
+            except OSError as exc:
+                raise ValueError(f"--config: cannot read {config[1:]}: {exc}") from exc
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"--config: not valid JSON ({exc})") from exc
+    return BenchSpec(kind or "emulated", data)
+
+
+def cli(argv: Sequence[str] | None = None) -> int:
+    """``python -m app.worker --bench NAME --connect HOST:PORT``; the key from the env."""
+    parser = argparse.ArgumentParser(prog="app.worker", description=__doc__.splitlines()[0])
+    parser.add_argument("--bench", required=True, help="the bench this worker drives")
+    parser.add_argument("--connect", required=True, help="the server's worker port, HOST:PORT")
+    parser.add_argument("--kind", choices=BENCH_KINDS,
+                        help="the bench's kind if the server does not say (default emulated)")
+    parser.add_argument("--config", default=None,
+                        help="the bench's config: a JSON object, or @FILE holding one")
+    args = parser.parse_args(argv)
+    key = os.environ.get(WORKER_KEY_ENV)
+    if not key:
+        parser.error(f"the environment variable {WORKER_KEY_ENV} (the shared key) is not set")
+    try:
+        address = parse_address(args.connect)
+        bench = bench_spec_from_args(args.kind, args.config)
+    except ValueError as exc:
+        parser.error(str(exc))
+    logging.basicConfig(level=logging.INFO,
+                        format=f"worker {args.bench}: %(levelname)s %(message)s")
+    return main(args.bench, address, key.encode(), bench=bench)
+
+
+if __name__ == "__main__":
+    sys.exit(cli())

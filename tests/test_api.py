@@ -1,0 +1,646 @@
+"""The REST API over real HTTP (uvicorn in a thread), with the real scheduler but no workers.
+
+Without a worker no run starts by itself, so every state here is set by the API or by hand in
+the database. Runs with real workers are in tests/test_e2e.py and tests/test_client.py.
+Every refused request is checked to leave every table's row count unchanged.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import httpx
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import scipy.io
+from sqlalchemy import Engine, func, select
+
+from app.api.campaigns import MAX_RUNS, SweepError, point_profiles, set_path, sweep_points
+from app.scheduler import TRACE_CHANNELS
+from app.server import ServerThread, create_app
+from app.storage import (
+    Base,
+    Bench,
+    Run,
+    TraceWriter,
+    User,
+    create_user,
+    make_engine,
+    make_sessionmaker,
+    read_full_trace,
+    session_scope,
+    transition,
+    upgrade,
+)
+from core.profiles import preset, preset_names
+
+PASSWORD = "correct horse"
+ROLES = ("viewer", "operator", "admin")
+
+
+def short_spec(name: str = "short", duration: float = 2.0, speed: float = 2.0) -> dict:
+    spec = preset("straight").to_dict()
+    half = duration / 2
+    spec.update(name=name, duration=duration, stable_phase=None,
+                segments=[{"start": 0.0, "end": half, "speed": speed},
+                          {"start": half, "end": duration, "speed": speed}])
+    return spec
+
+
+def row_counts(engine: Engine) -> dict[str, int]:
+    with engine.connect() as conn:
+        return {t.name: conn.scalar(select(func.count()).select_from(t))
+                for t in Base.metadata.sorted_tables}
+
+
+@dataclass
+class Api:
+    http: httpx.Client
+    engine: Engine
+    tokens: dict[str, str]
+
+    def headers(self, role: str | None) -> dict[str, str]:
+        return {"Authorization": f"Bearer {self.tokens[role]}"} if role else {}
+
+    def call(self, method: str, path: str, role: str | None = "admin", **kw: Any) -> httpx.Response:
+        return self.http.request(method, path, headers=self.headers(role), **kw)
+
+    def ok(self, method: str, path: str, role: str = "admin", **kw: Any) -> Any:
+        answer = self.call(method, path, role, **kw)
+        assert answer.is_success, (answer.status_code, answer.text)
+        return answer.json() if answer.content else None
+
+    def refused(self, method: str, path: str, status: int, match: str, *,
+                loc: tuple | None = None, role: str | None = "admin", **kw: Any) -> Any:
+        """Assert the request is refused with ``status``, a message containing ``match``
+        (and for a 422 an error at ``loc``), and that no table changed."""
+        before = row_counts(self.engine)
+        answer = self.call(method, path, role, **kw)
+        assert answer.status_code == status, answer.text
+        detail = answer.json()["detail"]
+        if status == 422:
+            assert isinstance(detail, list) and detail, detail
+            if loc is not None:
+                assert any(tuple(e["loc"]) == loc for e in detail), detail
+            assert any(match in e["msg"] for e in detail), detail
+        else:
+            assert isinstance(detail, str) and match in detail, detail
+        assert row_counts(self.engine) == before
+        return detail
+
+
+@pytest.fixture(scope="module")
+def api(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Api]:
+    url = f"sqlite:///{tmp_path_factory.mktemp('api')}/api.db"
+    upgrade(url)
+    engine = make_engine(url)
+    with session_scope(make_sessionmaker(engine)) as session:
+        for role in ROLES:
+            create_user(session, role, role, PASSWORD)
+    app = create_app(url, spawn_local_workers=False)
+    with ServerThread(app) as server, httpx.Client(base_url=server.url, timeout=30) as http:
+        tokens = {}
+        for role in ROLES:
+            answer = http.post("/api/auth/token", data={"username": role, "password": PASSWORD})
+            tokens[role] = answer.json()["access_token"]
+        yield Api(http, engine, tokens)
+    engine.dispose()
+
+
+def finished_run_with_trace(api: Api, seconds: float = 5.0, spike: float = 1e4) -> int:
+    """A completed run whose trace was written by hand: sines, and one spike in speed_l."""
+    sessions = make_sessionmaker(api.engine)
+    version_id = api.ok("POST", "/api/runs", "operator",
+                        json={"preset": "straight", "hold": True})["id"]
+    n = int(seconds * 1000)
+    t = np.arange(n) / 1000.0
+    values = {name: np.sin(t * (i + 1)) for i, name in enumerate(TRACE_CHANNELS)}
+    values["speed_l"][n // 3] = spike
+    with session_scope(sessions) as session:
+        run = session.get(Run, version_id)
+        transition(run, "running")
+    with TraceWriter(api.engine, version_id, TRACE_CHANNELS) as writer:
+        for i in range(0, n, 100):
+            writer.append(t[i:i + 100], {k: v[i:i + 100] for k, v in values.items()})
+    with session_scope(sessions) as session:
+        run = session.get(Run, version_id)
+        run.metrics = {"passed": True, "sync_deviation_max": 0.1}
+        run.passed = True
+        transition(run, "completed")
+    return version_id
+
+
+# --- auth and roles -------------------------------------------------------------------------------
+
+# Each operation with the least role it needs (None: public). A test checks this covers every
+# route the app has, so a new route cannot skip its role check unnoticed.
+ROUTES: dict[tuple[str, str], str | None] = {
+    ("GET", "/api/health"): None,
+    ("POST", "/api/auth/token"): None,
+    ("POST", "/api/auth/revoke"): "viewer",
+    ("GET", "/api/auth/me"): "viewer",
+    ("GET", "/api/users"): "admin",
+    ("POST", "/api/users"): "admin",
+    ("PATCH", "/api/users/{user_id}"): "admin",
+    ("GET", "/api/presets"): "viewer",
+    ("GET", "/api/profiles"): "viewer",
+    ("POST", "/api/profiles"): "operator",
+    ("GET", "/api/profiles/{profile_id}"): "viewer",
+    ("POST", "/api/profiles/{profile_id}/versions"): "operator",
+    ("GET", "/api/profiles/{profile_id}/versions/{version}"): "viewer",
+    ("POST", "/api/profiles/preview"): "viewer",
+    ("GET", "/api/vehicles"): "viewer",
+    ("POST", "/api/vehicles"): "operator",
+    ("GET", "/api/vehicles/{item_id}"): "viewer",
+    ("PUT", "/api/vehicles/{item_id}"): "operator",
+    ("DELETE", "/api/vehicles/{item_id}"): "operator",
+    ("GET", "/api/soils"): "viewer",
+    ("POST", "/api/soils"): "operator",
+    ("GET", "/api/soils/{item_id}"): "viewer",
+    ("PUT", "/api/soils/{item_id}"): "operator",
+    ("DELETE", "/api/soils/{item_id}"): "operator",
+    ("GET", "/api/benches"): "viewer",
+    ("POST", "/api/benches"): "admin",
+    ("GET", "/api/benches/{name}"): "viewer",
+    ("PATCH", "/api/benches/{name}"): "admin",
+    ("DELETE", "/api/benches/{name}"): "admin",
+    ("POST", "/api/benches/{name}/estop"): "operator",
+    ("POST", "/api/benches/{name}/reset"): "operator",
+    ("GET", "/api/benches/{name}/events"): "viewer",
+    ("POST", "/api/runs"): "operator",
+    ("GET", "/api/runs"): "viewer",
+    ("GET", "/api/runs/{run_id}"): "viewer",
+    ("POST", "/api/runs/{run_id}/start"): "operator",
+    ("POST", "/api/runs/{run_id}/abort"): "operator",
+    ("GET", "/api/runs/{run_id}/events"): "viewer",
+    ("GET", "/api/runs/{run_id}/metrics"): "viewer",
+    ("GET", "/api/runs/{run_id}/trace"): "viewer",
+    ("GET", "/api/runs/{run_id}/export"): "viewer",
+    ("POST", "/api/campaigns"): "operator",
+    ("GET", "/api/campaigns"): "viewer",
+    ("GET", "/api/campaigns/{campaign_id}"): "viewer",
+}
+# Path parameters that exist nowhere: an allowed role then gets 404 (or 422 for a missing
+# body), never a change, which proves it got past the role check.
+UNKNOWN = {"user_id": "999999", "profile_id": "999999", "version": "999", "item_id": "999999",
+           "name": "no-such-bench", "run_id": "999999", "campaign_id": "999999"}
+
+
+def concrete(path: str) -> str:
+    for key, value in UNKNOWN.items():
+        path = path.replace("{" + key + "}", value)
+    return path
+
+
+def test_role_table_covers_every_route(api: Api) -> None:
+    schema = api.http.get("/api/openapi.json").json()
+    operations = {(method.upper(), path) for path, item in schema["paths"].items()
+                  for method in item}
+    assert operations == set(ROUTES)
+
+
+@pytest.mark.parametrize(("method", "path", "needed"),
+                         [(m, p, r) for (m, p), r in ROUTES.items() if r])
+def test_every_role_boundary(api: Api, method: str, path: str, needed: str) -> None:
+    """No token and a bad token: 401; a lesser role: 403; the role needed gets past."""
+    before = row_counts(api.engine)
+    missing = api.http.request(method, concrete(path))
+    assert missing.status_code == 401
+    assert "not authenticated" in missing.json()["detail"]
+    assert missing.headers["www-authenticate"] == "Bearer"
+    bad = api.http.request(method, concrete(path), headers={"Authorization": "Bearer nope"})
+    assert bad.status_code == 401
+    assert "invalid token" in bad.json()["detail"]
+    for role in ROLES:
+        if path.endswith("/revoke"):
+            break  # it would revoke the role's token: see the log-in test
+        answer = api.call(method, concrete(path), role)
+        if ROLES.index(role) < ROLES.index(needed):
+            assert answer.status_code == 403, (role, answer.text)
+            assert f"needs the {needed} role" in answer.json()["detail"]
+        else:
+            assert answer.status_code in (200, 404, 422), (role, answer.text)
+    assert row_counts(api.engine) == before
+
+
+def test_login_logout_and_deactivated_users(api: Api) -> None:
+    api.refused("POST", "/api/auth/token", 401, "incorrect username or password", role=None,
+                data={"username": "viewer", "password": "wrong"})
+    api.refused("POST", "/api/auth/token", 401, "incorrect", role=None,
+                data={"username": "nobody", "password": PASSWORD})
+    api.refused("POST", "/api/auth/token", 422, "Field required", role=None,
+                data={"username": "viewer"}, loc=("body", "password"))
+    token = api.http.post("/api/auth/token",
+                          data={"username": "viewer", "password": PASSWORD}).json()
+    assert token["token_type"] == "bearer"
+    headers = {"Authorization": f"Bearer {token['access_token']}"}
+    assert api.http.get("/api/auth/me", headers=headers).json()["role"] == "viewer"
+    assert api.http.post("/api/auth/revoke", headers=headers).status_code == 204
+    assert api.http.get("/api/auth/me", headers=headers).status_code == 401
+
+    new = api.ok("POST", "/api/users", json={"name": "temp", "role": "viewer",
+                                             "password": PASSWORD})
+    login = api.http.post("/api/auth/token", data={"username": "temp", "password": PASSWORD})
+    temp = {"Authorization": f"Bearer {login.json()['access_token']}"}
+    assert api.http.get("/api/presets", headers=temp).status_code == 200
+    api.ok("PATCH", f"/api/users/{new['id']}", json={"active": False})
+    assert api.http.get("/api/presets", headers=temp).status_code == 401
+    api.ok("PATCH", f"/api/users/{new['id']}", json={"active": True, "role": "operator"})
+    assert api.http.get("/api/auth/me", headers=temp).json()["role"] == "operator"
+
+
+def test_user_admin_refusals(api: Api) -> None:
+    api.refused("POST", "/api/users", 422, "already exists", loc=("body", "name"),
+                json={"name": "viewer", "role": "viewer", "password": PASSWORD})
+    api.refused("POST", "/api/users", 422, "at least 8 characters", loc=("body", "password"),
+                json={"name": "x", "role": "viewer", "password": "short"})
+    api.refused("POST", "/api/users", 422, "Input should be", loc=("body", "role"),
+                json={"name": "x", "role": "root", "password": PASSWORD})
+    with make_sessionmaker(api.engine)() as session:
+        admin_id = session.scalar(select(User.id).where(User.name == "admin"))
+    api.refused("PATCH", f"/api/users/{admin_id}", 422, "cannot demote or deactivate yourself",
+                json={"role": "viewer"})
+    api.refused("PATCH", "/api/users/999999", 404, "user 999999 not found", json={})
+
+
+# --- health, OpenAPI ---------------------------------------------------------------------------
+
+
+def test_health_needs_no_token(api: Api) -> None:
+    health = api.http.get("/api/health").json()
+    assert health["status"] == "ok"
+    assert health["database_revision"] is not None
+    assert health["benches"] == {"emulated": "offline"}  # the scheduler made it; no worker
+
+
+def test_openapi_documents_every_operation(api: Api) -> None:
+    schema = api.http.get("/api/openapi.json").json()
+    for path, item in schema["paths"].items():
+        assert path.startswith("/api/")
+        for method, operation in item.items():
+            assert operation.get("summary"), (method, path)
+            success = [c for c in operation["responses"] if c.startswith("2")]
+            assert success, (method, path)
+            if ROUTES[(method.upper(), path)]:
+                assert {"401", "403"} <= set(operation["responses"]), (method, path)
+    assert "OAuth2PasswordBearer" in schema["components"]["securitySchemes"]
+
+
+# --- profiles -------------------------------------------------------------------------------------
+
+
+def test_presets_and_profile_versions(api: Api) -> None:
+    presets = api.ok("GET", "/api/presets", "viewer")
+    assert [p["name"] for p in presets] == list(preset_names())
+    spec = short_spec("versioned")
+    created = api.ok("POST", "/api/profiles", "operator", json={"spec": spec})
+    assert created["name"] == "versioned" and created["versions"] == [1]
+    pid = created["id"]
+    same = api.ok("POST", f"/api/profiles/{pid}/versions", "operator", json={"spec": spec})
+    assert same["version"] == 1  # identical content is not stored twice
+    changed = api.ok("POST", f"/api/profiles/{pid}/versions", "operator",
+                     json={"spec": {**spec, "duration": 3.0, "segments": [
+                         {"start": 0, "end": 3, "speed": 2.0}]}})
+    assert changed["version"] == 2
+    assert api.ok("GET", f"/api/profiles/{pid}")["versions"] == [1, 2]
+    assert api.ok("GET", f"/api/profiles/{pid}/versions/1")["spec"]["duration"] == 2.0
+    run = api.ok("POST", "/api/runs", "operator",
+                 json={"profile_id": pid, "version": 1, "hold": True})
+    assert (run["profile_version"], run["hold"], run["state"]) == (1, True, "queued")
+    assert api.ok("GET", "/api/profiles", params={"name": "versioned"})[0]["id"] == pid
+    copied = api.ok("POST", "/api/profiles", "operator",
+                    json={"preset": "ramp-steering", "name": "my ramp"})
+    assert copied["latest"]["spec"] == preset("ramp-steering").to_dict()
+
+
+def test_profile_refusals(api: Api) -> None:
+    bad = {**short_spec("bad"), "duration": -1.0}
+    api.refused("POST", "/api/profiles", 422, "greater than 0", loc=("body", "spec", "duration"),
+                role="operator", json={"spec": bad})
+    broken = short_spec("broken")
+    broken["segments"][1]["end"] = 0.5
+    api.refused("POST", "/api/profiles", 422, "must be after start",
+                loc=("body", "spec", "segments", 1, "end"), role="operator",
+                json={"spec": broken})
+    api.refused("POST", "/api/profiles", 422, "give exactly one of spec, preset",
+                role="operator", json={"spec": short_spec(), "preset": "straight"})
+    api.refused("POST", "/api/profiles", 422, "kept for presets", role="operator",
+                json={"preset": "straight", "name": "preset:straight"})
+    api.ok("POST", "/api/profiles", "operator", json={"spec": short_spec("taken")})
+    api.refused("POST", "/api/profiles", 422, "already exists", loc=("body", "name"),
+                role="operator", json={"spec": short_spec("taken")})
+    api.refused("POST", "/api/profiles", 422, "unknown preset 'nope'", role="operator",
+                loc=("body", "preset"), json={"preset": "nope"})
+    api.refused("GET", "/api/profiles/999999", 404, "profile 999999 not found")
+    api.refused("POST", "/api/profiles/999999/versions", 404, "profile 999999 not found",
+                role="operator", json={"spec": short_spec()})
+
+
+def test_preview_follows_the_model(api: Api) -> None:
+    spec = short_spec("turn", duration=10.0, speed=5.0)
+    spec["segments"] = [
+        {"start": 0, "end": 5, "speed": 5.0, "curvature": 0.02, "slope_deg": 10,
+         "heading_mode": "follow-yaw"},
+        {"start": 5, "end": 10, "speed": 5.0, "steering_wheel_angle_deg": 0.0,
+         "heading_deg": 0.0},
+    ]
+    preview = api.ok("POST", "/api/profiles/preview", "viewer", json={"spec": spec, "points": 11})
+    t = np.array(preview["time"])
+    assert t[0] == 0 and t[-1] == 10 and len(t) == 11
+    speed = np.array(preview["speed"])
+    np.testing.assert_allclose(speed, np.minimum(t, 5.0) * 1.0)  # ramp 0 → 5 m/s over 5 s
+    first = t < 5
+    np.testing.assert_allclose(np.array(preview["curvature"])[first], 0.02)
+    np.testing.assert_allclose(np.array(preview["yaw_rate"])[first], 0.02 * speed[first])
+    assert np.array(preview["curvature"])[~first].tolist() == [0.0] * 6  # wheel centred
+    # the circular ramp's heading turns by the integrated yaw: ∫ 0.02 v dt over [0, 4] ≈ 0.16
+    assert math.isclose(preview["heading"][4], 0.02 * 0.5 * 4 * 4, rel_tol=0.15)
+    np.testing.assert_allclose(np.array(preview["slope"])[first], math.radians(10))
+    stored = api.ok("POST", "/api/profiles/preview", json={"preset": "straight", "points": 2})
+    assert stored["time"] == [0.0, preset("straight").duration]
+    api.refused("POST", "/api/profiles/preview", 422, "give exactly one of", json={})
+    api.refused("POST", "/api/profiles/preview", 422, "less than or equal to 20000",
+                loc=("body", "points"), json={"preset": "straight", "points": 10**6})
+
+
+# --- library --------------------------------------------------------------------------------------
+
+
+def test_vehicle_and_soil_library(api: Api) -> None:
+    vehicle = preset("straight").vehicle.model_dump(mode="json")
+    made = api.ok("POST", "/api/vehicles", "operator",
+                  json={"name": "38 t", "params": vehicle})
+    assert made["params"] == vehicle
+    api.refused("POST", "/api/vehicles", 422, "greater than 0",
+                loc=("body", "params", "mass"), role="operator",
+                json={"name": "bad", "params": {**vehicle, "mass": -5}})
+    api.refused("POST", "/api/vehicles", 422, "already exists", role="operator",
+                json={"name": "38 t", "params": vehicle})
+    changed = api.ok("PUT", f"/api/vehicles/{made['id']}", "operator",
+                     json={"name": "38 t", "description": "paper", "params": vehicle})
+    assert changed["description"] == "paper"
+    assert api.ok("GET", "/api/vehicles", "viewer")[0]["name"] == "38 t"
+    api.ok("DELETE", f"/api/vehicles/{made['id']}", "operator")
+    api.refused("GET", f"/api/vehicles/{made['id']}", 404, f"vehicle {made['id']} not found")
+    soil = preset("straight").soil.model_dump(mode="json")
+    assert api.ok("POST", "/api/soils", "operator",
+                  json={"name": "clay", "params": soil})["params"] == soil
+
+
+def test_benches(api: Api) -> None:
+    made = api.ok("POST", "/api/benches", json={"name": "spare", "enabled": False})
+    assert made["status"]["state"] in ("offline", "idle")
+    api.refused("POST", "/api/benches", 422, "already exists", json={"name": "spare"})
+    api.refused("POST", "/api/benches", 422, "Input should be 'emulated' or 'can'",
+                loc=("body", "kind"), json={"name": "x", "kind": "steam"})
+    api.refused("POST", "/api/runs", 409, "bench 'spare' is disabled", role="operator",
+                json={"preset": "straight", "bench": "spare"})
+    assert api.ok("PATCH", "/api/benches/spare", json={"description": "d"})["description"] == "d"
+    api.ok("DELETE", "/api/benches/spare")
+    api.refused("GET", "/api/benches/spare", 404, "bench 'spare' not found")
+    held = api.ok("POST", "/api/runs", "operator", json={"preset": "straight", "hold": True})
+    api.refused("DELETE", "/api/benches/emulated", 409, "disable it first")
+    # (emulated stays enabled: the scheduler notices flag changes only every few seconds)
+    api.ok("POST", "/api/benches", json={"name": "used", "enabled": False})
+    with session_scope(make_sessionmaker(api.engine)) as session:
+        used = session.scalar(select(Bench).where(Bench.name == "used"))
+        session.add(Run(bench=used, profile_version=session.get(Run, held["id"]).profile_version))
+    api.refused("DELETE", "/api/benches/used", 409, "disable it instead")
+
+
+def test_estop_latches_until_reset(api: Api) -> None:
+    status = api.ok("POST", "/api/benches/emulated/estop", "operator")["status"]
+    assert status["state"] == "estopped"
+    events = api.ok("GET", "/api/benches/emulated/events",
+                    params={"kind": "operator_action"})
+    assert events[-1]["message"] == "e-stop by operator" and events[-1]["user"] == "operator"
+    run = api.ok("POST", "/api/runs", "operator", json={"preset": "straight", "hold": True})
+    api.refused("POST", f"/api/runs/{run['id']}/start", 409, "reset it first", role="operator")
+    assert api.ok("POST", "/api/benches/emulated/reset", "operator")["status"]["state"] != \
+        "estopped"
+    api.refused("POST", "/api/benches/nope/estop", 404, "bench 'nope' not found",
+                role="operator")
+
+
+# --- runs -----------------------------------------------------------------------------------------
+
+
+def test_run_refusals(api: Api) -> None:
+    api.refused("POST", "/api/runs", 422, "give exactly one of preset, profile_id",
+                role="operator", json={})
+    api.refused("POST", "/api/runs", 422, "valid boolean", loc=("body", "realtime"),
+                role="operator", json={"preset": "straight", "realtime": "maybe"})
+    api.refused("POST", "/api/runs", 422, "Extra inputs are not permitted",
+                loc=("body", "bogus"), role="operator", json={"preset": "straight", "bogus": 1})
+    api.refused("POST", "/api/runs", 422, "unknown preset", role="operator",
+                json={"preset": "nope"})
+    api.refused("POST", "/api/runs", 404, "profile 999999 not found", role="operator",
+                json={"profile_id": 999999})
+    pid = api.ok("POST", "/api/profiles", "operator", json={"spec": short_spec("runs")})["id"]
+    api.refused("POST", "/api/runs", 404, f"version 7 of profile {pid}", role="operator",
+                json={"profile_id": pid, "version": 7})
+    api.refused("POST", "/api/runs", 404, "bench 'nope' not found", role="operator",
+                json={"preset": "straight", "bench": "nope"})
+    api.refused("GET", "/api/runs/999999", 404, "run 999999 not found")
+    api.refused("GET", "/api/runs/abc", 422, "valid integer", loc=("path", "run_id"))
+    api.refused("POST", "/api/runs/999999/abort", 404, "run 999999 not found", role="operator")
+    done = finished_run_with_trace(api, seconds=1.0)
+    api.refused("POST", f"/api/runs/{done}/abort", 409, "is completed", role="operator")
+    api.refused("POST", f"/api/runs/{done}/start", 409, "only a queued run", role="operator")
+    queued = api.ok("POST", "/api/runs", "operator", json={"preset": "straight", "hold": True})
+    api.refused("POST", f"/api/runs/{queued['id']}/start", 409, "offline", role="operator")
+
+
+def test_abort_a_queued_run(api: Api) -> None:
+    run = api.ok("POST", "/api/runs", "operator", json={"preset": "straight", "hold": True})
+    assert api.ok("POST", f"/api/runs/{run['id']}/abort", "operator")["state"] == "aborted"
+    events = api.ok("GET", f"/api/runs/{run['id']}/events", "viewer")
+    assert events[-1]["kind"] == "state" and events[-1]["user"] == "operator"
+    assert "aborted by operator" in events[-1]["message"]
+
+
+def test_presets_share_one_stored_profile_and_runs_list(api: Api) -> None:
+    first = api.ok("POST", "/api/runs", "operator", json={"preset": "pulse-disturbance",
+                                                          "hold": True})
+    second = api.ok("POST", "/api/runs", "operator", json={"preset": "pulse-disturbance",
+                                                           "hold": True, "realtime": False})
+    assert first["profile_name"] == "preset:pulse-disturbance"
+    assert (first["profile_id"], first["profile_version"]) == \
+        (second["profile_id"], second["profile_version"])
+    assert second["realtime"] is False and second["created_by"] == "operator"
+    page = api.ok("GET", "/api/runs", "viewer", params={"state": "queued", "limit": 1})
+    assert page["total"] >= 2 and len(page["items"]) == 1
+    assert page["items"][0]["id"] == second["id"]  # newest first
+    assert all(r["bench"] == "emulated"
+               for r in api.ok("GET", "/api/runs", params={"bench": "emulated"})["items"])
+
+
+# --- campaigns ------------------------------------------------------------------------------------
+
+
+def test_sweep_points_are_the_cartesian_product() -> None:
+    points = sweep_points({"a.b": [1, 2], "c": [True, False, None]})
+    assert len(points) == 6
+    assert points[:3] == [{"a.b": 1, "c": True}, {"a.b": 1, "c": False}, {"a.b": 1, "c": None}]
+    assert sweep_points({}) == [{}]
+    with pytest.raises(SweepError, match="non-empty list"):
+        sweep_points({"a": []})
+    with pytest.raises(SweepError, match=f"at most {MAX_RUNS}"):
+        sweep_points({"a": list(range(100)), "b": list(range(11))})
+
+
+def test_set_path_names_what_is_missing() -> None:
+    spec = {"vehicle": {"mass": 1.0}, "segments": [{"speed": 1.0}]}
+    set_path(spec, "segments.0.speed", 3.0)
+    set_path(spec, "vehicle.mass", 2.0)
+    assert spec == {"vehicle": {"mass": 2.0}, "segments": [{"speed": 3.0}]}
+    with pytest.raises(SweepError, match="vehicle has no field 'mas'"):
+        set_path(spec, "vehicle.mas", 1)
+    with pytest.raises(SweepError, match="segments is a list of 1: '3' is not an index"):
+        set_path(spec, "segments.3.speed", 1)
+    with pytest.raises(SweepError, match="vehicle.mass is a value"):
+        set_path(spec, "vehicle.mass.x", 1)
+
+
+def test_point_profiles_are_validated() -> None:
+    base = preset("straight")
+    profiles = point_profiles(base, [{"control.cross_coupling": False,
+                                      "segments.1.speed": 3.0}])
+    assert profiles[0].control.cross_coupling is False
+    assert profiles[0].segments[1].speed == 3.0
+    with pytest.raises(SweepError, match=r"point 1 \(vehicle.mass=-1\).*greater than 0"):
+        point_profiles(base, [{"vehicle.mass": 30000.0}, {"vehicle.mass": -1}])
+
+
+def test_campaign_queues_one_run_per_point(api: Api) -> None:
+    pid = api.ok("POST", "/api/profiles", "operator", json={"spec": short_spec("sweep")})["id"]
+    campaign = api.ok("POST", "/api/campaigns", "operator", json={
+        "name": "ccc", "profile_id": pid, "hold": True, "realtime": False,
+        "sweep": {"control.cross_coupling": [True, False], "segments.1.speed": [2.0, 3.0]}})
+    runs = campaign["runs"]
+    assert [r["parameters"] for r in runs] == [
+        {"control.cross_coupling": True, "segments.1.speed": 2.0},
+        {"control.cross_coupling": True, "segments.1.speed": 3.0},
+        {"control.cross_coupling": False, "segments.1.speed": 2.0},
+        {"control.cross_coupling": False, "segments.1.speed": 3.0},
+    ]
+    assert campaign["states"] == {"queued": 4} and campaign["done"] is False
+    assert all(r["campaign_id"] == campaign["id"] and r["hold"] for r in runs)
+    # each point ran as its own profile version; the base content is version 1 again
+    assert [r["profile_version"] for r in runs] == [1, 2, 3, 4]
+    spec = api.ok("GET", f"/api/profiles/{pid}/versions/4")["spec"]
+    assert spec["control"]["cross_coupling"] is False and spec["segments"][1]["speed"] == 3.0
+    assert api.ok("GET", f"/api/campaigns/{campaign['id']}", "viewer")["name"] == "ccc"
+    assert api.ok("GET", "/api/runs", params={"campaign_id": campaign["id"]})["total"] == 4
+    for run in runs:
+        api.ok("POST", f"/api/runs/{run['id']}/abort", "operator")
+    assert api.ok("GET", f"/api/campaigns/{campaign['id']}")["done"] is True
+
+
+def test_campaign_refusals(api: Api) -> None:
+    body = {"name": "bad", "preset": "straight"}
+    api.refused("POST", "/api/campaigns", 422, "vehicle has no field 'mas'", role="operator",
+                loc=("body", "sweep", "vehicle.mas"), json={**body, "sweep": {"vehicle.mas": [1]}})
+    api.refused("POST", "/api/campaigns", 422, "makes an invalid profile", role="operator",
+                loc=("body", "sweep", "vehicle.mass"),
+                json={**body, "sweep": {"vehicle.mass": [30000.0, -1]}})
+    api.refused("POST", "/api/campaigns", 422, "non-empty list", role="operator",
+                json={**body, "sweep": {"vehicle.mass": []}})
+    api.refused("POST", "/api/campaigns", 422, f"at most {MAX_RUNS}", role="operator",
+                json={**body, "sweep": {"seed": list(range(1001))}})
+    api.refused("POST", "/api/campaigns", 422, "valid list", role="operator",
+                loc=("body", "sweep", "seed"), json={**body, "sweep": {"seed": 3}})
+    api.refused("POST", "/api/campaigns", 404, "bench 'x' not found", role="operator",
+                json={**body, "bench": "x"})
+    api.refused("GET", "/api/campaigns/999999", 404, "campaign 999999 not found")
+
+
+# --- traces and exports ---------------------------------------------------------------------------
+
+
+def test_trace_query(api: Api) -> None:
+    run_id = finished_run_with_trace(api, seconds=5.0)
+    run = api.ok("GET", f"/api/runs/{run_id}", "viewer")
+    assert run["trace"]["n_samples"] == 5000 and run["trace"]["complete"]
+    assert api.ok("GET", f"/api/runs/{run_id}/metrics")["metrics"]["passed"] is True
+    down = api.ok("GET", f"/api/runs/{run_id}/trace", "viewer",
+                  params={"channels": "speed_l,speed_r", "points": 200})
+    assert down["downsampled"] and set(down["channels"]) == {"speed_l", "speed_r"}
+    assert len(down["time"]) <= 200 and down["units"]["speed_l"] == "rad/s"
+    assert max(down["channels"]["speed_l"]) == pytest.approx(1e4)  # the spike survives
+    raw = api.ok("GET", f"/api/runs/{run_id}/trace",
+                 params={"channels": "sync_error", "start": 1.0, "end": 1.2})
+    assert not raw["downsampled"]
+    np.testing.assert_allclose(raw["time"], np.arange(1000, 1201) / 1000)
+    index = TRACE_CHANNELS.index("sync_error")
+    np.testing.assert_allclose(raw["channels"]["sync_error"],
+                               np.sin(np.array(raw["time"]) * (index + 1)), atol=1e-6)
+    everything = api.ok("GET", f"/api/runs/{run_id}/trace", params={"points": 100})
+    assert set(everything["channels"]) == set(TRACE_CHANNELS)
+
+
+def test_trace_refusals(api: Api) -> None:
+    run_id = finished_run_with_trace(api, seconds=1.0)
+    path = f"/api/runs/{run_id}/trace"
+    api.refused("GET", path, 422, "after the end of the trace", loc=("query", "start"),
+                params={"start": 50.0})
+    api.refused("GET", path, 422, "before the start of the trace", loc=("query", "end"),
+                params={"end": -1.0})
+    api.refused("GET", path, 422, "is after end", loc=("query", "start"),
+                params={"start": 0.8, "end": 0.2})
+    api.refused("GET", path, 422, "unknown channel(s) 'warp'", loc=("query", "channels"),
+                params={"channels": "speed_l,warp"})
+    api.refused("GET", path, 422, "at least one channel", params={"channels": ","})
+    api.refused("GET", path, 422, "greater than or equal to 2", loc=("query", "points"),
+                params={"points": 1})
+    api.refused("GET", path, 422, "finite number", loc=("query", "start"),
+                params={"start": "nan"})
+    api.refused("GET", "/api/runs/999999/trace", 404, "run 999999 not found")
+    queued = api.ok("POST", "/api/runs", "operator", json={"preset": "straight", "hold": True})
+    api.refused("GET", f"/api/runs/{queued['id']}/trace", 409, "has no trace yet")
+    api.refused("GET", f"/api/runs/{queued['id']}/export", 409, "has no trace yet",
+                params={"format": "csv"})
+    api.refused("GET", f"/api/runs/{run_id}/export", 422, "'csv', 'parquet', 'mat' or 'mf4'",
+                loc=("query", "format"), params={"format": "xls"})
+
+
+def test_exports_read_back(api: Api, tmp_path: Any) -> None:
+    from asammdf import MDF
+
+    run_id = finished_run_with_trace(api, seconds=2.0)
+    stored = read_full_trace(api.engine, run_id)
+    files = {}
+    for fmt in ("csv", "parquet", "mat", "mf4"):
+        answer = api.call("GET", f"/api/runs/{run_id}/export", "viewer", params={"format": fmt})
+        assert answer.status_code == 200, answer.text
+        assert f'filename="run-{run_id}.{fmt}"' in answer.headers["content-disposition"]
+        files[fmt] = tmp_path / f"run.{fmt}"
+        files[fmt].write_bytes(answer.content)
+
+    csv = np.loadtxt(io.StringIO(files["csv"].read_text()), delimiter=",", skiprows=1)
+    header = files["csv"].read_text().splitlines()[0].split(",")
+    assert header[0] == "time [s]" and "target_speed_l [rad/s]" in header and len(csv) == 2000
+    assert len(header) == 1 + len(TRACE_CHANNELS)
+    np.testing.assert_allclose(csv[:, header.index("speed_l [rad/s]")],
+                               stored.channels["speed_l"], rtol=1e-6)
+
+    table = pq.read_table(files["parquet"])
+    np.testing.assert_array_equal(table.column("time").to_numpy(), stored.time)
+    np.testing.assert_array_equal(table.column("torque_r").to_numpy(), stored.channels["torque_r"])
+    assert table.schema.field("torque_r").metadata[b"unit"] == "N·m".encode()
+
+    mat = scipy.io.loadmat(files["mat"], squeeze_me=True)
+    np.testing.assert_array_equal(mat["time"], stored.time)
+    np.testing.assert_array_equal(mat["speed_r"], stored.channels["speed_r"])
+    assert str(mat["units"]["speed_r"]) == "rad/s"
+
+    with MDF(files["mf4"]) as mdf:
+        signal = mdf.get("sync_error")
+        np.testing.assert_array_equal(signal.samples, stored.channels["sync_error"])
+        np.testing.assert_allclose(signal.timestamps, stored.time)
+        assert signal.unit == "rad/s"

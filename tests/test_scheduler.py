@@ -1,0 +1,331 @@
+"""The scheduler with a real worker subprocess: runs in queue order with traces, metrics and live
+frames; held runs; abort of a queued and a running run; the e-stop latch; a worker killed
+mid-run; a server killed mid-run and the next one marking the run interrupted."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from collections.abc import Iterator
+from multiprocessing import AuthenticationError
+from multiprocessing.connection import Client
+from pathlib import Path
+
+import numpy as np
+import pytest
+from sqlalchemy import Engine, select
+
+from app.scheduler import TRACE_CHANNELS, BenchBusy, Scheduler
+from app.storage import (
+    Bench,
+    Event,
+    EventKind,
+    Run,
+    RunState,
+    create_profile,
+    create_user,
+    make_engine,
+    make_sessionmaker,
+    read_full_trace,
+    session_scope,
+    trace_info,
+    upgrade,
+)
+from app.storage.engine import REPO_ROOT
+from app.worker import main as worker_main
+from core.profiles import TestProfile, preset
+
+BENCH = "emulated"
+TIMEOUT = 60.0  # s: generous, for a loaded machine; nothing is timed
+
+
+def short(duration: float) -> TestProfile:
+    return preset("straight").replace(
+        name=f"straight-{duration:g}s", duration=duration,
+        segments=[{"start": 0.0, "end": duration, "speed": 5.0}], stable_phase=None,
+    )  # fmt: skip
+
+
+def new_database(path: Path) -> Engine:
+    url = f"sqlite:///{path}"
+    upgrade(url)
+    return make_engine(url)
+
+
+def add_runs(engine: Engine, *specs: tuple[TestProfile, bool, dict]) -> list[int]:
+    """Store queued runs on the emulated bench: (profile, realtime, parameters) each."""
+    sessions = make_sessionmaker(engine)
+    with session_scope(sessions) as session:
+        bench = session.scalar(select(Bench).where(Bench.name == BENCH))
+        runs = []
+        for profile, realtime, parameters in specs:
+            name = f"{profile.name}-{time.monotonic_ns()}"
+            version = create_profile(session, name, profile)
+            runs.append(Run(profile_version=version, bench=bench, realtime=realtime,
+                            parameters=parameters))
+        session.add_all(runs)
+        session.flush()
+        return [run.id for run in runs]
+
+
+def get_run(engine: Engine, run_id: int) -> Run:
+    with make_sessionmaker(engine)() as session:
+        run = session.get(Run, run_id)
+        _ = run.events, [e.user for e in run.events]  # loaded while the session is open
+        return run
+
+
+def wait_samples(engine: Engine, run_id: int, n: int) -> None:
+    """Until at least n samples of the run are stored (flushed)."""
+    deadline = time.monotonic() + TIMEOUT
+    while time.monotonic() < deadline:
+        try:
+            if trace_info(engine, run_id).n_samples >= n:
+                return
+        except ValueError:  # no trace yet
+            pass
+        time.sleep(0.05)
+    raise AssertionError(f"run {run_id}: fewer than {n} samples stored after {TIMEOUT} s")
+
+
+@pytest.fixture(scope="module")
+def engine(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Engine]:
+    engine = new_database(tmp_path_factory.mktemp("scheduler") / "trackbench.db")
+    with session_scope(make_sessionmaker(engine)) as session:
+        create_user(session, "alice", "operator", "alice-password")
+    yield engine
+    engine.dispose()
+
+
+@pytest.fixture(scope="module")
+def scheduler(engine: Engine) -> Iterator[Scheduler]:
+    scheduler = Scheduler(engine)
+    scheduler.start()
+    assert scheduler.wait_ready(BENCH, TIMEOUT)
+    yield scheduler
+    scheduler.stop()
+
+
+@pytest.fixture
+def ready(scheduler: Scheduler) -> Scheduler:
+    """The module's scheduler, its bench idle with a worker (a test may have killed it)."""
+    assert scheduler.wait_ready(BENCH, TIMEOUT)
+    assert scheduler.bench_status(BENCH)["state"] == "idle"
+    return scheduler
+
+
+def collect_live(scheduler: Scheduler, run_id: int) -> tuple[threading.Thread, list[dict]]:
+    """Subscribe before the run starts and gather everything in a thread of its own."""
+    sub = scheduler.hub.subscribe(run_id, max_queue=100_000)
+    messages: list[dict] = []
+
+    async def consume() -> None:
+        async for message in sub:
+            messages.append(message)
+
+    thread = threading.Thread(target=asyncio.run, args=(consume(),))
+    thread.start()
+    return thread, messages
+
+
+def test_runs_complete_in_queue_order_with_traces_metrics_and_live_frames(
+    ready: Scheduler, engine: Engine
+) -> None:
+    ids = add_runs(engine, (short(1.5), False, {}), (short(1.0), True, {}),
+                   (short(0.5), False, {}))
+    thread, live = collect_live(ready, ids[0])
+    for run_id in ids:
+        ready.queue(run_id)
+    states = [ready.wait_for(run_id, TIMEOUT) for run_id in ids]
+    assert states == [RunState.COMPLETED] * 3
+
+    runs = [get_run(engine, run_id) for run_id in ids]
+    for earlier, later in zip(runs, runs[1:], strict=False):
+        assert earlier.finished_at <= later.started_at
+    for run, duration in zip(runs, (1.5, 1.0, 0.5), strict=True):
+        info = trace_info(engine, run.id)
+        assert info.complete and info.n_samples == round(duration * 1000)
+        assert info.channels == TRACE_CHANNELS
+        assert run.metrics["samples"] == info.n_samples
+        assert run.metrics["status"] == "completed" and run.passed is run.metrics["passed"]
+        assert run.metrics["wall_time_s"] > 0 and "sync_deviation_max" in run.metrics
+        kinds = [(e.kind, e.message) for e in run.events]
+        assert kinds[0][0] is EventKind.STATE and kinds[-1] == (EventKind.STATE,
+                                                                "running → completed")
+    trace = read_full_trace(engine, ids[0])
+    assert np.allclose(trace.time, np.arange(1500) / 1000)
+    assert runs[1].metrics["cycles"] == 1000  # the real-time run's lateness statistics
+    assert runs[1].metrics["lateness_p99"] >= 0 and "lateness_p99" not in runs[0].metrics
+
+    # live: the first run's frames, all of them, then its end
+    thread.join(TIMEOUT)
+    frames = [m for m in live if m["type"] == "frame"]
+    assert np.allclose(np.concatenate([f["time"] for f in frames]), trace.time)
+    assert np.allclose(np.concatenate([f["channels"]["speed_l"] for f in frames]),
+                       trace.channels["speed_l"], rtol=1e-6)
+    assert [m["state"] for m in live if m["type"] == "state"] == ["queued", "running",
+                                                                   "completed"]
+    assert live[-1]["type"] == "end" and live[-1]["state"] == "completed"
+
+
+def test_a_held_run_waits_for_start_and_start_checks_the_run_and_the_bench(
+    ready: Scheduler, engine: Engine
+) -> None:
+    held, other = add_runs(engine, (short(0.5), False, {"hold": True}), (short(0.5), False, {}))
+    ready.queue(held)
+    ready.queue(other)
+    assert ready.wait_for(other, TIMEOUT) is RunState.COMPLETED
+    assert get_run(engine, held).state is RunState.QUEUED  # queued first, but held
+    with pytest.raises(ValueError, match="not queued"):
+        ready.start(other)
+    with pytest.raises(KeyError):
+        ready.start(10**9)
+    ready.start(held, "alice")
+    assert ready.wait_for(held, TIMEOUT) is RunState.COMPLETED
+    assert "started by alice" in get_run(engine, held).events[0].message
+
+
+def test_abort_of_a_queued_and_of_a_running_run(ready: Scheduler, engine: Engine) -> None:
+    running, queued = add_runs(engine, (short(30.0), True, {}), (short(0.5), False, {}))
+    ready.queue(running)
+    ready.queue(queued)
+    wait_samples(engine, running, 1000)
+    with pytest.raises(BenchBusy, match=f"running run {running}"):
+        ready.start(queued)
+
+    ready.abort(queued, "alice")
+    assert get_run(engine, queued).state is RunState.ABORTED  # at once
+    with pytest.raises(ValueError):
+        trace_info(engine, queued)  # it never ran: no trace
+    ready.abort(running, "alice")
+    assert ready.wait_for(running, TIMEOUT) is RunState.ABORTED
+
+    run = get_run(engine, running)
+    actions = [e for e in run.events if e.kind is EventKind.OPERATOR_ACTION]
+    assert len(actions) == 1 and "alice" in actions[0].message
+    assert actions[0].user.name == "alice" and actions[0].run_time > 0
+    assert run.message == actions[0].message and run.passed is False
+    info = trace_info(engine, running)
+    assert 1000 <= info.n_samples < 30_000 and run.metrics["samples"] == info.n_samples
+    with pytest.raises(ValueError, match="already aborted"):
+        ready.abort(running, "alice")
+
+
+def test_estop_latches_the_bench_until_reset(ready: Scheduler, engine: Engine) -> None:
+    running, waiting = add_runs(engine, (short(30.0), True, {}), (short(0.5), False, {}))
+    ready.queue(running)
+    wait_samples(engine, running, 1)
+    ready.estop(BENCH, "alice")
+    assert ready.wait_for(running, TIMEOUT) is RunState.ABORTED
+    assert "estop" in get_run(engine, running).message
+
+    ready.queue(waiting)
+    status = ready.bench_status(BENCH)
+    assert status["state"] == "estopped" and status["worker_alive"]
+    with pytest.raises(BenchBusy, match="e-stopped"):
+        ready.start(waiting)
+    assert ready.wait_for(waiting, 1.5) is None  # the latch holds it back
+
+    ready.reset(BENCH, "alice")
+    assert ready.wait_for(waiting, TIMEOUT) is RunState.COMPLETED
+    with make_sessionmaker(engine)() as session:
+        bench_events = session.scalars(
+            select(Event.message).where(Event.run_id.is_(None), Event.bench_id.is_not(None))
+        ).all()
+    assert bench_events[-2:] == ["e-stop by alice", "e-stop reset by alice"]
+    with pytest.raises(KeyError):
+        ready.estop("no-such-bench", "alice")
+
+
+def test_a_worker_killed_mid_run_fails_the_run_with_its_data_and_is_respawned(
+    ready: Scheduler, engine: Engine
+) -> None:
+    victim, after = add_runs(engine, (short(30.0), True, {}), (short(0.5), False, {}))
+    ready.queue(victim)
+    wait_samples(engine, victim, 1000)
+    pid = ready.worker_pid(BENCH)
+    os.kill(pid, signal.SIGKILL)
+    assert ready.wait_for(victim, TIMEOUT) is RunState.FAILED
+
+    run = get_run(engine, victim)
+    faults = [e.message for e in run.events if e.kind is EventKind.FAULT]
+    assert any("worker lost" in m and "-9" in m for m in faults)
+    assert "worker lost" in run.message and run.metrics["samples"] >= 1000
+    assert trace_info(engine, victim).n_samples >= 1000
+
+    assert ready.wait_ready(BENCH, TIMEOUT)
+    assert ready.worker_pid(BENCH) not in (None, pid)
+    ready.queue(after)
+    assert ready.wait_for(after, TIMEOUT) is RunState.COMPLETED
+
+
+SERVER = textwrap.dedent("""
+    import sys, time
+    from app.scheduler import Scheduler
+    from app.storage import make_engine
+    scheduler = Scheduler(make_engine(sys.argv[1]))
+    scheduler.start()
+    scheduler.wait_ready("emulated", 60)
+    scheduler.queue(int(sys.argv[2]))
+    print(scheduler.worker_pid("emulated"), flush=True)
+    time.sleep(600)
+""")
+
+
+def test_a_server_killed_mid_run_leaves_the_run_interrupted_with_its_data(
+    tmp_path: Path,
+) -> None:
+    engine = new_database(tmp_path / "trackbench.db")
+    with session_scope(make_sessionmaker(engine)) as session:
+        session.add(Bench(name=BENCH))
+    (run_id,) = add_runs(engine, (short(30.0), True, {}))
+    server = subprocess.Popen([sys.executable, "-c", SERVER, str(engine.url), str(run_id)],
+                              cwd=REPO_ROOT, stdout=subprocess.PIPE, text=True)
+    try:
+        worker_pid = int(server.stdout.readline())
+        wait_samples(engine, run_id, 1000)
+        server.send_signal(signal.SIGKILL)
+        server.wait(TIMEOUT)
+    finally:
+        server.kill()
+        server.stdout.close()
+    assert get_run(engine, run_id).state is RunState.RUNNING  # nobody was left to say otherwise
+
+    kept = trace_info(engine, run_id).n_samples
+    scheduler = Scheduler(engine, spawn_local_workers=False)
+    scheduler.start()
+    try:
+        run = get_run(engine, run_id)
+        assert run.state is RunState.INTERRUPTED and f"{kept} samples kept" in run.message
+        assert trace_info(engine, run_id).n_samples == kept >= 1000
+        assert scheduler.bench_status(BENCH)["state"] == "offline"
+    finally:
+        scheduler.stop()
+    # the orphaned worker noticed the server was gone and exited
+    deadline = time.monotonic() + TIMEOUT
+    while _alive(worker_pid) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not _alive(worker_pid)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    with open(f"/proc/{pid}/stat") as stat:  # a zombie has exited
+        return stat.read().split(") ")[-1][0] != "Z"
+
+
+def test_workers_need_the_key_and_a_known_bench(ready: Scheduler) -> None:
+    with pytest.raises(AuthenticationError):
+        Client(ready.address, authkey=b"not the key")
+    assert worker_main("no-such-bench", ready.address, ready.authkey) == 2  # rejected
+    assert worker_main(BENCH, ready.address, ready.authkey) == 2  # it has a worker already
+    assert ready.bench_status(BENCH)["state"] == "idle"
