@@ -26,9 +26,10 @@ $(STAMP): pyproject.toml
 	$(VENV)/bin/pip install -e '.[test]'
 	touch $@
 
-# The main job. For now: the paper's Figure 6; later this will start the server.
+# The main job: the server with one emulated bench on SQLite (var/trackbench.db) at
+# http://127.0.0.1:8000; the first start prints a one-time admin password.
 run: install
-	$(VENV)/bin/trackbench figures fig6 --out out/fig6
+	$(VENV)/bin/trackbench serve
 
 # Lint, then the whole test suite. pytest exits 5 when it collects no tests; a suite with no
 # tests is broken, so that is turned into a failure with a clear message (make itself would only

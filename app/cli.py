@@ -41,7 +41,8 @@ def cmd_figures(args: argparse.Namespace) -> int:
 
 def cmd_simulate(args: argparse.Namespace) -> int:
     """Run a test headless against the emulated bench; exit 0 if it passed, 1 if not."""
-    from app.simulate import json_safe, simulate
+    from app.simulate import simulate
+    from core.metrics import json_safe
 
     out = Path(args.out) if args.out else None
     run, paths = simulate(args.profile, out, cross_coupling=False if args.no_ccc else None,

@@ -56,7 +56,7 @@ from app.storage import (
 )
 from app.worker import FRAME_INTERVAL, WORKER_KEY_ENV
 from core.loop import CHANNEL_NAMES
-from core.metrics import run_metrics
+from core.metrics import json_safe, run_metrics
 from core.profiles import TestProfile, profile_from_dict
 
 logger = logging.getLogger(__name__)
@@ -546,7 +546,6 @@ class Scheduler:
 
     def _metrics(self, active: _ActiveRun, status: str, lateness: dict | None) -> dict:
         """run_metrics of the stored trace, the worker's lateness, wall time and samples."""
-        from app.simulate import json_safe  # here: app.simulate imports matplotlib and pyarrow
 
         wall_time = time.perf_counter() - active.started
         try:
@@ -833,10 +832,12 @@ class Scheduler:
         root = Path(__file__).resolve().parents[1]
         env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(root), env.get("PYTHONPATH")]))
         logger.info("bench %s: spawning a local worker", bench_name)
+        # Its own session: a Ctrl-C in the server's terminal reaches the server, which stops
+        # the worker in order (bench stopped first); a worker whose server is gone exits.
         return subprocess.Popen(
             [sys.executable, "-m", "app.worker", "--bench", bench_name,
              "--connect", f"{host}:{port}"],
-            env=env, cwd=root,
+            env=env, cwd=root, start_new_session=True,
         )  # fmt: skip
 
     # -- introspection (tests, benchmarks) -------------------------------------------------------

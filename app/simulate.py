@@ -12,7 +12,6 @@ tests use ``run_headless`` directly. A run writes into its directory
 from __future__ import annotations
 
 import json
-import math
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -28,7 +27,7 @@ from tqdm import tqdm
 
 from core.bench_interface import VirtualClock
 from core.loop import CHANNEL_NAMES, CHANNEL_UNITS, LoopResult, Trace, run_loop
-from core.metrics import run_metrics
+from core.metrics import json_safe, run_metrics
 from core.profiles import TestProfile, load_profile, preset, preset_names
 from drivers.profile_bench import emulated_bench_for
 
@@ -112,19 +111,6 @@ def write_run(run: HeadlessRun, out_dir: Path) -> list[Path]:
         path.write_text(json.dumps(json_safe(content), indent=2) + "\n")
         paths.append(path)
     return paths
-
-
-def json_safe(value: Any) -> Any:
-    """Metrics as strict JSON: NaN and infinities become null, numpy scalars Python numbers."""
-    if isinstance(value, dict):
-        return {key: json_safe(v) for key, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [json_safe(v) for v in value]
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
 
 
 def write_csv(trace: Trace, path: Path) -> Path:

@@ -150,3 +150,16 @@ def limit_failures(metrics: dict[str, Any], profile: TestProfile) -> list[str]:
         if not value <= limit:  # also catches NaN
             failures.append(f"{name} = {value:.4g} {unit} exceeds the limit {limit:g} {unit}")
     return failures
+
+
+def json_safe(value: Any) -> Any:
+    """Metrics as strict JSON: NaN and infinities become null, numpy scalars Python numbers."""
+    if isinstance(value, dict):
+        return {key: json_safe(v) for key, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value

@@ -2,15 +2,15 @@
 
 from __future__ import annotations
 
-import math
 import os
 import tempfile
 from pathlib import Path
 from typing import Annotated
 
 import numpy as np
+import orjson
 from fastapi import APIRouter, Query, Request
-from fastapi.responses import FileResponse, JSONResponse
+from fastapi.responses import FileResponse, Response
 from sqlalchemy.orm import Session
 from starlette.background import BackgroundTask
 
@@ -64,11 +64,9 @@ def check_window(info: TraceInfo, start: float | None, end: float | None) -> Non
         invalid(("query", "end"), f"end ({end} s) is before the start of the trace: {span}", end)
 
 
-def _json_values(values: np.ndarray) -> list[float | None]:
-    out = values.tolist()
-    if not np.isfinite(values).all():
-        out = [v if math.isfinite(v) else None for v in out]
-    return out
+def _json_values(values: np.ndarray) -> np.ndarray:
+    """An array orjson writes directly (NaN and infinities become null)."""
+    return np.ascontiguousarray(values)
 
 
 @router.get("/runs/{run_id}/trace", response_model=TraceOut,
@@ -79,7 +77,7 @@ def trace(
     channels: str | None = Query(None, description="comma-separated names (default: all)"),
     start: Time = None, end: Time = None,
     points: int = Query(2000, ge=2, le=100_000, description="at most this many per channel"),
-) -> JSONResponse:
+) -> Response:
     """Works while the run runs (everything flushed so far, i.e. up to about a second ago).
     Downsampling keeps each bucket's minimum and maximum in their order, so peaks survive."""
     info = stored_trace(session, run_id)
@@ -97,9 +95,11 @@ def trace(
         "downsampled": data.downsampled,
         "n_samples": info.n_samples,
     }
-    # Built by hand: validating ~10⁵ floats through the response model would cost more than
-    # the query itself. The shape is TraceOut's (a test checks it against the schema).
-    return JSONResponse(body)
+    # Built by hand and written by orjson straight from the arrays: validating and encoding
+    # ~10⁵ floats through the response model and json would cost several times the query
+    # itself. The shape is TraceOut's (a test checks it against the schema).
+    return Response(orjson.dumps(body, option=orjson.OPT_SERIALIZE_NUMPY),
+                    media_type="application/json")
 
 
 @router.get(
