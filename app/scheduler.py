@@ -729,7 +729,11 @@ class Scheduler:
             slot = self._slot(name) if name is not None else None
         except KeyError:
             slot, reason = None, f"unknown bench {name!r}"
-        if slot is not None:
+        if slot is not None and info.get("channels") != list(CHANNEL_NAMES):
+            # rows carry no names: a worker of another version would store speed_l as torque_l
+            reason = ("the worker records other channels than this server stores (another "
+                      "trackbench version?): update both to the same version")
+        if slot is not None and reason is None:
             with slot.lock:
                 if self._stopping.is_set():
                     reason = "the server is stopping"
@@ -742,7 +746,7 @@ class Scheduler:
             link.send(("reject", reason))
             link.close()
             return None
-        link.send(("welcome", {"bench": name}))
+        link.send(("welcome", {"bench": name, "kind": slot.kind, "config": self._config(slot)}))
         logger.info("bench %s: worker connected (%s)", name, info)
         slot.inbox.put(("wake",))
         return link
@@ -809,8 +813,16 @@ class Scheduler:
             if self._stopping.wait(MONITOR_PERIOD):
                 return
 
+    def _config(self, slot: _Slot) -> dict:
+        """The bench's configuration (kind-specific JSON: a CAN bench's interface, ids...)."""
+        with self.sessions() as session:
+            bench = session.get(Bench, slot.id)
+            return dict(bench.config or {}) if bench is not None else {}
+
     def _maybe_spawn(self, slot: _Slot) -> None:
-        local = self.spawn_local_workers and slot.kind == "emulated" and slot.enabled
+        # benches this machine can run itself; a real CAN bench's worker runs on its computer
+        local = (self.spawn_local_workers and slot.kind in ("emulated", "emulated-can")
+                 and slot.enabled)
         if not local or slot.link is not None:
             return
         process = slot.process

@@ -19,10 +19,10 @@ worker's command line (``--kind``, ``--config``); the default is ``emulated``.
 Protocol (pickled tuples):
 
 - worker → server: ``("hello", bench, info)`` (info: pid, host and the kind it was started
-  with); ``("heartbeat",)`` after a second with nothing
-  else to send; per run ``("started", run_id, t0)`` (t0: ``time.time()`` at loop time 0 of a
-  real-time run, else None), ``("frames", run_id, rows)`` every ``frame_interval`` s of loop
-  time (rows in ``CHANNEL_NAMES`` order), ``("event", run_id, time, kind, message)``, and
+  with); ``("heartbeat",)`` after a second with nothing else to send; per run
+  ``("started", run_id, t0)`` (t0: ``time.time()`` at loop time 0 of a real-time run, else
+  None), ``("frames", run_id, rows)`` every ``frame_interval`` s of loop time (rows in
+  ``CHANNEL_NAMES`` order), ``("event", run_id, time, kind, message)``, and
   ``("done", run_id, status, metrics_or_None)`` (a real-time run's lateness, RealTimeClock's
   ``as_metrics()``, and on a CAN bench the ``can_*`` counters of drivers/can/loop.can_metrics).
 - server → worker: ``("start", run_id, profile_dict, realtime[, options])`` (options:
@@ -49,13 +49,13 @@ import threading
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import ExitStack, contextmanager
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from multiprocessing.connection import Client, Connection
 from pathlib import Path
 from typing import Any
 
 from core.bench_interface import Bench, Clock, VirtualClock
-from core.loop import Event, run_loop
+from core.loop import CHANNEL_NAMES, Event, run_loop
 from core.profiles import TestProfile, preset, profile_from_dict
 from core.realtime_clock import RealTimeClock
 from drivers.can import CanBench, CanBenchConfig
@@ -98,12 +98,11 @@ class BenchSpec:
         if self.kind in CAN_KINDS:
             self.can_config()  # fail now, not when a run starts
 
-    def can_config(self, loop_rate: float | None = None) -> CanBenchConfig:
+    def can_config(self) -> CanBenchConfig:
         """The CanBenchConfig of a CAN kind (emulated-can: the virtual bus, a fresh channel
-        unless the config names one)."""
+        unless the config names one); its loop rate is a run's to set (loop_config)."""
         defaults = {"interface": "virtual", "channel": ""} if self.kind == "emulated-can" else {}
-        config = config_from_dict({**defaults, **self.config})
-        return config if loop_rate is None else replace(config, loop_rate=loop_rate)
+        return config_from_dict({**defaults, **self.config})
 
     @classmethod
     def from_info(cls, info: object, default: BenchSpec | None = None) -> BenchSpec:
@@ -125,10 +124,11 @@ class _Worker:
     """One connection's worth of worker: the reader and sender threads and the run loop."""
 
     def __init__(self, conn: Connection, bench_name: str, bench: BenchSpec | None = None,
-                 ) -> None:
+                 bench_info: Mapping[str, Any] | None = None) -> None:
         self.conn = conn
         self.bench_name = bench_name
-        self.bench = bench or BenchSpec()
+        self.bench = bench  # from the command line, if the server does not say
+        self.bench_info = bench_info  # the server's welcome info
         self.commands: queue.Queue[tuple | None] = queue.Queue()
         self.outbox: queue.Queue[tuple | None] = queue.Queue()
         self.lost = threading.Event()
@@ -231,7 +231,7 @@ class _Worker:
             self.send(("done", run_id, "failed", None))
             return
         try:
-            bench = BenchSpec.from_info(options.get("bench"), self.bench)
+            bench = BenchSpec.from_info(options.get("bench") or self.bench_info, self.bench)
         except ValueError as exc:
             self.send(("event", run_id, 0.0, "fault", f"invalid bench configuration: {exc}"))
             self.send(("done", run_id, "failed", None))
@@ -404,7 +404,8 @@ def main(
         return 2
     with conn:
         conn.send(("hello", bench_name, {"pid": os.getpid(), "host": os.uname().nodename,
-                                         "kind": (bench or BenchSpec()).kind}))
+                                         "kind": (bench or BenchSpec()).kind,
+                                         "channels": list(CHANNEL_NAMES)}))
         try:
             reply = conn.recv() if conn.poll(HELLO_TIMEOUT) else ("no answer to the hello",)
         except (EOFError, OSError) as exc:
@@ -412,16 +413,14 @@ def main(
         if reply[0] != "welcome":
             logger.error("server did not take bench %r: %s", bench_name, reply)
             return 2
+        info = reply[1] if len(reply) > 1 and isinstance(reply[1], Mapping) else None
         try:
-            spec = BenchSpec.from_info(reply[1] if len(reply) > 1 else None, bench)
+            kind = BenchSpec.from_info(info, bench).kind
         except ValueError as exc:  # each run then fails with this reason
-            logger.error("bench %r: the server's bench configuration is invalid: %s",
-                         bench_name, exc)
-            spec = bench
-        worker = _Worker(conn, bench_name, spec)
-        logger.info("bench %r (%s): connected to %s:%d", bench_name,
-                    (spec or BenchSpec()).kind, *address)
-        return worker.serve()
+            logger.error("bench %r: invalid bench configuration: %s", bench_name, exc)
+            kind = "invalid"
+        logger.info("bench %r (%s): connected to %s:%d", bench_name, kind, *address)
+        return _Worker(conn, bench_name, bench, info).serve()
 
 
 def bench_spec_from_args(kind: str | None, config: str | None) -> BenchSpec | None:

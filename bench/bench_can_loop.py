@@ -150,7 +150,7 @@ def loop_run(rate: float, seconds: float, feedback_timeout: float) -> dict:
     messages: list[tuple] = []
     bench = BenchSpec("emulated-can", {"feedback_timeout": feedback_timeout})
     status, metrics = run_test(loop_profile(rate, seconds), True, messages.append, bench=bench)
-    events = [m[2:] for m in messages if m[0] == "event" and m[2] not in ("start", "end")]
+    events = [m[1:] for m in messages if m[0] == "event" and m[2] not in ("start", "end")]
     rows = sum(len(m[1]) for m in messages if m[0] == "frames")
     return {"status": status, "events": events, "metrics": metrics or {}, "rows": rows}
 

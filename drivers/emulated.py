@@ -464,6 +464,7 @@ class EmulatedBench:
         self._h = self.params.substep
         self._inv_h = 1.0 / self._h
         self._k = math.floor(clock.now() * self._inv_h + 1e-6)  # substeps integrated so far
+        self._advanced_to = math.nan  # the clock time of the last _advance_to
         self._init_plant(_as_pair(initial_speed, "initial_speed"), initial_motor_torque)
         self._init_sensors(seed)
         self._events: list[tuple] = []  # heap of (step, seq, kind, side, value)
@@ -636,6 +637,9 @@ class EmulatedBench:
         """Integrate from the last substep to the last grid point <= t (inputs held): in Python
         at the driver's updates and the events, compiled in between (in a 1 kHz loop, one
         stretch of two substeps per period)."""
+        if t == self._advanced_to and self._next_event_k > self._k:
+            return  # write() right after read(): nothing to integrate or apply
+        self._advanced_to = t
         k_end = math.floor(t * self._inv_h + 1e-6)
         k = self._k
         while k < k_end:

@@ -396,8 +396,14 @@ def test_benches(api: Api) -> None:
     made = api.ok("POST", "/api/benches", json={"name": "spare", "enabled": False})
     assert made["status"]["state"] in ("offline", "idle")
     api.refused("POST", "/api/benches", 422, "already exists", json={"name": "spare"})
-    api.refused("POST", "/api/benches", 422, "Input should be 'emulated' or 'can'",
+    api.refused("POST", "/api/benches", 422, "Input should be 'emulated', 'emulated-can' or 'can'",
                 loc=("body", "kind"), json={"name": "x", "kind": "steam"})
+    api.refused("POST", "/api/benches", 422, "interface of an emulated-can bench must be",
+                loc=("body", "config"),
+                json={"name": "x", "kind": "emulated-can", "config": {"interface": "socketcan"}})
+    api.refused("POST", "/api/benches", 422, "bitrate", loc=("body", "config"),
+                json={"name": "x", "kind": "can", "config": {"interface": "socketcan",
+                                                             "channel": "can0", "bitrate": -1}})
     api.refused("POST", "/api/runs", 409, "bench 'spare' is disabled", role="operator",
                 json={"preset": "straight", "bench": "spare"})
     assert api.ok("PATCH", "/api/benches/spare", json={"description": "d"})["description"] == "d"

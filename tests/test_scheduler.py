@@ -329,3 +329,35 @@ def test_workers_need_the_key_and_a_known_bench(ready: Scheduler) -> None:
     assert worker_main("no-such-bench", ready.address, ready.authkey) == 2  # rejected
     assert worker_main(BENCH, ready.address, ready.authkey) == 2  # it has a worker already
     assert ready.bench_status(BENCH)["state"] == "idle"
+
+
+def test_a_worker_recording_other_channels_is_rejected(ready: Scheduler) -> None:
+    conn = Client(ready.address, authkey=ready.authkey)
+    conn.send(("hello", BENCH, {"pid": 0, "channels": ["time", "speed_r", "speed_l"]}))
+    reply = conn.recv()
+    conn.close()
+    assert reply[0] == "reject" and "other channels" in reply[1]
+
+
+def test_an_emulated_can_bench_runs_its_test_over_the_virtual_can_bus(
+    ready: Scheduler, engine: Engine
+) -> None:
+    with session_scope(make_sessionmaker(engine)) as session:
+        session.add(Bench(name="can-demo", kind="emulated-can", config={"bitrate": 1_000_000}))
+    ready.refresh_benches()
+    assert ready.wait_ready("can-demo", TIMEOUT)
+    profile = short(1.5).replace(initial_speed=5.0, control={"lower_rate_hz": 500.0})
+    with session_scope(make_sessionmaker(engine)) as session:
+        bench = session.scalar(select(Bench).where(Bench.name == "can-demo"))
+        run = Run(profile_version=create_profile(session, "over-can", profile), bench=bench,
+                  realtime=True, parameters={})
+        session.add(run)
+        session.flush()
+        run_id = run.id
+    ready.queue(run_id)
+    assert ready.wait_for(run_id, TIMEOUT) == RunState.COMPLETED
+    run = get_run(engine, run_id)
+    assert run.metrics["can_bus_load"] > 0  # the run went over the (virtual) CAN bus
+    trace = read_full_trace(engine, run_id, ["speed_l"])
+    assert trace.time.size == 750  # 1.5 s at 500 Hz
+    assert np.abs(trace.channels["speed_l"] - 5.0 / 0.286).max() < 0.5

@@ -152,10 +152,21 @@ def list_benches(user: Viewer, session: SessionDep, scheduler: SchedulerDep) -> 
              responses=AUTHED)
 def add_bench(body: BenchIn, user: Admin, session: SessionDep, scheduler: SchedulerDep) -> BenchOut:
     _check_unique(session, Bench, body.name, None)
+    _check_bench_config(body.kind, body.config)
     bench = Bench(**body.model_dump())
     session.add(bench)
     session.commit()
     return bench_out(scheduler, bench)
+
+
+def _check_bench_config(kind: str, config: Any) -> None:
+    """422 at body.config unless the worker could drive this kind with this config."""
+    from app.worker import BenchSpec  # the worker's own check: one definition of a bench
+
+    try:
+        BenchSpec(kind, config)
+    except ValueError as exc:
+        invalid(("body", "config"), str(exc), config)
 
 
 @router.get("/benches/{name}", response_model=BenchOut, tags=bench_tag,
@@ -171,6 +182,8 @@ def bench_detail(name: Name, user: Viewer, session: SessionDep,
 def update_bench(name: Name, body: BenchUpdate, user: Admin, session: SessionDep,
                  scheduler: SchedulerDep) -> BenchOut:
     bench = get_bench(session, name)
+    if body.config is not None:
+        _check_bench_config(bench.kind, body.config)
     for field, value in body.model_dump(exclude_none=True).items():
         setattr(bench, field, value)
     session.commit()

@@ -105,7 +105,7 @@ class BenchStatusOut(BaseModel):
 
 class BenchIn(_In):
     name: Name
-    kind: Literal["emulated", "can"] = "emulated"
+    kind: Literal["emulated", "emulated-can", "can"] = "emulated"
     config: Json = Field(default_factory=dict)
     description: str = ""
     enabled: bool = True

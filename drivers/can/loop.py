@@ -10,12 +10,13 @@ and sensor node on python-can's virtual bus, and a CanBench talking to them on `
             result = run_loop(profile, bench, clock)
 
 Clocks. The CAN bench timestamps on the loop's clock, which a run restarts at 0 (the bench
-takes that, see drivers/can/bench.py). The plant has a clock of its own that reads 0 until the
-loop's first command goes out and real time from then on, so plant time is loop time: the
-plant waits at the profile's start state (at speed, in equilibrium) while the nodes come up
-and the bench holds the drives at zero torque, and the loop's first cycle, late by its first
-upper-layer step (a few ms), does not leave the vehicle running against zero load meanwhile.
-As in the in-process run, the loop's first command acts from t = 0.
+takes that, see drivers/can/bench.py). The plant has a clock of its own (PlantClock) that
+reads 0 until the loop's first command goes out and real time from then on: the plant waits at
+the profile's start state (at speed, in equilibrium) while the nodes come up and the bench
+holds the drives at zero torque, and, as in the in-process run, the loop's first command acts
+from plant time 0. Plant time is then loop time less the first cycle's latency: that cycle
+runs the first upper-layer step, a few ms, during which a plant already moving would run
+against the held zero torque (at 16 kN·m of drive torque on 50 kg·m², 0.6 rad/s in 2 ms).
 """
 
 from __future__ import annotations
@@ -58,8 +59,10 @@ class PlantClock:
         return 0.0 if origin is None else time.perf_counter() - origin
 
     def wait_until(self, t: float) -> None:
-        while (left := t - self.now()) > 0 and self.started:
-            time.sleep(left)
+        """For the Clock protocol: the plant never waits."""
+        if not self.started:
+            raise RuntimeError("PlantClock.wait_until: the clock has not started")
+        time.sleep(max(0.0, t - self.now()))
 
 
 class _LoopCanBench(CanBench):
@@ -80,12 +83,10 @@ def loop_config(profile: TestProfile, config: CanBenchConfig) -> CanBenchConfig:
     return dataclasses.replace(config, loop_rate=profile.control.lower_rate_hz)
 
 
-def config_from_dict(data: Mapping[str, Any], **overrides: Any) -> CanBenchConfig:
-    """A CanBenchConfig from a bench's JSON configuration (field names as in CanBenchConfig).
-
-    ``overrides`` replace fields (e.g. the loop rate of a run's profile). An unknown field, a
-    ``loop_rate`` (the profile sets it) or a bad value raise a ValueError naming the field.
-    """
+def config_from_dict(data: Mapping[str, Any]) -> CanBenchConfig:
+    """A CanBenchConfig from a bench's JSON configuration (field names as in CanBenchConfig;
+    the loop rate is a run's to set, see loop_config). An unknown field, a ``loop_rate`` or a
+    bad value raise a ValueError naming the field."""
     if not isinstance(data, Mapping):
         raise ValueError(f"bench config: must be a JSON object, got {type(data).__name__}")
     known = {f.name for f in dataclasses.fields(CanBenchConfig)}
@@ -97,7 +98,7 @@ def config_from_dict(data: Mapping[str, Any], **overrides: Any) -> CanBenchConfi
             raise ValueError(f"bench config: unknown field {name!r}; known fields: "
                              f"{', '.join(sorted(known - set(PROFILE_FIELDS)))}")
     try:
-        return CanBenchConfig(**{**data, **overrides})
+        return CanBenchConfig(**data)
     except TypeError as exc:  # a value of a type the checks cannot compare
         raise ValueError(f"bench config: {exc}") from exc
 
