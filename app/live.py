@@ -36,6 +36,8 @@ from typing import Any
 
 import numpy as np
 
+from core.metrics import json_safe
+
 HISTORY_SECONDS = 10.0
 HISTORY_CHUNK_SAMPLES = 1000  # samples per history message: keeps messages well under 1 MiB
 MAX_EVENTS_KEPT = 200
@@ -57,19 +59,9 @@ class Message(dict):
         try:
             text = json.dumps(self, separators=(",", ":"), allow_nan=False)
         except ValueError:  # NaN or infinity somewhere: the slow way, once
-            text = json.dumps(_finite(self), separators=(",", ":"), allow_nan=False)
+            text = json.dumps(json_safe(self), separators=(",", ":"), allow_nan=False)
         self._text = text
         return text
-
-
-def _finite(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {k: _finite(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_finite(v) for v in value]
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
 
 
 @dataclass(frozen=True)

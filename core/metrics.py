@@ -153,11 +153,14 @@ def limit_failures(metrics: dict[str, Any], profile: TestProfile) -> list[str]:
 
 
 def json_safe(value: Any) -> Any:
-    """Metrics as strict JSON: NaN and infinities become null, numpy scalars Python numbers."""
+    """``value`` as strict JSON types: NaN and infinities become null, numpy arrays lists and
+    numpy scalars Python numbers (metrics, live frames, anything a browser must parse)."""
     if isinstance(value, dict):
         return {key: json_safe(v) for key, v in value.items()}
     if isinstance(value, (list, tuple)):
         return [json_safe(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return json_safe(value.tolist())
     if isinstance(value, np.generic):
         value = value.item()
     if isinstance(value, float) and not math.isfinite(value):

@@ -22,7 +22,6 @@ import json
 import math
 from typing import Any
 
-import numpy as np
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect, status
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
@@ -31,6 +30,7 @@ from app.api.errors import error_item
 from app.api.exports import unit
 from app.storage import FINAL_STATES, Run, User, user_for_token
 from core.loop import CHANNEL_NAMES
+from core.metrics import json_safe
 
 router = APIRouter()
 MAX_RATE_HZ = 1000.0
@@ -43,21 +43,6 @@ class Refused(Exception):
         self.status_code, self.detail = status_code, detail
 
 
-def plain(value: Any) -> Any:
-    """``value`` as strict JSON types: arrays as lists, non-finite floats as None."""
-    if isinstance(value, dict):
-        return {k: plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [plain(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return plain(value.tolist())
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
-
-
 def encode(message: dict[str, Any]) -> str:
     """Strict JSON text; the hub's messages carry their own (encoded once for all clients)."""
     shared = getattr(message, "json", None)
@@ -66,7 +51,7 @@ def encode(message: dict[str, Any]) -> str:
     try:
         return json.dumps(message, allow_nan=False)
     except (TypeError, ValueError):  # numpy values or NaN in it: the slow, careful way
-        return json.dumps(plain(message), allow_nan=False)
+        return json.dumps(json_safe(message), allow_nan=False)
 
 
 def parse_rate(text: str | None) -> float | None:
