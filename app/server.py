@@ -24,6 +24,7 @@ from sqlalchemy import Engine, func, select
 from app import __version__
 from app.api import API_PREFIX, build_router
 from app.api.errors import install_error_handlers
+from app.console import mount_console
 from app.storage import (
     Role,
     User,
@@ -107,6 +108,7 @@ def create_app(
     app.state.database_url = url
     app.include_router(build_router())
     install_error_handlers(app)
+    mount_console(app)
     return app
 
 
@@ -123,9 +125,9 @@ def serve(host: str = "127.0.0.1", port: int = 8000, database_url: str | None = 
     """Run the server with uvicorn until interrupted; ``options`` go to ``create_app``."""
     shown = "localhost" if host in ("0.0.0.0", "::") else host
     url = f"http://{shown}:{port}"
-    app = create_app(database_url, login_url=f"{url}/docs", **options)
-    print(f"trackbench {__version__}: serving on {url} (API {url}{API_PREFIX}, docs {url}/docs)",
-          file=sys.stderr, flush=True)
+    app = create_app(database_url, login_url=f"{url}/console/", **options)
+    print(f"trackbench {__version__}: serving on {url} (console {url}/console/, "
+          f"API {url}{API_PREFIX}, docs {url}/docs)", file=sys.stderr, flush=True)
     uvicorn.run(app, host=host, port=port, log_level="info", ws="websockets-sansio")
 
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 import os
 import threading
 import time
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 from fastapi import APIRouter, Request
@@ -75,7 +75,7 @@ class TableOut(BaseModel):
 
 
 class View3DIn(_In):
-    run_id: Id
+    run_id: Annotated[int, Field(ge=1, le=2**31 - 1, strict=True)]  # strict: true is not 1
 
 
 def _profile(session: Session, run_id: int) -> TestProfile:

@@ -1,0 +1,230 @@
+// Run page: summary, metrics with pass/fail, Table 1, the full trace (zoom fetches finer
+// data), events, downloads in every export format, and the link to the 3D view.
+
+import {api, download} from "../api.js";
+import {CHART_CHANNELS, TraceCharts} from "../charts.js";
+import {badge, fill, h, num, passBadge, when} from "../dom.js";
+import {setEstopBench} from "../estop.js";
+
+export const FORMATS = [["csv", "CSV"], ["parquet", "Parquet"], ["mat", "MATLAB .mat"],
+                        ["mf4", "MDF4 .mf4"]];
+const FINAL = ["completed", "aborted", "failed", "interrupted"];
+
+// [label, value(metrics), unit, limit(limits) or null]
+const METRICS = [
+  ["Sync deviation, max", (m) => m.sync_deviation_max, "rad/s", (l) => l.max_sync_error],
+  ["Sync deviation, mean of the last 1 s", (m) => m.sync_deviation_final, "rad/s", null],
+  ["Speed error, left", (m) => m.speed_error_pct?.left, "%", (l) => l.max_speed_error_pct],
+  ["Speed error, right", (m) => m.speed_error_pct?.right, "%", (l) => l.max_speed_error_pct],
+  ["Torque error, left", (m) => m.torque_error_pct?.left, "%", (l) => l.max_torque_error_pct],
+  ["Torque error, right", (m) => m.torque_error_pct?.right, "%", (l) => l.max_torque_error_pct],
+  ["Response time, max", (m) => m.response_time_ms?.max, "ms", (l) => l.max_response_time_ms,
+   (m) => m.response_time_ms?.windows > 0],
+  ["Response time, mean", (m) => m.response_time_ms?.mean, "ms", null],
+  ["Loop lateness p99", (m) => (m.lateness_p99 ?? null) === null ? null : m.lateness_p99 * 1000,
+   "ms", null],
+  ["Loop overruns", (m) => m.overruns, "", null],
+  ["Simulated time", (m) => m.simulated_time_s, "s", null],
+  ["Wall time", (m) => m.wall_time_s, "s", null],
+  ["Samples", (m) => m.samples, "", null],
+];
+
+const POLL_MS = 2000;
+
+export function render(main, runIdText) {
+  const runId = Number(runIdText);
+  let charts = null;
+  let stopped = false;
+  let timer = null;
+  const view = h("div", {id: "run-page"}, h("p", {class: "muted"}, "Loading…"));
+  main.append(view);
+  load().catch((error) => fill(view, h("p", {class: "error"}, `Run ${runId}: ${error.message}`)));
+
+  async function load() {
+    const [run, events] = await Promise.all([
+      api("GET", `/runs/${runId}`), api("GET", `/runs/${runId}/events`)]);
+    if (stopped) return;
+    setEstopBench(run.bench);
+    let limits = {};
+    try {
+      limits = (await api("GET", `/profiles/${run.profile_id}/versions/${run.profile_version}`))
+        .spec.limits;
+    } catch { /* shown without limits */ }
+    const chartsEl = h("div", {class: "charts", id: "trace-charts"});
+    const zoomInfo = h("span", {class: "muted small", id: "zoom-info"});
+    const tableEl = h("div", {id: "table1"});
+    fill(view,
+      header(run), facts(run),
+      h("h2", {}, "Metrics"), metricsTable(run, limits),
+      h("h2", {}, "Table 1: theoretical vs measured over the stable phase"), tableEl,
+      h("h2", {}, "Trace"),
+      h("div", {class: "row"}, zoomInfo, h("span", {class: "spacer"}),
+        h("button", {type: "button", id: "reset-zoom", onclick: () => charts?.resetZoom()},
+          "Whole run")),
+      h("p", {class: "muted small"}, "Drag over a chart to zoom in (a finer resolution is " +
+        "fetched); double-click to see the whole run."),
+      chartsEl,
+      h("h2", {}, "Events"), eventsTable(events));
+    showTable1(tableEl, runId);
+    if (!FINAL.includes(run.state)) timer = setTimeout(watch, POLL_MS);
+    if (!run.trace || !run.trace.n_samples) {
+      fill(chartsEl, h("p", {class: "muted"}, "No trace recorded yet."));
+      return;
+    }
+    charts = new TraceCharts(chartsEl, (start, end, points) => api("GET", `/runs/${runId}/trace`, {
+      query: {channels: CHART_CHANNELS.join(","), start, end, points}}), {
+      onLoad: (trace, window) => {
+        zoomInfo.textContent = `${window ? `${num(window[0], 3)} – ${num(window[1], 3)} s` :
+          "whole run"}: ${trace.time.length} points per channel` +
+          `${trace.downsampled ? " (min/max of " + trace.n_samples + " samples)" : " (every sample)"}`;
+        zoomInfo.dataset.points = trace.time.length;
+        zoomInfo.dataset.downsampled = trace.downsampled;
+      }});
+    window.__trackbench = {...(window.__trackbench || {}), trace: charts};
+    await charts.load();
+  }
+
+  /** A run that has not ended: keep its state current; show everything again once it ends. */
+  async function watch() {
+    if (stopped) return;
+    try {
+      const run = await api("GET", `/runs/${runId}`);
+      if (FINAL.includes(run.state)) {
+        charts?.destroy();
+        charts = null;
+        await load();
+        return;
+      }
+      const el = view.querySelector(".badge[data-state]"); // the header's state badge
+      if (el && el.dataset.state !== run.state) el.replaceWith(badge(run.state));
+    } catch { /* the connection monitor shows it; try again */ }
+    if (!stopped) timer = setTimeout(watch, POLL_MS);
+  }
+
+  return () => {
+    stopped = true;
+    clearTimeout(timer);
+    charts?.destroy();
+    setEstopBench(null);
+  };
+}
+
+function header(run) {
+  const live = !FINAL.includes(run.state);
+  return h("div", {class: "row"},
+    h("h1", {}, `Run ${run.id}: ${run.profile_name} v${run.profile_version}`),
+    badge(run.state), passBadge(run.passed), h("span", {class: "spacer"}),
+    live ? h("a", {class: "button primary", href: `#/runs/${run.id}/live`}, "Live view") : null,
+    h("button", {type: "button", id: "open-3d", onclick: () => openView3d(run.id)}, "3D view"),
+    h("span", {class: "downloads", id: "downloads"}, "Download: ",
+      FORMATS.map(([format, label]) => h("button", {type: "button", "data-format": format,
+        onclick: (event) => save(event.target, run.id, format)}, label))),
+    h("span", {id: "view3d-link", class: "small"}));
+}
+
+async function save(button, runId, format) {
+  button.disabled = true;
+  try {
+    await download(`/runs/${runId}/export`, {format});
+  } catch (error) {
+    alert(`Download failed: ${error.message}`);
+  } finally {
+    button.disabled = false;
+  }
+}
+
+/** Show the run in the 3D view (viser, its own port) and open it in a new tab. */
+export async function openView3d(runId) {
+  const tab = window.open("", "trackbench-3d"); // now, inside the click: not a blocked pop-up
+  try {
+    const view = await api("POST", "/console/view3d", {body: {run_id: runId}});
+    const url = `${location.protocol}//${location.hostname}:${view.port}/`;
+    const link = document.getElementById("view3d-link");
+    if (link) fill(link, h("a", {href: url, target: "trackbench-3d"}, `3D view: ${url}`));
+    if (tab) tab.location.href = url;
+    return url;
+  } catch (error) {
+    tab?.close();
+    alert(`The 3D view could not show run ${runId}: ${error.message}`);
+    return null;
+  }
+}
+
+function facts(run) {
+  const params = Object.entries(run.parameters || {});
+  return h("dl", {class: "facts panel"},
+    h("dt", {}, "Bench"), h("dd", {}, run.bench),
+    h("dt", {}, "Profile"), h("dd", {}, h("a", {href: `#/profiles/${run.profile_id}`},
+      `${run.profile_name} version ${run.profile_version}`)),
+    h("dt", {}, "Queued"), h("dd", {}, `${when(run.created_at)} by ${run.created_by || "—"}`),
+    h("dt", {}, "Started"), h("dd", {}, when(run.started_at)),
+    h("dt", {}, "Finished"), h("dd", {}, when(run.finished_at)),
+    h("dt", {}, "Clock"), h("dd", {}, run.realtime ? "real time" : "as fast as possible"),
+    run.campaign_id ? [h("dt", {}, "Campaign"), h("dd", {}, String(run.campaign_id))] : null,
+    params.length ? [h("dt", {}, "Parameters"),
+      h("dd", {}, params.map(([k, v]) => `${k} = ${JSON.stringify(v)}`).join(", "))] : null,
+    run.message ? [h("dt", {}, "Message"), h("dd", {}, run.message)] : null,
+    h("dt", {}, "Trace"), h("dd", {}, run.trace
+      ? `${run.trace.n_samples} samples, ${run.trace.channels.length} channels` +
+        `${run.trace.complete ? "" : " (incomplete)"}` : "none"));
+}
+
+function metricsTable(run, limits) {
+  const m = run.metrics;
+  if (!m) return h("p", {class: "muted", id: "metrics"}, "Metrics come when the run ends.");
+  const rows = METRICS.map(([label, value, unit, limit, judged]) => {
+    const v = value(m);
+    const l = limit ? limit(limits) : null;
+    let verdict = null;
+    if (limit && l !== null && l !== undefined && (!judged || judged(m))) {
+      verdict = v !== null && v !== undefined && v <= l;
+    }
+    return h("tr", {class: verdict === false ? "metric-fail" : "", "data-metric": label},
+      h("td", {}, label), h("td", {class: "num"}, num(v, unit === "" ? 0 : 3)),
+      h("td", {}, unit), h("td", {class: "num"}, l === null || l === undefined ? "—" : num(l, 2)),
+      h("td", {}, verdict === null ? h("span", {class: "muted"}, limit ? "not judged" : "")
+        : passBadge(verdict)));
+  });
+  return h("div", {class: "panel", id: "metrics"},
+    h("table", {}, h("tr", {}, h("th", {}, "Metric"), h("th", {class: "num"}, "Value"),
+      h("th", {}, ""), h("th", {class: "num"}, "Limit"), h("th", {}, "Result")), rows),
+    (m.failures || []).length
+      ? h("ul", {class: "error"}, m.failures.map((f) => h("li", {}, f))) : null,
+    h("p", {}, "Overall: ", passBadge(run.passed),
+      m.status && m.status !== "completed" ? ` (the run ended ${m.status})` : ""));
+}
+
+async function showTable1(el, runId) {
+  try {
+    const t = await api("GET", `/console/runs/${runId}/table`);
+    fill(el, h("div", {class: "panel"},
+      h("table", {class: "table1"},
+        h("tr", {}, h("th", {}, "Simulated object"), h("th", {class: "num"}, "Theoretical speed (km/h)"),
+          h("th", {class: "num"}, "Measured speed (km/h)"), h("th", {class: "num"}, "Error (%)"),
+          h("th", {class: "num"}, "Theoretical torque (kN·m)"),
+          h("th", {class: "num"}, "Measured torque (kN·m)"), h("th", {class: "num"}, "Error (%)")),
+        t.rows.map((r) => h("tr", {},
+          h("td", {}, `${r.side === "left" ? "Left" : "Right"}-side sprocket`),
+          h("td", {class: "num"}, num(r.theoretical_speed_kmh, 2)),
+          h("td", {class: "num"}, num(r.measured_speed_kmh, 2)),
+          h("td", {class: "num"}, num(r.speed_error_pct, 2)),
+          h("td", {class: "num"}, num(r.theoretical_torque_knm, 2)),
+          h("td", {class: "num"}, num(r.measured_torque_knm, 2)),
+          h("td", {class: "num"}, num(r.torque_error_pct, 2))))),
+      h("p", {class: "muted small"}, `Means over ${num(t.start, 2)} – ${num(t.end, 2)} s ` +
+        `(${t.samples} samples). Theoretical: the upper layer's target speed and road load; ` +
+        `measured: speed sensor and torque flange; km/h = ω·r·3.6 with r = ${t.sprocket_radius} m.`)));
+  } catch (error) {
+    fill(el, h("p", {class: "muted"}, typeof error.detail === "string" ? error.detail : error.message));
+  }
+}
+
+export function eventsTable(events) {
+  if (!events.length) return h("p", {class: "muted"}, "No events.");
+  return h("div", {class: "panel events"}, h("table", {},
+    h("tr", {}, h("th", {}, "When"), h("th", {class: "num"}, "t (s)"), h("th", {}, "Kind"),
+      h("th", {}, "Message"), h("th", {}, "Who")),
+    events.map((e) => h("tr", {class: e.kind},
+      h("td", {}, when(e.time)), h("td", {class: "num"}, e.run_time === null ? "" : num(e.run_time, 3)),
+      h("td", {}, e.kind), h("td", {}, e.message), h("td", {}, e.user || "")))));
+}

@@ -1,0 +1,333 @@
+// Run live view: charts that follow the run, status indicators, the event log, abort.
+
+import {api, onConnection, session} from "../api.js";
+import {CHART_CHANNELS, LiveCharts} from "../charts.js";
+import {badge, confirmDialog, fill, h, num} from "../dom.js";
+import {setEstopBench} from "../estop.js";
+import {LiveStream, SampleBuffer} from "../live.js";
+import {indicator} from "./benches.js";
+import {openView3d} from "./run.js";
+
+const WINDOWS = [5, 10, 30, 60];
+const STATUS_MS = 250;
+const BENCH_POLL_MS = 2000;
+const MARGIN_SPAN_S = 2; // limit margins over the last seconds
+const RATE_SPAN_MS = 2000; // frames come every 50 ms: count over a few dozen
+const FINAL = ["completed", "aborted", "failed", "interrupted"];
+const FLAG_TEXT = {1: "bad sample", 2: "no steady state"};
+
+export function render(main, runIdText) {
+  const runId = Number(runIdText);
+  const view = new LiveView(main, runId);
+  window.__trackbench = {...(window.__trackbench || {}), live: view};
+  return () => view.destroy();
+}
+
+class LiveView {
+  constructor(main, runId) {
+    this.runId = runId;
+    this.state = "unknown";
+    this.connected = false;
+    this.ended = false;
+    this.t0 = null;
+    this.clockOffset = 0; // server clock − local clock, s
+    this.limits = null;
+    this.safety = null;
+    this.bench = null;
+    this.benchStatus = null;
+    this.faults = [];
+    this.events = new Map();
+    this.rate = {total: 0, at: performance.now(), hz: null};
+    this.build(main);
+    this.buffer = new SampleBuffer([...CHART_CHANNELS, "flags"], Math.max(...WINDOWS) * 2);
+    this.charts = new LiveCharts(this.chartsEl, this.buffer, {windowSeconds: 10});
+    this.timers = [setInterval(() => this.showStatus(), STATUS_MS)];
+    this.unsubscribe = onConnection(() => this.showState());
+    this.start().catch((error) => fill(this.banner, h("div", {class: "banner offline"},
+      `Could not open run ${runId}: ${error.message}`)));
+  }
+
+  build(main) {
+    this.title = h("h1", {}, `Run ${this.runId}`);
+    this.stateEl = h("span", {id: "run-state"});
+    this.timeEl = h("span", {id: "run-time", class: "muted"}, "t = —");
+    this.windowSelect = h("select", {id: "window", onchange: () =>
+      this.charts.setWindow(Number(this.windowSelect.value))},
+      WINDOWS.map((s) => h("option", {value: s, selected: s === 10}, `${s} s window`)));
+    this.followButton = h("button", {type: "button", id: "follow", onclick: () => this.toggle()},
+      "Pause");
+    this.abortButton = h("button", {type: "button", class: "danger", id: "abort",
+      onclick: () => this.abort(), disabled: !session.can("operator")}, "Abort run…");
+    this.banner = h("div", {id: "live-banner"});
+    this.strip = h("div", {class: "status-strip", id: "indicators"});
+    this.chartsEl = h("div", {class: "charts", id: "live-charts"});
+    this.eventsEl = h("tbody");
+    main.append(
+      h("div", {class: "row"}, this.title, this.stateEl, this.timeEl, h("span", {class: "spacer"}),
+        h("a", {class: "button", href: `#/runs/${this.runId}`}, "Run page"),
+        h("button", {type: "button", onclick: () => openView3d(this.runId)}, "3D view")),
+      h("div", {class: "row panel"}, this.windowSelect, this.followButton,
+        h("span", {class: "muted small"}, "Paused: drag over a chart to zoom, double-click to reset."),
+        h("span", {class: "spacer"}), this.abortButton),
+      this.banner, this.strip,
+      this.chartsEl,
+      h("h2", {}, "Event log"),
+      h("div", {class: "panel events"}, h("table", {id: "events"},
+        h("thead", {}, h("tr", {}, h("th", {class: "num"}, "t (s)"), h("th", {}, "kind"),
+                         h("th", {}, "message"), h("th", {}, "who"))), this.eventsEl)));
+  }
+
+  async start() {
+    const [run, config, events] = await Promise.all([
+      api("GET", `/runs/${this.runId}`),
+      this.config(),
+      api("GET", `/runs/${this.runId}/events`),
+    ]);
+    this.run = run;
+    this.bench = run.bench;
+    setEstopBench(run.bench);
+    this.safety = config.safety_limits;
+    fill(this.title, `Run ${run.id}: ${run.profile_name} v${run.profile_version} on ${run.bench}`);
+    try {
+      const version = await api("GET", `/profiles/${run.profile_id}/versions/${run.profile_version}`);
+      this.limits = version.spec.limits;
+    } catch { /* the indicators then show the safety limits only */ }
+    for (const event of events) this.addEvent(event);
+    this.setState(run.state);
+    this.stream = new LiveStream(this.runId, {
+      channels: [...CHART_CHANNELS, "flags"],
+      onMessage: (message) => this.receive(message),
+      onStatus: (status) => {
+        this.connected = status.connected;
+        this.attempt = status.attempt;
+        this.showState();
+        this.showStatus();
+      },
+    });
+    this.pollBench();
+  }
+
+  /** The console settings, and the server clock's offset from the shortest of three round
+   * trips (for the loop lag: the loop stamps samples with the server's clock). */
+  async config() {
+    let best = null;
+    let config = null;
+    for (let i = 0; i < 3; i += 1) {
+      const sent = Date.now() / 1000;
+      config = await api("GET", "/console/config");
+      const received = Date.now() / 1000;
+      if (best === null || received - sent < best.trip) {
+        best = {trip: received - sent, offset: config.server_time - (sent + received) / 2};
+      }
+    }
+    this.clockOffset = best.offset;
+    return config;
+  }
+
+  /** The bench's status now, then every BENCH_POLL_MS (one timer at a time). */
+  async pollBench() {
+    clearTimeout(this.benchTimer);
+    if (this.destroyed) return;
+    try {
+      this.benchStatus = (await api("GET", `/benches/${encodeURIComponent(this.bench)}`)).status;
+    } catch {
+      this.benchStatus = null;
+    }
+    if (!this.destroyed) this.benchTimer = setTimeout(() => this.pollBench(), BENCH_POLL_MS);
+  }
+
+  receive(message) {
+    switch (message.type) {
+      case "hello": this.setState(message.state); break;
+      case "state": this.setState(message.state); break;
+      case "frame":
+        if (message.t0 !== undefined) this.t0 = message.t0;
+        if (this.buffer.append(message.time, message.channels)) this.charts.markDirty();
+        break;
+      case "event": this.addEvent(message); break;
+      case "dropped":
+        this.addEvent({kind: "info", message: `the console missed ${message.count} live ` +
+          "messages (too slow); the stored trace is complete", time: null});
+        break;
+      case "end": this.end(message); break;
+      default: break;
+    }
+  }
+
+  setState(state) {
+    this.state = state;
+    this.showState();
+  }
+
+  /** The state badge: never "running" unless the stream is connected. */
+  showState() {
+    let shown = this.state;
+    if (!this.ended && !FINAL.includes(this.state) && !this.connected) shown = "unknown";
+    fill(this.stateEl, badge(shown, shown === "unknown" && !this.ended
+      ? "unknown (connection lost, retrying)" : shown));
+    if (!this.connected && !this.ended && this.stream) {
+      fill(this.banner, h("div", {class: "banner offline", id: "live-lost"},
+        `Live connection to run ${this.runId} lost; reconnecting (attempt ` +
+        `${this.attempt || 1}). The state shown is unknown until it is back.`));
+    } else if (!this.ended) {
+      fill(this.banner);
+    }
+    this.abortButton.disabled = !session.can("operator") || FINAL.includes(this.state) || this.ended;
+  }
+
+  end(message) {
+    this.ended = true;
+    this.setState(message.state);
+    this.pollBench(); // the bench's state now (e-stopped, idle) rather than in 2 s
+    const judged = message.state === "completed" && typeof message.passed === "boolean";
+    const passed = judged ? (message.passed ? " · passed its limits" : " · failed its limits") : "";
+    const why = h("span", {}, message.message || "");
+    fill(this.banner, h("div", {class: "banner ended", id: "live-ended"},
+      `Run ended: ${message.state}${passed}. `, why, " ",
+      h("a", {href: `#/runs/${this.runId}`}, "Open the results")));
+    this.charts.markDirty();
+    if (!message.message) { // a late joiner's end carries no reason: the run record has it
+      api("GET", `/runs/${this.runId}`).then((run) => { why.textContent = run.message; })
+        .catch(() => {});
+    }
+  }
+
+  addEvent(event) {
+    // REST events carry run_time (and a wall-clock time); live ones the loop time as time
+    const t = event.run_time ?? (typeof event.time === "number" ? event.time : null);
+    const key = `${t}|${event.message}`;
+    if (this.events.has(key)) return;
+    this.events.set(key, event);
+    const kind = event.kind;
+    if (kind === "fault") this.faults.push(event);
+    this.eventsEl.prepend(h("tr", {class: kind},
+      h("td", {class: "num"}, typeof t === "number" ? num(t, 3) : ""),
+      h("td", {}, event.loop_kind ? `${kind} (${event.loop_kind})` : kind),
+      h("td", {}, event.message), h("td", {}, event.user || "")));
+  }
+
+  toggle() {
+    if (this.charts.following) {
+      this.charts.pause();
+      this.followButton.textContent = "Follow";
+    } else {
+      this.charts.follow();
+      this.followButton.textContent = "Pause";
+    }
+  }
+
+  async abort() {
+    const ok = await confirmDialog(`Abort run ${this.runId}? The bench ramps its torque down ` +
+      "and the run ends aborted (its data is kept).", "Abort run");
+    if (!ok) return;
+    try {
+      await api("POST", `/runs/${this.runId}/abort`);
+      this.addEvent({kind: "operator_action", message: "abort requested from the console",
+                     time: this.buffer.lastTime});
+    } catch (error) {
+      fill(this.banner, h("div", {class: "banner offline"}, `Abort failed: ${error.message}`));
+    }
+  }
+
+  // --- indicators ----------------------------------------------------------------------------
+
+  showStatus() {
+    const b = this.buffer;
+    const t = b.lastTime;
+    this.timeEl.textContent = t === null ? "t = —" : `t = ${t.toFixed(1)} s`;
+    this.timeEl.dataset.t = t ?? "";
+    const now = performance.now();
+    if (now - this.rate.at >= RATE_SPAN_MS) {
+      this.rate.hz = ((b.total - this.rate.total) * 1000) / (now - this.rate.at);
+      this.rate.total = b.total;
+      this.rate.at = now;
+    }
+    const live = this.connected && !this.ended;
+    if (!live && !this.ended) { // nothing shown may look current while the link is down
+      fill(this.strip, ["Loop lag", "Samples", "Drives", "Upper layer", "Limit margins"].map(
+        (label) => indicator(label, "unknown", "unknown", "not connected")));
+      return;
+    }
+    fill(this.strip,
+      this.lagIndicator(live, t), this.rateIndicator(live),
+      this.driveIndicator(), this.flagIndicator(),
+      ...this.marginIndicators());
+  }
+
+  lagIndicator(live, t) {
+    if (!live) return indicator("Loop lag", "—", "unknown", this.ended ? "run ended" : "not connected");
+    if (this.t0 === null || t === null) {
+      return indicator("Loop lag", "n/a", "ok", "as fast as possible: no wall clock");
+    }
+    // never below 0: a sample cannot arrive before it was taken (the offset is approximate)
+    const lag = Math.max(0, Date.now() / 1000 + this.clockOffset - (this.t0 + t));
+    const level = lag < 0.25 ? "ok" : lag < 1 ? "warn" : "bad";
+    return indicator("Loop lag", `${num(lag * 1000, 0)} ms`, level,
+      "newest sample's age: loop, storage and network");
+  }
+
+  rateIndicator(live) {
+    const hz = this.rate.hz;
+    if (!live || hz === null) return indicator("Samples", "—", "unknown", "per second received");
+    const level = this.t0 === null || hz > 800 ? "ok" : hz > 500 ? "warn" : "bad";
+    return indicator("Samples", `${num(hz, 0)} /s`, level, "1000 /s in real time");
+  }
+
+  driveIndicator() {
+    const status = this.benchStatus;
+    if (!status) return indicator("Drives", "unknown", "unknown", "bench not reachable");
+    if (status.state === "estopped") {
+      return indicator("Drives", "e-stopped", "bad", status.estop_reason || "");
+    }
+    if (!status.worker_alive) return indicator("Drives", "worker offline", "bad", "");
+    const fault = this.faults[this.faults.length - 1];
+    if (fault) return indicator("Drives", "fault", "bad", fault.message);
+    return indicator("Drives", "ok", "ok", `worker pid ${status.worker?.pid ?? "?"}`);
+  }
+
+  flagIndicator() {
+    const flags = this.buffer.last("flags");
+    if (flags === null || Number.isNaN(flags)) return indicator("Upper layer", "—", "unknown", "");
+    const set = Object.entries(FLAG_TEXT).filter(([bit]) => flags & Number(bit)).map(([, t]) => t);
+    return indicator("Upper layer", set.length ? set.join(", ") : "ok", set.length ? "warn" : "ok",
+      "holds the last good values while flagged");
+  }
+
+  marginIndicators() {
+    const since = (this.buffer.lastTime ?? 0) - MARGIN_SPAN_S;
+    const max = (...names) => Math.max(...names.map((n) => this.buffer.maxAbs(n, since) ?? 0));
+    const out = [];
+    const s = this.safety;
+    if (s) {
+      out.push(margin("Speed vs trip limit", max("speed_l", "speed_r"), s.max_speed, "rad/s"));
+      out.push(margin("Torque vs trip limit", max("torque_l", "torque_r"), s.max_torque, "N·m"));
+      out.push(margin("Sync error vs trip limit", max("sync_error"), s.max_sync_error, "rad/s"));
+    }
+    if (this.limits?.max_sync_error) {
+      out.push(margin("Sync error vs pass limit", max("sync_error"), this.limits.max_sync_error,
+                      "rad/s"));
+    }
+    return out;
+  }
+
+  destroy() {
+    this.destroyed = true;
+    for (const timer of this.timers) clearTimeout(timer);
+    clearTimeout(this.benchTimer);
+    this.unsubscribe();
+    this.stream?.close();
+    this.charts.destroy();
+    setEstopBench(null);
+  }
+}
+
+/** A limit margin: the largest |value| lately against its limit, with a meter. */
+function margin(label, value, limit, unit) {
+  const used = limit ? value / limit : 0;
+  const level = used < 0.7 ? "ok" : used < 0.9 ? "warn" : "bad";
+  const el = indicator(label, `${num(value, 2)} / ${num(limit, 2)} ${unit}`, level,
+    `margin ${num((1 - used) * 100, 0)} %`);
+  el.append(h("div", {class: `meter ${level}`},
+    h("span", {style: `width: ${Math.min(used, 1) * 100}%`})));
+  return el;
+}
