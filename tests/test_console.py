@@ -13,13 +13,7 @@ Every page is saved as a screenshot under out/screenshots/.
 
 from __future__ import annotations
 
-import os
 import re
-import signal
-import socket
-import subprocess
-import sys
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -29,73 +23,15 @@ import httpx
 import pytest
 
 from core.profiles import preset
+from tests.server_process import Server
 
 REPO = Path(__file__).resolve().parents[1]
 CHROMIUM = Path("/usr/bin/chromium")
 SHOTS = REPO / "out" / "screenshots"
 TIMEOUT_MS = 20_000
+VIEW3D = {"TRACKBENCH_VIEW3D_PORT": "0"}  # any free port for the 3D view
 
 pytestmark = pytest.mark.skipif(not CHROMIUM.exists(), reason="needs Debian's chromium")
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
-class Server:
-    """`trackbench serve` in its own process group (with its bench worker)."""
-
-    def __init__(self, database: str) -> None:
-        self.database, self.port = database, free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.output: list[str] = []
-        self.process: subprocess.Popen | None = None
-
-    def start(self) -> Server:
-        env = {**os.environ, "PYTHONPATH": str(REPO), "TRACKBENCH_VIEW3D_PORT": "0"}
-        env.pop("TRACKBENCH_WORKER_KEY", None)
-        self.process = subprocess.Popen(
-            [sys.executable, "-m", "app.cli", "serve", "--host", "127.0.0.1", "--port",
-             str(self.port), "--database", self.database],
-            cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-            start_new_session=True)
-        threading.Thread(target=self._drain, args=(self.process,), daemon=True).start()
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            assert self.process.poll() is None, "".join(self.output)
-            try:
-                if httpx.get(f"{self.url}/api/health", timeout=2).json()["benches"] \
-                        .get("emulated") == "idle":
-                    return self
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.1)
-        raise AssertionError("the server did not become ready:\n" + "".join(self.output))
-
-    def _drain(self, process: subprocess.Popen) -> None:
-        for line in process.stdout:
-            self.output.append(line)
-
-    @property
-    def admin_password(self) -> str:
-        found = re.search(r"created the user 'admin' with the password (\S+)",
-                          "".join(self.output))
-        assert found, "".join(self.output)
-        return found.group(1)
-
-    def kill(self) -> None:
-        os.killpg(self.process.pid, signal.SIGKILL)
-        self.process.wait(10)
-
-    def stop(self) -> None:
-        if self.process is not None and self.process.poll() is None:
-            os.killpg(self.process.pid, signal.SIGTERM)
-            try:
-                self.process.wait(20)
-            except subprocess.TimeoutExpired:
-                self.kill()
 
 
 def short_spec(name: str, duration: float, speed: float, curvature: float = 0.0,
@@ -185,7 +121,7 @@ def last_drawn(page: Any) -> float:
 
 
 def test_an_operator_plans_runs_watches_stops_and_judges(page: Any, tmp_path: Path) -> None:
-    server = Server(f"sqlite:///{tmp_path}/console.db").start()
+    server = Server(f"sqlite:///{tmp_path}/console.db", VIEW3D).start()
     try:
         operator_session(page, server, tmp_path)
     finally:
@@ -316,7 +252,7 @@ def operator_session(page: Any, server: Server, tmp_path: Path) -> None:
 
 
 def test_a_lost_connection_is_shown_and_never_left_running(page: Any, tmp_path: Path) -> None:
-    server = Server(f"sqlite:///{tmp_path}/lost.db").start()
+    server = Server(f"sqlite:///{tmp_path}/lost.db", VIEW3D).start()
     try:
         http = api_client(server)
         profile = http.post("/api/profiles", json={"spec": short_spec("long", 60.0, 3.0)}).json()

@@ -8,19 +8,13 @@ as it was.
 from __future__ import annotations
 
 import io
-import os
 import re
-import signal
-import socket
-import subprocess
 import sys
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import httpx
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
@@ -32,6 +26,7 @@ from app.client import ApiError, Client
 from app.scheduler import TRACE_CHANNELS
 from app.storage import Base, make_engine
 from core.profiles import preset
+from tests.server_process import Server
 
 REPO = Path(__file__).resolve().parents[1]
 PASSWORDS = {"vera": "viewer password", "otto": "operator password"}
@@ -61,63 +56,6 @@ def alive(pid: int) -> bool:
     except (FileNotFoundError, ProcessLookupError):
         return False
     return state not in ("Z", "X")
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
-class Server:
-    """`trackbench serve` as a subprocess (in its own process group, with its workers)."""
-
-    def __init__(self, database: str) -> None:
-        self.database = database
-        self.output: list[str] = []
-        self.process: subprocess.Popen | None = None
-        self.url = ""
-
-    def start(self) -> Server:
-        port = free_port()
-        self.url = f"http://127.0.0.1:{port}"
-        env = {**os.environ, "PYTHONPATH": str(REPO)}
-        env.pop("TRACKBENCH_WORKER_KEY", None)  # local workers get a fresh random key
-        self.process = subprocess.Popen(
-            [sys.executable, "-m", "app.cli", "serve", "--host", "127.0.0.1", "--port",
-             str(port), "--database", self.database],
-            cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-            start_new_session=True,
-        )  # fmt: skip
-        threading.Thread(target=self._drain, args=(self.process,), daemon=True).start()
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            assert self.process.poll() is None, "".join(self.output)
-            try:
-                health = httpx.get(f"{self.url}/api/health", timeout=2).json()
-                if health["benches"].get("emulated") == "idle":
-                    return self
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.1)
-        raise AssertionError("the server did not become ready:\n" + "".join(self.output))
-
-    def _drain(self, process: subprocess.Popen) -> None:
-        for line in process.stdout:
-            self.output.append(line)
-
-    def kill(self) -> None:
-        """SIGKILL the server and its workers: a crash, nothing gets to clean up."""
-        os.killpg(self.process.pid, signal.SIGKILL)
-        self.process.wait(10)
-
-    def stop(self) -> None:
-        if self.process is not None and self.process.poll() is None:
-            os.killpg(self.process.pid, signal.SIGTERM)
-            try:
-                self.process.wait(20)
-            except subprocess.TimeoutExpired:
-                self.kill()
 
 
 class Lab:
