@@ -28,7 +28,6 @@ from app.storage import Base, make_engine
 from core.profiles import preset
 from tests.server_process import Server
 
-REPO = Path(__file__).resolve().parents[1]
 PASSWORDS = {"vera": "viewer password", "otto": "operator password"}
 
 
