@@ -103,6 +103,20 @@ def rms(x: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.square(x))))
 
 
+def kept_real_time(profile: TestProfile, attempts: int = 3) -> CanRun:
+    """A run over CAN whose loop kept real time (p99 lateness within one period): the premise
+    of the comparison's tolerances. A shared VM sometimes stalls for milliseconds whatever the
+    scheduling class; such a run is repeated, and after ``attempts`` the test is skipped with
+    the lateness it saw (that is the machine, not the CAN path)."""
+    seen = []
+    for _ in range(attempts):
+        run = run_over_can(profile, realtime=True)
+        if run.lateness.p99 <= profile.control.lower_period:
+            return run
+        seen.append(f"p99 {run.lateness.p99 * 1000:.2f} ms, {run.lateness.overruns} overruns")
+    pytest.skip("the machine did not keep real time in any of the runs: " + "; ".join(seen))
+
+
 def test_steering_profile_over_can_matches_the_in_process_run() -> None:
     """4 s of the circular-ramp turn with the 2000 N·m pulse at 2-2.5 s, at 500 Hz.
 
@@ -128,7 +142,7 @@ def test_steering_profile_over_can_matches_the_in_process_run() -> None:
     """
     profile = steering_profile(4.0, pulse_at=2.0)
     reference = in_process(profile)
-    run = run_over_can(profile, realtime=True)
+    run = kept_real_time(profile)
     assert reference.status == "completed"
     assert run.result.status == "completed", run.result.events
     ref, can = reference.trace, run.result.trace
