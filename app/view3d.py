@@ -448,6 +448,8 @@ class View3D:
     def stop(self) -> None:
         self._stop_follow.set()
         self._playing.clear()
+        if self._follower is not None:  # a live run's follower ends within one hub wait
+            self._follower.join(timeout=5)
         with self._lock:
             server, self.server = self.server, None
         if server is not None:

@@ -104,16 +104,16 @@ def rms(x: np.ndarray) -> float:
 
 
 def kept_real_time(profile: TestProfile, attempts: int = 3) -> CanRun:
-    """A run over CAN whose loop kept real time (p99 lateness within one period): the premise
+    """A run over CAN whose loop kept real time (99.9 % of cycles within one period): the premise
     of the comparison's tolerances. A shared VM sometimes stalls for milliseconds whatever the
     scheduling class; such a run is repeated, and after ``attempts`` the test is skipped with
     the lateness it saw (that is the machine, not the CAN path)."""
     seen = []
     for _ in range(attempts):
         run = run_over_can(profile, realtime=True)
-        if run.lateness.p99 <= profile.control.lower_period:
+        if run.lateness.p999 <= profile.control.lower_period:
             return run
-        seen.append(f"p99 {run.lateness.p99 * 1000:.2f} ms, {run.lateness.overruns} overruns")
+        seen.append(f"p99.9 {run.lateness.p999 * 1000:.2f} ms, {run.lateness.overruns} overruns")
     pytest.skip("the machine did not keep real time in any of the runs: " + "; ".join(seen))
 
 
