@@ -105,16 +105,17 @@ def rms(x: np.ndarray) -> float:
 
 def kept_real_time(profile: TestProfile, attempts: int = 3) -> CanRun:
     """A run over CAN whose loop kept real time (99 % of cycles within one period, no stall of
-    20 ms or more): the premise of the comparison's tolerances. A shared VM sometimes stalls
-    for milliseconds whatever the scheduling class; such a run is repeated, and after
-    ``attempts`` the test is skipped with the lateness it saw (the machine, not the CAN path)."""
-    seen = []
+    20 ms or more), the premise of the comparison's tolerances; a shared VM sometimes stalls
+    for milliseconds whatever the scheduling class, so such a run is repeated. After
+    ``attempts`` the one with the lowest p99 lateness is compared, with bounds that grow with
+    its lateness (see the test)."""
+    runs = []
     for _ in range(attempts):
         run = run_over_can(profile, realtime=True)
         if run.lateness.p99 <= profile.control.lower_period and run.lateness.max < 0.02:
             return run
-        seen.append(f"p99 {run.lateness.p99 * 1000:.2f} ms, max {run.lateness.max * 1000:.1f} ms")
-    pytest.skip("the machine did not keep real time in any of the runs: " + "; ".join(seen))
+        runs.append(run)
+    return min(runs, key=lambda r: r.lateness.p99)
 
 
 def test_steering_profile_over_can_matches_the_in_process_run() -> None:
@@ -158,14 +159,17 @@ def test_steering_profile_over_can_matches_the_in_process_run() -> None:
     # A stall of the machine holds a command for its length: at the pulse's edges the shaft
     # accelerates at 40 rad/s² (both sides apart: 80), which the tracker's 1600 N·m per rad/s
     # answers. So the worst-case bounds grow with the run's longest lateness.
+    # A loop whose p99 lateness reaches n periods roughly multiplies the typical differences
+    # by 1 + n (measured: 2-4 periods double them).
     stall = run.lateness.max
     growth = {"speed_l": 40.0, "speed_r": 40.0, "sync_error": 80.0,
               "command_l": 64_000.0, "command_r": 64_000.0}
+    late = 1.0 + max(0.0, run.lateness.p99 / profile.control.lower_period - 1.0)
     for channel, (worst, typical, steady) in tolerances.items():
         diff = can[channel] - ref[channel]
         why = f"{channel}, {run.lateness}"
         assert np.max(np.abs(diff)) < worst + growth.get(channel, 0.0) * stall, why
-        assert rms(diff) < typical, why
+        assert rms(diff) < typical * late, why
         assert abs(np.mean(diff[end])) < steady, why
     # the pulse shows the same in both: the sync error's peak while it acts
     pulse = (ref["time"] >= 2.0) & (ref["time"] < 2.6)
