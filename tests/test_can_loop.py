@@ -72,11 +72,12 @@ class CanRun:
 
 def run_over_can(profile: TestProfile, inject: Callable[[EmulatedCanNodes], None] | None = None,
                  stop_request: Callable[[RealTimeClock], str | None] | None = None,
-                 realtime: bool = False) -> CanRun:
+                 realtime: bool = False, plant_timing: str = "realtime") -> CanRun:
     """run_loop over emulated CAN in real time; ``inject`` is called once at INJECT_AT.
-    ``realtime``: ask for SCHED_FIFO and mlockall (RealTimeClock's ``realtime``)."""
+    ``realtime``: ask for SCHED_FIFO and mlockall (RealTimeClock's ``realtime``);
+    ``plant_timing``: the plant's clock, real time or SYNC (see drivers/can/loop.py)."""
     clock = RealTimeClock(profile.control.lower_period, realtime=realtime)
-    with can_bench_for(profile, clock, CONFIG) as (bench, nodes):
+    with can_bench_for(profile, clock, CONFIG, plant_timing=plant_timing) as (bench, nodes):
         injected = []
 
         def progress(t: float) -> None:  # every upper step, in the loop's thread
@@ -104,42 +105,43 @@ def rms(x: np.ndarray) -> float:
 
 
 def kept_real_time(profile: TestProfile, attempts: int = 3) -> CanRun:
-    """A run over CAN whose loop kept real time (99 % of cycles within one period, no stall of
-    20 ms or more), the premise of the comparison's tolerances; a shared VM sometimes stalls
-    for milliseconds whatever the scheduling class, so such a run is repeated. After
-    ``attempts`` the one with the lowest p99 lateness is compared, with bounds that grow with
-    its lateness (see the test)."""
+    """A run over CAN on the SYNC-clocked plant whose loop kept real time (99 % of cycles
+    within one period); a shared VM sometimes falls behind whatever the scheduling class, so
+    such a run is repeated, and after ``attempts`` the one with the lowest p99 lateness is
+    compared, with bounds that grow with it (see the test)."""
     runs = []
     for _ in range(attempts):
-        run = run_over_can(profile, realtime=True)
-        if run.lateness.p99 <= profile.control.lower_period and run.lateness.max < 0.02:
+        run = run_over_can(profile, realtime=True, plant_timing="sync")
+        if run.lateness.p99 <= profile.control.lower_period:
             return run
         runs.append(run)
     return min(runs, key=lambda r: r.lateness.p99)
 
 
 def test_steering_profile_over_can_matches_the_in_process_run() -> None:
-    """4 s of the circular-ramp turn with the 2000 N·m pulse at 2-2.5 s, at 500 Hz.
+    """4 s of the circular-ramp turn with the 2000 N·m pulse at 2-2.5 s, at 500 Hz, with the
+    plant clocked by SYNC (one period per SYNC, as a CST drive applies a set-point for one
+    cycle): what is compared is what the CAN path does to a run, not the host's stalls, which
+    the lateness statistics report (bench/bench_can_loop.py).
 
-    What differs over CAN, and the size it gives (measured: idle machine / machine loaded with
-    two CPU hogs, 460 overruns):
+    What differs over CAN, and the size it gives (measured: SCHED_FIFO granted, idle machine
+    or a 63 ms stall / not granted, two CPU hogs, p99 lateness 3-4 ms):
     - one period more feedback delay: read() returns the answer to the previous cycle's SYNC,
-      where the in-process bench is read at t. At the pulse's edges the shaft accelerates at
+      where the in-process bench is read at t; and when the loop runs late, a read before the
+      nodes answered gets the one before. At the pulse's edges the shaft accelerates at
       2000 N·m / 50 kg·m² = 40 rad/s², 0.08 rad/s in 2 ms; the tracker (1600 N·m per rad/s)
-      and the cross-coupling answer that. Speeds: max 0.10-0.16 / 0.17 rad/s, rms 0.013 /
-      0.020; sync error max 0.15-0.20 / 0.21, rms 0.019-0.022 / 0.033 rad/s; commands rms
-      90-107 / 154 N·m, max 650-1010 / 1030 N·m.
+      and the cross-coupling answer that. Speeds: max 0.06-0.11 / 0.12-0.40 rad/s, rms 0.011 /
+      0.017-0.033; sync error max 0.10-0.12 / 0.18-0.66, rms 0.017 / 0.024-0.045 rad/s;
+      commands rms 80-85 / 113-183 N·m, max 470-630 / 810-1960 N·m.
     - quantisation: torque commands in per mille of the drives' 15 kN·m rated torque (15 N·m
       steps, ±7.5 N·m); flange torque 1.5 N·m and speed 0.001 rad/s, as the emulated sensors
       already quantise in-process.
     - noise: the same seed but other draws (the nodes read the plant at every SYNC of the
       bring-up too): 15 N·m and 0.005 rad/s rms per reading, so 21 N·m and 0.007 rad/s rms in
-      a difference. Flange torque: rms 36-47 / 52 N·m, max 360-410 / 460 N·m.
-    - timing jitter: a late cycle holds its command that much longer in the real-time plant.
-    Tolerances: about twice the loaded machine's numbers; the steady end (last second) to
-    what noise and quantisation leave. They hold while the loop keeps real time: the run asks
-    for SCHED_FIFO, as a real-time run does (granted, two CPU hogs change nothing; not granted,
-    a machine so loaded that the p99 lateness reaches 2-4 periods doubles the differences).
+      a difference. Flange torque: rms 30-32 / 48-66 N·m, max 210-240 / 260-420 N·m.
+    Tolerances: about four times the idle machine's numbers; the steady end (last second) to
+    what noise and quantisation leave. A loop whose p99 lateness reaches n periods reads its
+    feedback up to n periods staler, so the bounds on differences grow by that factor.
     """
     profile = steering_profile(4.0, pulse_at=2.0)
     reference = in_process(profile)
@@ -156,19 +158,11 @@ def test_steering_profile_over_can_matches_the_in_process_run() -> None:
         "torque_l": (1000.0, 120.0, 40.0), "torque_r": (1000.0, 120.0, 40.0),  # N·m, flange
         "command_l": (2000.0, 300.0, 50.0), "command_r": (2000.0, 300.0, 50.0),  # N·m
     }  # fmt: skip
-    # A stall of the machine holds a command for its length: at the pulse's edges the shaft
-    # accelerates at 40 rad/s² (both sides apart: 80), which the tracker's 1600 N·m per rad/s
-    # answers. So the worst-case bounds grow with the run's longest lateness.
-    # A loop whose p99 lateness reaches n periods roughly multiplies the typical differences
-    # by 1 + n (measured: 2-4 periods double them).
-    stall = run.lateness.max
-    growth = {"speed_l": 40.0, "speed_r": 40.0, "sync_error": 80.0,
-              "command_l": 64_000.0, "command_r": 64_000.0}
-    late = 1.0 + max(0.0, run.lateness.p99 / profile.control.lower_period - 1.0)
+    late = max(1.0, run.lateness.p99 / profile.control.lower_period)
     for channel, (worst, typical, steady) in tolerances.items():
         diff = can[channel] - ref[channel]
         why = f"{channel}, {run.lateness}"
-        assert np.max(np.abs(diff)) < worst + growth.get(channel, 0.0) * stall, why
+        assert np.max(np.abs(diff)) < worst * late, why
         assert rms(diff) < typical * late, why
         assert abs(np.mean(diff[end])) < steady, why
     # the pulse shows the same in both: the sync error's peak while it acts

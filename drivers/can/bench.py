@@ -12,8 +12,9 @@ the bench up before it returns:
    BaseNode402 (with SYNC and RPDO1 sent in the background meanwhile; a drive found in FAULT
    is reset when ``reset_faults``);
 4. one SYNC cycle after another until every drive and sensor frame has answered;
-5. until the loop's first ``write()``, SYNC and RPDO1 (enabled, zero torque) go on from
-   background tasks, so the drives' own SYNC monitoring stays satisfied while the loop starts.
+5. until the loop's first ``write()``, SYNC and RPDO1 (enabled, zero torque) go on from a
+   background thread, so the drives' own SYNC monitoring stays satisfied while the loop starts;
+   the first write() ends it and waits for its last frame, so no held frame follows a command.
 
 Then each ``write()`` sends RPDO1 to both drives followed by one SYNC: the drives apply the
 command on that SYNC and answer with TPDO1 (statusword, torque actual), the sensor node with
@@ -266,9 +267,12 @@ class CanBench:
         self._faults: dict[tuple[str, str], str] = {}
         self._running = False  # cyclic operation: the watchdog is armed
         self._holding = False  # SYNC and zero torque in the background until the first write
+        self._hold_stop = threading.Event()
+        self._hold_thread = threading.Thread()
         self._stop_started = False
         self.stop_report: StopReport | None = None
-        self._sync_count = 0
+        self._sync_count = 0  # SYNCs of write() cycles (the watchdog counts in these)
+        self.syncs_sent = 0  # every SYNC this bench has sent, the hold's included
         self._sync_at_start = 0
         self._speed = [0.0, 0.0]
         self._torque = [0.0, 0.0]
@@ -417,7 +421,7 @@ class CanBench:
         """RPDO1 to each drive, then SYNC: the drives apply the command on that SYNC."""
         try:
             for drive, target in zip(self._drives, targets, strict=True):
-                # while holding, this also updates the background task's frame, so a send of
+                # while holding, the hold thread sends this frame from now on, so a send of
                 # it racing the release carries this command, not the held zero
                 self._set_rpdo(drive, controlword, target, max_torque)
             if self._holding:
@@ -427,6 +431,7 @@ class CanBench:
             self._cycle_start = self._clock.now()
             self._awaiting = 4  # TPDO1 of both drives and both sprocket frames
             self._sync_count += 1  # before the SYNC goes out: answers see the new count
+            self.syncs_sent += 1
             self._network.sync.transmit()
         except Exception as exc:  # noqa: BLE001 - any send failure must trip, not crash the loop
             self._latch(("bus", "send"), f"CAN bus: send failed ({type(exc).__name__}: {exc})")
@@ -789,19 +794,37 @@ class CanBench:
             self._release_hold()
 
     def _hold(self, controlword: int = p.CW_ENABLE_OPERATION) -> None:
-        """SYNC and RPDO1 (zero torque) from background tasks, so that the drives' SYNC
+        """SYNC and RPDO1 (zero torque) from a background thread, so that the drives' SYNC
         monitoring is satisfied between bring-up and the loop's first write()."""
         for drive in self._drives:
             self._set_rpdo(drive, controlword, 0)
-            drive.node.rpdo[1].start(self._period)
-        self._network.sync.start(self._period)
+            # sent by the hold thread: canopen's 402 node must not send it on a state change
+            drive.node.rpdo[1].period = self._period
+        self._hold_stop = threading.Event()
+        self._hold_thread = threading.Thread(target=self._hold_cycles, args=(self._hold_stop,),
+                                             daemon=True, name="CAN bench hold")
         self._holding = True
+        self._hold_thread.start()
+
+    def _hold_cycles(self, stop: threading.Event) -> None:
+        due = time.monotonic()
+        while not stop.is_set():
+            try:
+                for drive in self._drives:
+                    drive.node.rpdo[1].transmit()
+                self.syncs_sent += 1
+                self._network.sync.transmit()
+            except Exception as exc:  # noqa: BLE001 - a send failure is a fault, not a crash
+                self._latch(("bus", "send"), f"CAN bus: send failed ({type(exc).__name__}: {exc})")
+                return
+            due += self._period
+            stop.wait(max(0.0, due - time.monotonic()))
 
     def _release_hold(self) -> None:
+        """Ends the hold; returns once its last frame is out, so none follows the caller's."""
         self._holding = False
-        self._network.sync.stop()
-        for drive in self._drives:
-            drive.node.rpdo[1].stop()
+        self._hold_stop.set()
+        self._hold_thread.join()
 
     def _enable_failure(self, drive: _Drive, exc: Exception) -> str:
         state = self._state_of(drive)

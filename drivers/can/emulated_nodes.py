@@ -453,8 +453,10 @@ class EmulatedCanNodes:
     """The bench's CAN nodes around an EmulatedBench plant (see the module docstring).
 
     ``plant`` runs on a real-time clock of its own or the CAN bench's (its time need not be the
-    loop's: only its rate matters). The nodes boot (boot-up message, PRE-OPERATIONAL) on
-    construction; ``close()`` takes them off the bus.
+    loop's: only its rate matters). ``on_sync(n)`` is called as the n-th SYNC since
+    construction is processed, before the plant is read (a plant clock may start or move on
+    there, see drivers/can/loop.py). The nodes boot
+    (boot-up message, PRE-OPERATIONAL) on construction; ``close()`` takes them off the bus.
     """
 
     def __init__(
@@ -472,6 +474,7 @@ class EmulatedCanNodes:
         not_mappable: Collection[int] = (),
         velocity_gains: tuple[float, float] = (2_000.0, 20_000.0),
         sync_timeout: float | None = 0.25,
+        on_sync: Callable[[int], None] | None = None,
     ) -> None:
         if not (math.isfinite(rated_torque) and rated_torque > 0):
             raise ValueError(f"rated_torque: must be a finite number > 0, got {rated_torque!r}")
@@ -479,6 +482,7 @@ class EmulatedCanNodes:
             raise ValueError(f"sync_timeout: must be None or a number > 0, got {sync_timeout!r}")
         self.plant = plant
         self.sync_timeout = sync_timeout
+        self._on_sync_hook = on_sync
         self._lock = threading.RLock()
         self._sync_count = 0
         self._last_sync_time: float | None = None
@@ -529,6 +533,8 @@ class EmulatedCanNodes:
         with self._lock:
             self._sync_count += 1
             self._last_sync_wall = time.monotonic()
+            if self._on_sync_hook is not None:
+                self._on_sync_hook(self._sync_count)
             for drive in self.drives:
                 drive.apply_rpdos()
             state = self.plant.true_state()
