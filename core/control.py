@@ -15,8 +15,9 @@ than the upper-layer step (10 ms), so it smooths that staircase itself.
   error, general (different-speed, Figure 11) form; equal targets give the Figure 9 form.
 - ``LowerLayer``: both sides and the coupler behind one ``step``.
 
-Sign convention (core/bench_interface.py): a positive command brakes the vehicle. Per-step code
-is plain float arithmetic (no numpy) so that one ``LowerLayer.step`` costs a few microseconds.
+Sign convention (core/bench_interface.py): a positive command brakes the vehicle. The per-step
+arithmetic is compiled with numba (``cache=True``), so that a whole lower-layer step of both
+sides costs well under a microsecond besides the call.
 """
 
 from __future__ import annotations
@@ -24,6 +25,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, fields
 from typing import Literal
+
+import numpy as np
+from numba import njit
 
 from core.pair import Pair
 
@@ -211,6 +215,121 @@ def _low_pass_pole(cutoff_hz: float, dt: float) -> float:
 # --- speed tracking -----------------------------------------------------------------------------
 
 
+# The per-step arithmetic of the speed trackers and the cross-coupler is compiled (numba): the
+# loop runs it 1000 times per simulated second, and one compiled call for both sides and the
+# coupler costs a fifth of the same arithmetic in Python. State and gains live in float arrays
+# so that the classes below and LowerLayer share the one implementation.
+
+# a tracker's state row
+_I, _D, _U, _W0, _T0, _STARTED = range(6)
+# a tracker's gains row
+(_G_INERTIA, _G_VISCOUS, _G_COULOMB, _G_SMOOTHING, _G_FRICTION, _G_MAX, _G_INV_REACH, _G_KP,
+ _G_DT_KI, _G_ANTI_WINDUP, _G_DOB, _G_Q_POLE, _G_DT) = range(13)  # fmt: skip
+# the coupler's state row and gains row
+_CI, _CC = range(2)
+_C_ENABLED, _C_KP, _C_KI_DT, _C_MAX, _C_ANTI_WINDUP = range(5)
+
+
+@njit(cache=True)
+def _friction(g, speed):
+    """BenchModel.friction_torque from a gains row."""
+    ramp = speed / g[_G_SMOOTHING]
+    ramp = 1.0 if ramp > 1.0 else -1.0 if ramp < -1.0 else ramp
+    return g[_G_VISCOUS] * speed + g[_G_COULOMB] * ramp
+
+
+@njit(cache=True)
+def _track(s, g, target_next, speed, sprocket_torque):
+    """SpeedTracker.step on state row s with gains row g (see SpeedTracker)."""
+    inertia, friction = g[_G_INERTIA], g[_G_FRICTION] != 0.0
+    if g[_G_DOB] != 0.0 and s[_STARTED] != 0.0:
+        prev_speed = s[_W0]
+        mean_torque = 0.5 * (sprocket_torque + s[_T0])
+        acceleration = (speed - prev_speed) / g[_G_DT]
+        raw = mean_torque - s[_U] - inertia * acceleration
+        if friction:
+            raw -= _friction(g, 0.5 * (speed + prev_speed))  # at the interval's mean speed
+        s[_D] = raw + g[_G_Q_POLE] * (s[_D] - raw)
+    error = target_next - speed
+    feedforward = sprocket_torque - inertia * error * g[_G_INV_REACH]
+    if friction:
+        feedforward -= _friction(g, speed)  # Eq. 8 with a_r = (ω* − ω)/Δt
+    wanted = feedforward - s[_D] - (g[_G_KP] * error + s[_I])
+    limit = g[_G_MAX]
+    command = limit if wanted > limit else -limit if wanted < -limit else wanted
+    # I enters u with a minus sign: a positive error lowers u. Anti-windup: no integration
+    # in a step where the command clips and the error would push it further out.
+    if g[_G_ANTI_WINDUP] == 0.0 or command == wanted or (wanted > limit) == (error > 0.0):
+        s[_I] += g[_G_DT_KI] * error  # forward Euler
+    s[_U] = command
+    s[_W0] = speed
+    s[_T0] = sprocket_torque
+    s[_STARTED] = 1.0
+    return command
+
+
+@njit(cache=True)
+def _couple(s, g, error):
+    """CrossCoupler.correct on state row s with gains row g (see CrossCoupler)."""
+    if g[_C_ENABLED] == 0.0:
+        return 0.0
+    proportional = g[_C_KP] * error
+    previous = s[_CI]
+    integrator = previous + g[_C_KI_DT] * error  # backward Euler
+    limit = g[_C_MAX]
+    if g[_C_ANTI_WINDUP] != 0.0:  # integrate up to the clamp at most, never back from it
+        if error > 0.0 and proportional + integrator > limit:
+            integrator = max(previous, min(integrator, limit - proportional))
+        elif error < 0.0 and proportional + integrator < -limit:
+            integrator = min(previous, max(integrator, -limit - proportional))
+    s[_CI] = integrator
+    total = proportional + integrator
+    s[_CC] = limit if total > limit else -limit if total < -limit else total
+    return s[_CC]
+
+
+@njit(cache=True)
+def _references(out, cs, cg, couple, target_l, target_r, speed_l, speed_r):
+    """Stage 1 into out[0:2] (references) and out[4:6] (sync error, correction)."""
+    error = (speed_l - target_l) - (speed_r - target_r)  # sync_error(), written out
+    c = _couple(cs, cg, error) if couple else 0.0
+    out[0], out[1], out[4], out[5] = target_l - c, target_r + c, error, c
+
+
+@njit(cache=True)
+def _commands(out, ls, rs, g, reference_l, reference_r, speed_l, speed_r, torque_l, torque_r):
+    """Stage 2 in speed mode into out[2:4] (commands) and out[6:8] (observer estimates)."""
+    out[2] = _track(ls, g, reference_l, speed_l, torque_l)
+    out[3] = _track(rs, g, reference_r, speed_r, torque_r)
+    out[6], out[7] = ls[_D], rs[_D]
+
+
+@njit(cache=True)
+def _cycle(state, gains, target_l, target_r, speed_l, speed_r, torque_l, torque_r):
+    """Both stages in speed mode on LowerLayer's state and gains (rows: outputs, left tracker,
+    right tracker, coupler); the eight outputs in CYCLE_OUTPUTS order, or None when an input
+    is not finite (nothing is changed then)."""
+    if not math.isfinite(target_l + target_r + speed_l + speed_r + torque_l + torque_r):
+        return None
+    out = state[0]
+    _references(out, state[3], gains[1], True, target_l, target_r, speed_l, speed_r)
+    _commands(out, state[1], state[2], gains[0], out[0], out[1], speed_l, speed_r, torque_l,
+              torque_r)
+    return (out[0], out[1], out[2], out[3], out[4], out[5], out[6], out[7])
+
+
+def _tracker_gains(gains: SpeedTrackingGains, bench: BenchModel, dt: float) -> np.ndarray:
+    has_friction = bench.viscous_friction != 0.0 or bench.coulomb_friction != 0.0
+    row = np.zeros(13)
+    row[[_G_INERTIA, _G_VISCOUS, _G_COULOMB, _G_SMOOTHING, _G_FRICTION, _G_MAX]] = (
+        bench.inertia, bench.viscous_friction, bench.coulomb_friction,
+        bench.friction_smoothing_speed, float(has_friction), bench.max_torque)  # fmt: skip
+    row[[_G_INV_REACH, _G_KP, _G_DT_KI, _G_ANTI_WINDUP, _G_DOB, _G_Q_POLE, _G_DT]] = (
+        1.0 / gains.reach_time, gains.kp, dt * gains.ki, float(gains.anti_windup),
+        float(gains.dob_enabled), _low_pass_pole(gains.dob_cutoff_hz, dt), dt)  # fmt: skip
+    return row
+
+
 class SpeedTracker:
     """One side's speed tracking (§6): from ω*(n+1), ω(n) and T_e(n) to the torque command u(n).
 
@@ -232,64 +351,36 @@ class SpeedTracker:
       wind up.
     """
 
-    __slots__ = (
-        "_inertia", "_friction", "_inv_reach", "_kp", "_dt_ki", "_anti_windup", "_dob", "_q_pole",
-        "_dt", "_max_torque", "integrator", "disturbance_estimate", "command", "_prev_speed",
-        "_prev_torque", "_started",
-    )  # fmt: skip
+    __slots__ = ("_state", "_gains")
 
     def __init__(self, gains: SpeedTrackingGains, bench: BenchModel, dt: float = 0.001) -> None:
         _check_dt(dt)
-        self._inertia = bench.inertia
-        # None when the model has no friction (the loop's bench model): saves two calls a step
-        has_friction = bench.viscous_friction != 0.0 or bench.coulomb_friction != 0.0
-        self._friction = bench.friction_torque if has_friction else None
-        self._max_torque = bench.max_torque
-        self._inv_reach = 1.0 / gains.reach_time
-        self._kp = gains.kp
-        self._dt_ki = dt * gains.ki
-        self._anti_windup = gains.anti_windup
-        self._dob = gains.dob_enabled
-        self._q_pole = _low_pass_pole(gains.dob_cutoff_hz, dt)
-        self._dt = dt
-        self.reset()
+        self._gains = _tracker_gains(gains, bench, dt)
+        self._state = np.zeros(6)
 
     def reset(self) -> None:
         """Back to the state at construction: no integral, no disturbance estimate, no history."""
-        self.integrator = 0.0  # N·m
-        self.disturbance_estimate = 0.0  # N·m, d̂ (positive: brakes the shaft, like friction)
-        self.command = 0.0  # N·m, the last (clipped) command
-        self._prev_speed = 0.0
-        self._prev_torque = 0.0
-        self._started = False
+        self._state[:] = 0.0
+
+    @property
+    def integrator(self) -> float:
+        """I (N·m)."""
+        return float(self._state[_I])
+
+    @property
+    def disturbance_estimate(self) -> float:
+        """d̂ (N·m, positive: brakes the shaft, like friction)."""
+        return float(self._state[_D])
+
+    @property
+    def command(self) -> float:
+        """The last (clipped) command (N·m)."""
+        return float(self._state[_U])
 
     def step(self, target_next: float, speed: float, sprocket_torque: float) -> float:
         """Torque command (N·m, positive brakes) for target ω*(n+1), measured ω(n) and T_e(n)."""
-        inertia, friction = self._inertia, self._friction
-        if self._dob and self._started:
-            prev_speed = self._prev_speed
-            mean_torque = 0.5 * (sprocket_torque + self._prev_torque)
-            acceleration = (speed - prev_speed) / self._dt
-            raw = mean_torque - self.command - inertia * acceleration
-            if friction is not None:
-                raw -= friction(0.5 * (speed + prev_speed))  # at the interval's mean speed
-            self.disturbance_estimate = raw + self._q_pole * (self.disturbance_estimate - raw)
-        error = target_next - speed
-        feedforward = sprocket_torque - inertia * error * self._inv_reach
-        if friction is not None:
-            feedforward -= friction(speed)  # Eq. 8 with a_r = (ω* − ω)/Δt
-        wanted = feedforward - self.disturbance_estimate - (self._kp * error + self.integrator)
-        limit = self._max_torque
-        command = limit if wanted > limit else -limit if wanted < -limit else wanted
-        # I enters u with a minus sign: a positive error lowers u. Anti-windup: no integration
-        # in a step where the command clips and the error would push it further out.
-        if not self._anti_windup or command == wanted or (wanted > limit) == (error > 0.0):
-            self.integrator += self._dt_ki * error  # forward Euler
-        self.command = command
-        self._prev_speed = speed
-        self._prev_torque = sprocket_torque
-        self._started = True
-        return command
+        return _track(self._state, self._gains, float(target_next), float(speed),
+                      float(sprocket_torque))
 
 
 # --- torque mode: inertia compensation (Eq. 9) --------------------------------------------------
@@ -370,20 +461,26 @@ class CrossCoupler:
     pulled back from its value either, so when kp·ε alone exceeds the clamp, I just holds.
     """
 
-    __slots__ = ("_enabled", "_kp", "_ki_dt", "_max", "_anti_windup", "integrator", "correction")
+    __slots__ = ("_state", "_gains")
 
     def __init__(self, gains: CrossCouplingGains, dt: float = 0.001) -> None:
         _check_dt(dt)
-        self._enabled = gains.enabled
-        self._kp = gains.kp
-        self._ki_dt = gains.ki * dt
-        self._max = gains.max_correction
-        self._anti_windup = gains.anti_windup
-        self.reset()
+        self._gains = np.array([float(gains.enabled), gains.kp, gains.ki * dt,
+                                gains.max_correction, float(gains.anti_windup)])
+        self._state = np.zeros(2)
 
     def reset(self) -> None:
-        self.integrator = 0.0  # rad/s
-        self.correction = 0.0  # rad/s, c of the last step
+        self._state[:] = 0.0
+
+    @property
+    def integrator(self) -> float:
+        """I (rad/s)."""
+        return float(self._state[_CI])
+
+    @property
+    def correction(self) -> float:
+        """c of the last step (rad/s)."""
+        return float(self._state[_CC])
 
     def step(self, target: Pair, speed: Pair) -> float:
         """The correction c (rad/s) for this step; 0 when the coupler is switched off."""
@@ -391,23 +488,14 @@ class CrossCoupler:
 
     def correct(self, error: float) -> float:
         """``step`` for a sync error ε (rad/s) already computed."""
-        if not self._enabled:
-            return 0.0
-        proportional = self._kp * error
-        integrator = self.integrator + self._ki_dt * error  # backward Euler
-        limit = self._max
-        if self._anti_windup:  # integrate up to the clamp at most, never back from it
-            if error > 0.0 and proportional + integrator > limit:
-                integrator = max(self.integrator, min(integrator, limit - proportional))
-            elif error < 0.0 and proportional + integrator < -limit:
-                integrator = min(self.integrator, max(integrator, -limit - proportional))
-        self.integrator = integrator
-        total = proportional + integrator
-        self.correction = limit if total > limit else -limit if total < -limit else total
-        return self.correction
+        return _couple(self._state, self._gains, float(error))
 
 
 # --- both sides together ------------------------------------------------------------------------
+
+
+CYCLE_OUTPUTS = ("reference_l", "reference_r", "command_l", "command_r", "sync_error",
+                 "correction", "disturbance_l", "disturbance_r")  # what LowerLayer.cycle returns
 
 
 class LowerLayer:
@@ -417,7 +505,8 @@ class LowerLayer:
     corrected speed references, commands; ``disturbance_estimate``) is left in attributes after
     each step. ``step`` is the two stages ``speed_references`` (cross-coupling, where the speed
     loop's reference is formed) and ``torque_commands`` (the per-side trackers), public so that a
-    delay on one side's reference path can be put between them.
+    delay on one side's reference path can be put between them. ``cycle`` is ``step`` returning
+    all of it at once (CYCLE_OUTPUTS), the loop's hot path.
 
     In torque mode the road load and J_equ per side come from ``set_road_load`` (call it every
     upper-layer step). The correction is then 0: Eq. 51 corrects a speed loop and torque mode has
@@ -437,6 +526,19 @@ class LowerLayer:
             TorqueModeController(cfg.torque_mode, cfg.bench, cfg.dt),
         )
         self._coupler = CrossCoupler(cfg.cross_coupling, cfg.dt)
+        # One array of state (rows: the last step's outputs, left tracker, right tracker,
+        # coupler) and one of gains (tracker, coupler): the controllers' own arrays become
+        # views of their rows, so that one compiled call takes everything in two arguments.
+        left, right = self._trackers
+        coupler = self._coupler
+        self._state = np.zeros((4, len(CYCLE_OUTPUTS)))
+        self._gains = np.zeros((2, left._gains.size))
+        self._gains[0] = left._gains
+        self._gains[1, : coupler._gains.size] = coupler._gains
+        left._state, right._state = self._state[1, : _STARTED + 1], self._state[2, : _STARTED + 1]
+        left._gains = right._gains = self._gains[0]
+        coupler._state, coupler._gains = self._state[3, :2], self._gains[1, : coupler._gains.size]
+        self._out = self._state[0]
         self.reset()
 
     def reset(self) -> None:
@@ -446,16 +548,33 @@ class LowerLayer:
         self._coupler.reset()
         self._road_load: Pair | None = None
         self._equivalent_inertia: Pair | None = None
-        self.sync_error = 0.0  # rad/s, ε of the last step
-        self.correction = 0.0  # rad/s, c of the last step
-        self.speed_reference = Pair(0.0, 0.0)  # rad/s, ω* ∓ c given to the trackers
-        self.torque_command = Pair(0.0, 0.0)  # N·m
+        self._out[:] = 0.0
+
+    @property
+    def sync_error(self) -> float:
+        """ε of the last step (rad/s)."""
+        return float(self._out[4])
+
+    @property
+    def correction(self) -> float:
+        """c of the last step (rad/s)."""
+        return float(self._out[5])
+
+    @property
+    def speed_reference(self) -> Pair:
+        """ω* ∓ c given to the trackers in the last step (rad/s)."""
+        return Pair(*self._out[0:2].tolist())
+
+    @property
+    def torque_command(self) -> Pair:
+        """The last step's commands (N·m)."""
+        return Pair(*self._out[2:4].tolist())
 
     @property
     def disturbance_estimate(self) -> Pair:
         """d̂ per side (N·m) of the speed trackers' observers."""
         left, right = self._trackers
-        return _tuple_new(Pair, (left.disturbance_estimate, right.disturbance_estimate))
+        return Pair(left.disturbance_estimate, right.disturbance_estimate)
 
     def set_road_load(self, road_load_torque: Pair, equivalent_inertia: Pair) -> None:
         """Torque mode: the road load T_l (N·m) and J_equ (kg·m²) per side for the next steps."""
@@ -474,18 +593,28 @@ class LowerLayer:
         reference = self.speed_references(target, measured_speed)
         return self.torque_commands(reference, measured_speed, measured_torque)
 
+    def cycle(self, target: Pair, measured_speed: Pair, measured_torque: Pair) -> tuple:
+        """``step``, returning the CYCLE_OUTPUTS (floats) of this step in one tuple."""
+        if not self._speed_mode:
+            self.step(target, measured_speed, measured_torque)
+            return tuple(self._out.tolist())
+        # numba converts the arguments (an int compiles its own version once)
+        out = _cycle(self._state, self._gains, *target, *measured_speed, *measured_torque)
+        if out is None:
+            _raise_non_finite(target=target, measured_speed=measured_speed,
+                              measured_torque=measured_torque)
+        return out
+
     def speed_references(self, target: Pair, measured_speed: Pair) -> Pair:
         """Stage 1: sync error and cross-coupling; returns ω_ref = (ω_l* − c, ω_r* + c)."""
         target_l, target_r = target
         speed_l, speed_r = measured_speed
         if not math.isfinite(target_l + target_r + speed_l + speed_r):
             _raise_non_finite(target=target, measured_speed=measured_speed)
-        error = (speed_l - target_l) - (speed_r - target_r)  # sync_error(), written out
-        self.sync_error = error
-        c = self._coupler.correct(error) if self._speed_mode else 0.0
-        self.correction = c
-        self.speed_reference = reference = _tuple_new(Pair, (target_l - c, target_r + c))
-        return reference
+        out, coupler = self._out, self._coupler
+        _references(out, coupler._state, coupler._gains, self._speed_mode, float(target_l),
+                    float(target_r), float(speed_l), float(speed_r))
+        return _tuple_new(Pair, (float(out[0]), float(out[1])))
 
     def torque_commands(self, reference: Pair, measured_speed: Pair, measured_torque: Pair) -> Pair:
         """Stage 2: each side's command from its speed reference (speed mode) or from Eq. 9
@@ -497,19 +626,20 @@ class LowerLayer:
             _raise_non_finite(
                 reference=reference, measured_speed=measured_speed, measured_torque=measured_torque
             )
+        out = self._out
         if self._speed_mode:
             left, right = self._trackers
-            command_l = left.step(reference_l, speed_l, torque_l)
-            command_r = right.step(reference_r, speed_r, torque_r)
+            _commands(out, left._state, right._state, left._gains, float(reference_l),
+                      float(reference_r), float(speed_l), float(speed_r), float(torque_l),
+                      float(torque_r))  # fmt: skip
         else:
             if self._road_load is None or self._equivalent_inertia is None:
                 raise RuntimeError("torque mode: call set_road_load() before step()")
             left, right = self._torque_controllers
             load, inertia = self._road_load, self._equivalent_inertia
-            command_l = left.step(load[0], inertia[0], speed_l)
-            command_r = right.step(load[1], inertia[1], speed_r)
-        self.torque_command = command = _tuple_new(Pair, (command_l, command_r))
-        return command
+            out[2] = left.step(load[0], inertia[0], speed_l)
+            out[3] = right.step(load[1], inertia[1], speed_r)
+        return _tuple_new(Pair, (float(out[2]), float(out[3])))
 
 
 def _raise_non_finite(**pairs: Pair) -> None:

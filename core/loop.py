@@ -26,6 +26,7 @@ import numpy as np
 
 from core.bench_interface import Bench, BenchSample, Clock
 from core.control import (
+    CYCLE_OUTPUTS,
     BenchModel,
     CrossCouplingGains,
     LowerLayer,
@@ -77,6 +78,9 @@ CHANNELS: tuple[tuple[str, str], ...] = (
     ("flags", "bits"),  # FLAG_BITS
 )
 CHANNEL_NAMES = tuple(name for name, _ in CHANNELS)
+# a row is (time, speeds, torques, steering angle, LowerLayer.cycle's outputs, the upper step's)
+assert CHANNEL_NAMES[6 : 6 + len(CYCLE_OUTPUTS)] == CYCLE_OUTPUTS
+_tuple_new = tuple.__new__  # a Pair from a tuple without NamedTuple.__new__'s argument handling
 CHANNEL_UNITS = dict(CHANNELS)
 FLAG_BITS = {FLAG_BAD_SAMPLE: 1, FLAG_NO_STEADY_STATE: 2}
 
@@ -262,18 +266,20 @@ class _Run:
         self.emit("start", f"{profile.name}: {profile.duration:g} s, cross-coupling {ccc}")
         # the hot path: one pass per lower-layer period, names bound once
         wait, read, write = self.clock.wait_until, self.bench.read, self.bench.write
-        references, commands = lower.speed_references, lower.torque_commands
+        references, commands, cycle = (
+            lower.speed_references, lower.torque_commands, lower.cycle)
         delayed = any(isinstance(d, CommandDelay) for d in profile.disturbances)
         delay_l, delay_r = (line.push for line in self.delays)
         safety = self.safety
         target = held = None
         steps_l = steps_r = 0
+        out: tuple = (0.0,) * len(CYCLE_OUTPUTS)
         for k in range(steps):
             t = k * dt
             wait(t)
             sample = read()
             self.last_time = t
-            trip = check_sample(sample, safety, lower.sync_error, t)
+            trip = check_sample(sample, safety, out[4], t)  # the last step's sync error
             if trip:
                 return self._end("failed", *trip)
             if k % per_upper == 0:
@@ -283,17 +289,18 @@ class _Run:
                 if progress is not None:
                     progress(t)
             speed, torque = sample.sprocket_speed, sample.sprocket_torque
-            reference = references(target, speed)
-            if delayed:
+            if delayed:  # the delay sits between the two stages, on the reference path
+                reference = references(target, speed)
                 reference = Pair(delay_l(reference[0], steps_l), delay_r(reference[1], steps_r))
-            command = commands(reference, speed, torque)
-            write(command)
-            dob = lower.disturbance_estimate
-            record((
-                t, speed[0], speed[1], torque[0], torque[1], sample.steering_angle,
-                reference[0], reference[1], command[0], command[1], lower.sync_error,
-                lower.correction, dob[0], dob[1], *held,
-            ))  # fmt: skip
+                commands(reference, speed, torque)
+                # the references as recorded: the delayed ones the trackers were given
+                out = (*reference, *lower.torque_command, lower.sync_error, lower.correction,
+                       *lower.disturbance_estimate)  # fmt: skip
+            else:
+                out = cycle(target, speed, torque)  # CYCLE_OUTPUTS
+            write(_tuple_new(Pair, out[2:4]))
+            record((t, speed[0], speed[1], torque[0], torque[1], sample.steering_angle, *out,
+                    *held))  # fmt: skip
         return self._end("completed", "end", f"completed at {self.last_time:.3f} s")
 
     def _upper_step(self, sample: BenchSample, t: float) -> tuple[Pair, tuple, tuple]:
