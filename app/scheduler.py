@@ -29,13 +29,14 @@ import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from datetime import datetime
 from multiprocessing.connection import Connection, answer_challenge, deliver_challenge
 from pathlib import Path
 from queue import Empty, Queue
 from typing import Any
 
 import numpy as np
-from sqlalchemy import Engine, select
+from sqlalchemy import Engine, select, update
 from sqlalchemy.orm import Session
 
 from app.live import LiveHub
@@ -53,6 +54,7 @@ from app.storage import (
     session_scope,
     trace_info,
     transition,
+    utcnow,
 )
 from app.worker import FRAME_INTERVAL, WORKER_KEY_ENV
 from core.loop import CHANNEL_NAMES
@@ -80,6 +82,10 @@ EVENT_KINDS = {
 QUIET_KINDS = ("start", "end", "upper_flag")  # events that do not say why a run ended
 
 UserRef = User | str | None
+
+# A bench's row as a slot is made from it (see Scheduler._add_slot).
+_SLOT_COLUMNS = (Bench.id, Bench.name, Bench.kind, Bench.enabled, Bench.estop_reason,
+                 Bench.estopped_at)
 
 
 class BenchBusy(Exception):
@@ -139,14 +145,18 @@ class _Link:
 class _Slot:
     """A bench as the scheduler runs it."""
 
-    def __init__(self, bench_id: int, name: str, kind: str, enabled: bool) -> None:
+    def __init__(self, bench_id: int, name: str, kind: str, enabled: bool,
+                 estopped: str | None = None, estopped_at: datetime | None = None) -> None:
         self.id, self.name, self.kind, self.enabled = bench_id, name, kind, enabled
         self.lock = threading.RLock()
         self.inbox: Queue[tuple] = Queue()
         self.link: _Link | None = None
         self.process: subprocess.Popen | None = None
         self.active: _ActiveRun | None = None
-        self.estopped: str | None = None  # why, while latched
+        # The e-stop latch: why and when, while latched. Stored in the bench's row too
+        # (estop_reason, estopped_at), so a new server starts with it latched.
+        self.estopped = estopped
+        self.estopped_at = estopped_at
         self.spawn_after = 0.0  # monotonic time before which no respawn
         self.failures = 0  # spawns in a row that died before saying hello
         self.thread: threading.Thread | None = None
@@ -278,25 +288,31 @@ class Scheduler:
         benches were enabled or disabled (a disabled bench starts no run and gets no worker
         spawned; a worker it has stays connected)."""
         with self.sessions() as session:
-            benches = session.execute(
-                select(Bench.id, Bench.name, Bench.kind, Bench.enabled)
-            ).all()
-        for bench_id, name, kind, enabled in benches:
-            slot = self._slots.get(name)
-            if slot is not None:
-                slot.enabled = bool(enabled)
-            elif enabled:
-                self._add_slot(bench_id, name, kind, True)
+            benches = session.execute(select(*_SLOT_COLUMNS)).all()
+        for row in benches:
+            slot = self._slots.get(row.name)
+            if slot is not None:  # its latch is the slot's own now (set first, then stored)
+                slot.enabled = bool(row.enabled)
+            elif row.enabled:
+                self._add_slot(row)
 
-    def _add_slot(self, bench_id: int, name: str, kind: str, enabled: bool) -> _Slot:
+    def _add_slot(self, row: Any) -> _Slot:
+        """The bench's slot (a row of ``_SLOT_COLUMNS``), made and its thread started if new;
+        a new slot takes up the e-stop latch stored in the row."""
         with self._slots_lock:
-            slot = self._slots.get(name)
+            slot = self._slots.get(row.name)
             if slot is None:
                 if self._stopping.is_set():
                     raise RuntimeError("the scheduler is stopping")
-                slot = self._slots[name] = _Slot(bench_id, name, kind, enabled)
+                slot = self._slots[row.name] = _Slot(
+                    row.id, row.name, row.kind, bool(row.enabled), row.estop_reason,
+                    row.estopped_at)
+                if slot.estopped is not None:
+                    logger.warning("bench %s: still latched (%s at %s); no run starts on it "
+                                   "until an operator resets it", slot.name, slot.estopped,
+                                   _iso(slot.estopped_at))
                 slot.thread = threading.Thread(target=self._bench_loop, args=(slot,),
-                                               name=f"bench-{name}", daemon=True)
+                                               name=f"bench-{row.name}", daemon=True)
                 slot.thread.start()
         return slot
 
@@ -306,12 +322,10 @@ class Scheduler:
         if slot is not None:
             return slot
         with self.sessions() as session:
-            row = session.execute(
-                select(Bench.id, Bench.kind, Bench.enabled).where(Bench.name == name)
-            ).first()
+            row = session.execute(select(*_SLOT_COLUMNS).where(Bench.name == name)).first()
         if row is None:
             raise KeyError(f"unknown bench {name!r}")
-        return self._add_slot(row.id, name, row.kind, bool(row.enabled))
+        return self._add_slot(row)
 
     # -- the API's calls ------------------------------------------------------------------------
 
@@ -364,17 +378,25 @@ class Scheduler:
 
     def estop(self, bench_name: str, user: UserRef = None) -> None:
         """Emergency stop: the running run ends aborted and the bench is latched e-stopped
-        (no run starts) until ``reset``. KeyError for an unknown bench."""
+        (no run starts, also after a server restart) until ``reset``. KeyError for an unknown
+        bench."""
         slot = self._slot(bench_name)
         with slot.lock:
             with self.sessions() as session:  # before the worker can answer
                 user_id, name = _user_id(session, user)
-            slot.estopped = f"e-stopped by {name}"
+            # Latched and sent first: the stop never waits for the database write.
+            slot.estopped, slot.estopped_at = f"e-stopped by {name}", utcnow()
             if slot.active is not None:
                 slot.active.stop_user_id = user_id
             if slot.link is not None:
                 slot.link.send(("estop", name))
-            self._bench_event(slot, EventKind.OPERATOR_ACTION, f"e-stop by {name}", user_id)
+            try:
+                self._store_latch(slot, slot.estopped, slot.estopped_at, f"e-stop by {name}",
+                                  user_id)
+            except Exception:
+                logger.exception("bench %s: storing the e-stop latch failed; it holds only "
+                                 "until the server restarts", bench_name)
+                raise
         logger.warning("bench %s: e-stop by %s", bench_name, name)
 
     def reset(self, bench_name: str, user: UserRef = None) -> None:
@@ -385,8 +407,9 @@ class Scheduler:
                 return
             with self.sessions() as session:
                 user_id, name = _user_id(session, user)
-            slot.estopped = None
-            self._bench_event(slot, EventKind.OPERATOR_ACTION, f"e-stop reset by {name}", user_id)
+            # Stored first: if that fails, the bench stays latched.
+            self._store_latch(slot, None, None, f"e-stop reset by {name}", user_id)
+            slot.estopped = slot.estopped_at = None
         slot.inbox.put(("wake",))
 
     def bench_status(self, name: str) -> dict[str, Any]:
@@ -411,6 +434,7 @@ class Scheduler:
                 "enabled": slot.enabled,
                 "estopped": slot.estopped is not None,
                 "estop_reason": slot.estopped,
+                "estopped_at": _iso(slot.estopped_at),
                 "worker": dict(link.info) if link is not None else None,
             }
 
@@ -618,10 +642,15 @@ class Scheduler:
         if kind not in QUIET_KINDS:
             active.end_message = message
 
-    def _bench_event(self, slot: _Slot, kind: EventKind, message: str,
+    def _store_latch(self, slot: _Slot, reason: str | None, at: datetime | None, message: str,
                      user_id: int | None) -> None:
+        """The bench's e-stop latch (None: released) into its row, with the operator's event,
+        in one transaction."""
         with session_scope(self.sessions) as session:
-            session.add(Event(bench_id=slot.id, kind=kind, message=message, user_id=user_id))
+            session.execute(update(Bench).where(Bench.id == slot.id)
+                            .values(estop_reason=reason, estopped_at=at))
+            session.add(Event(bench_id=slot.id, kind=EventKind.OPERATOR_ACTION,
+                              message=message, user_id=user_id))
 
     # -- the bench thread ------------------------------------------------------------------------
 
@@ -867,6 +896,10 @@ class Scheduler:
     def pending(self, bench_name: str) -> int:
         """Messages waiting for the bench's thread (a storage backlog)."""
         return self._slot(bench_name).inbox.qsize()
+
+
+def _iso(when: datetime | None) -> str | None:
+    return when.isoformat() if when is not None else None
 
 
 def _reap(process: subprocess.Popen | None, timeout: float) -> int | None:

@@ -5,6 +5,7 @@ mid-run; a server killed mid-run and the next one marking the run interrupted.""
 from __future__ import annotations
 
 import asyncio
+import logging
 import os
 import signal
 import subprocess
@@ -13,6 +14,7 @@ import textwrap
 import threading
 import time
 from collections.abc import Iterator
+from datetime import datetime
 from multiprocessing import AuthenticationError
 from multiprocessing.connection import Client
 from pathlib import Path
@@ -241,6 +243,68 @@ def test_estop_latches_the_bench_until_reset(ready: Scheduler, engine: Engine) -
     assert bench_events[-2:] == ["e-stop by alice", "e-stop reset by alice"]
     with pytest.raises(KeyError):
         ready.estop("no-such-bench", "alice")
+
+
+def bench_latch(engine: Engine) -> tuple[str | None, datetime | None]:
+    """The e-stop latch stored in the bench's row."""
+    with make_sessionmaker(engine)() as session:
+        bench = session.scalar(select(Bench).where(Bench.name == BENCH))
+        return bench.estop_reason, bench.estopped_at
+
+
+def test_the_estop_latch_survives_a_server_restart_until_reset(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    engine = new_database(tmp_path / "trackbench.db")
+    with session_scope(make_sessionmaker(engine)) as session:
+        session.add(Bench(name=BENCH))
+        create_user(session, "alice", "operator", "alice-password")
+    first = Scheduler(engine, spawn_local_workers=False)
+    first.start()
+    try:
+        first.estop(BENCH, "alice")
+        latched = first.bench_status(BENCH)
+    finally:
+        first.stop()
+    assert latched["estop_reason"] == "e-stopped by alice"
+    reason, at = bench_latch(engine)
+    assert reason == latched["estop_reason"] and at.isoformat() == latched["estopped_at"]
+
+    # A new server, with a worker: only the restored latch holds the queued run back.
+    (run_id,) = add_runs(engine, (short(0.5), False, {}))
+    second = Scheduler(engine)
+    with caplog.at_level(logging.WARNING, logger="app.scheduler"):
+        second.start()
+    try:
+        assert f"bench {BENCH}: still latched (e-stopped by alice" in caplog.text
+        assert second.wait_ready(BENCH, TIMEOUT)
+        status = second.bench_status(BENCH)
+        assert status["state"] == "estopped" and status["worker_alive"]
+        assert (status["estop_reason"], status["estopped_at"]) == (
+            latched["estop_reason"], latched["estopped_at"])
+        with pytest.raises(BenchBusy, match="e-stopped by alice; reset it first"):
+            second.start(run_id)
+        second.queue(run_id)
+        assert second.wait_for(run_id, 1.5) is None  # the latch holds it back
+        second.reset(BENCH, "alice")
+        assert bench_latch(engine) == (None, None)
+        assert second.wait_for(run_id, TIMEOUT) is RunState.COMPLETED
+    finally:
+        second.stop()
+
+    third = Scheduler(engine, spawn_local_workers=False)
+    third.start()
+    try:
+        status = third.bench_status(BENCH)
+        assert status["state"] == "offline" and not status["estopped"]
+        assert status["estop_reason"] is status["estopped_at"] is None
+    finally:
+        third.stop()
+    with make_sessionmaker(engine)() as session:
+        actions = session.scalars(select(Event.message).where(
+            Event.kind == EventKind.OPERATOR_ACTION, Event.run_id.is_(None))).all()
+    assert actions == ["e-stop by alice", "e-stop reset by alice"]
+    engine.dispose()
 
 
 def test_a_worker_killed_mid_run_fails_the_run_with_its_data_and_is_respawned(

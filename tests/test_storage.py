@@ -50,6 +50,7 @@ from app.storage import (
     transition,
     upgrade,
     user_for_token,
+    utcnow,
     verify_password,
 )
 from app.storage.engine import REPO_ROOT, alembic_config
@@ -104,6 +105,43 @@ def test_migrations_upgrade_downgrade_and_upgrade_again(tmp_path: Path) -> None:
     assert tables(url) == set()
     upgrade(url)
     assert tables(url) == TABLES
+
+
+def columns(url: str, table: str) -> set[str]:
+    engine = make_engine(url)
+    try:
+        return {column["name"] for column in inspect(engine).get_columns(table)}
+    finally:
+        engine.dispose()
+
+
+def test_migration_0002_adds_the_estop_latch_and_its_downgrade_keeps_the_benches(
+    tmp_path: Path,
+) -> None:
+    url = sqlite_url(tmp_path / "latch.db")
+    upgrade(url)
+    latch = {"estop_reason", "estopped_at"}
+    assert latch <= columns(url, "benches")
+    engine = make_engine(url)
+    try:
+        with make_sessionmaker(engine)() as session, session.begin():
+            bench = Bench(name="rig", estop_reason="e-stopped by alice", estopped_at=utcnow())
+            # a run on it: the downgrade must not drop and copy the table its runs reference
+            session.add(Run(bench=bench, profile_version=create_profile(
+                session, "straight", preset("straight"))))
+        downgrade(url, "0001")
+        assert current_revision(url) == "0001"
+        assert not latch & columns(url, "benches")
+        with engine.connect() as connection:
+            assert connection.execute(text("SELECT name FROM benches")).scalars().all() == ["rig"]
+            assert connection.execute(text("SELECT count(*) FROM runs")).scalar() == 1
+            assert connection.exec_driver_sql("PRAGMA foreign_key_check").all() == []
+        upgrade(url)
+        with make_sessionmaker(engine)() as session:
+            bench = session.scalar(select(Bench))
+            assert bench.name == "rig" and bench.estop_reason is bench.estopped_at is None
+    finally:
+        engine.dispose()
 
 
 def test_migrated_schema_matches_the_models(engine: Engine) -> None:

@@ -100,6 +100,7 @@ class BenchStatusOut(BaseModel):
     run_id: int | None = None
     worker_alive: bool = False
     estop_reason: str | None = None
+    estopped_at: datetime | None = Field(None, description="when the e-stop latch was set")
     worker: Json | None = Field(None, description="what its worker reported (pid, host)")
 
 

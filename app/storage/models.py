@@ -146,7 +146,11 @@ class Soil(Base):
 
 
 class Bench(Base):
-    """A test bench: ``kind`` says which driver runs it (``emulated``, ``can``)."""
+    """A test bench: ``kind`` says which driver runs it (``emulated``, ``can``).
+
+    ``estop_reason`` is the e-stop latch (``"e-stopped by alice"``; NULL = not latched), kept
+    here so that it survives a server restart; only a reset clears it (see ``app.scheduler``).
+    """
 
     __tablename__ = "benches"
 
@@ -157,6 +161,8 @@ class Bench(Base):
     description: Mapped[str] = mapped_column(Text, default="")
     enabled: Mapped[bool] = mapped_column(Boolean, default=True)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    estop_reason: Mapped[str | None] = mapped_column(Text)
+    estopped_at: Mapped[datetime | None]
 
 
 class User(Base):
