@@ -1,5 +1,12 @@
 # trackbench: the test-management server and the bench worker share this image (docker-compose.yml
 # runs both). Built from the repository root: docker build -t trackbench .
+
+# The console's and /docs' JavaScript: from the npm registry, by the committed lock file.
+FROM node:20-slim AS web
+WORKDIR /web
+COPY web/package.json web/package-lock.json ./
+RUN npm ci --no-audit --no-fund
+
 FROM python:3.11-slim
 
 # The editable install keeps the sources (and migrations/, which the server applies at start-up)
@@ -10,6 +17,8 @@ COPY app ./app
 COPY core ./core
 COPY drivers ./drivers
 COPY migrations ./migrations
+COPY web/public ./web/public
+COPY --from=web /web/node_modules ./web/node_modules
 RUN pip install --no-cache-dir -e . \
     && useradd --create-home --uid 1000 trackbench \
     && mkdir -p /data && chown trackbench /data \

@@ -2,7 +2,8 @@
 
 ``create_app`` migrates the database to the newest schema, creates the first admin when there
 is no user yet (printing the one-time password), starts the scheduler (which starts one worker
-per bench) and mounts the API under ``/api``; the OpenAPI docs are at ``/docs``.
+per bench) and mounts the API under ``/api``; the OpenAPI docs are at ``/docs``, with Swagger
+UI served from ``web/node_modules`` (no CDN: benches are often offline).
 ``serve`` runs it with uvicorn; ``ServerThread`` runs it in a background thread (tests,
 benchmarks, notebooks).
 """
@@ -15,16 +16,19 @@ import sys
 import threading
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
+from pathlib import Path
 from typing import Any
 
 import uvicorn
-from fastapi import FastAPI
+from fastapi import FastAPI, HTTPException, Request
+from fastapi.openapi.docs import get_swagger_ui_html, get_swagger_ui_oauth2_redirect_html
+from fastapi.responses import FileResponse, HTMLResponse
 from sqlalchemy import Engine, func, select
 
 from app import __version__
 from app.api import API_PREFIX, build_router
-from app.api.errors import install_error_handlers
-from app.console import mount_console
+from app.api.errors import install_error_handlers, not_found
+from app.console import WEB, mount_console
 from app.storage import (
     Role,
     User,
@@ -37,6 +41,10 @@ from app.storage import (
 from app.storage import database_url as resolve_url
 
 ADMIN_NAME = "admin"
+DOCS_PATH = "/docs"
+SWAGGER_DIST = WEB / "node_modules" / "swagger-ui-dist"
+# The only files of swagger-ui-dist that /docs loads, served under /docs/assets/.
+DOCS_ASSETS = ("swagger-ui-bundle.js", "swagger-ui.css", "favicon-32x32.png")
 
 DESCRIPTION = """Test management for a dual-side load-simulation bench for tracked vehicles.
 
@@ -103,13 +111,49 @@ def create_app(
 
     app = FastAPI(
         title="trackbench", version=__version__, description=DESCRIPTION, lifespan=lifespan,
-        openapi_url=f"{API_PREFIX}/openapi.json", docs_url="/docs", redoc_url=None,
+        openapi_url=f"{API_PREFIX}/openapi.json", docs_url=None, redoc_url=None,
     )
     app.state.database_url = url
     app.include_router(build_router())
     install_error_handlers(app)
     mount_console(app)
+    mount_docs(app)
     return app
+
+
+def mount_docs(app: FastAPI, dist: Path = SWAGGER_DIST) -> None:
+    """Swagger UI at ``/docs`` like FastAPI's default, but its JS and CSS come from ``dist``
+    (``web/node_modules/swagger-ui-dist``) instead of a CDN. Without it, 503 (not a crash)."""
+
+    def asset_file(name: str) -> Path:
+        path = dist / name
+        if not path.is_file():
+            raise HTTPException(503, f"Swagger UI is not installed ({path} is missing): "
+                                     f"run `make install`")
+        return path
+
+    def docs(request: Request) -> HTMLResponse:
+        asset_file("swagger-ui-bundle.js")  # 503 rather than a page that cannot work
+        root = request.scope.get("root_path", "").rstrip("/")
+        assets = f"{root}{DOCS_PATH}/assets"
+        return get_swagger_ui_html(
+            openapi_url=f"{root}{app.openapi_url}", title=f"{app.title} API",
+            swagger_js_url=f"{assets}/swagger-ui-bundle.js",
+            swagger_css_url=f"{assets}/swagger-ui.css",
+            swagger_favicon_url=f"{assets}/favicon-32x32.png",
+            oauth2_redirect_url=f"{root}{app.swagger_ui_oauth2_redirect_url}",
+            init_oauth=app.swagger_ui_init_oauth, swagger_ui_parameters=app.swagger_ui_parameters)
+
+    def asset(name: str) -> FileResponse:
+        if name not in DOCS_ASSETS:  # only these, not the whole of node_modules
+            not_found(f"docs asset {name!r}")
+        return FileResponse(asset_file(name))
+
+    app.add_api_route(DOCS_PATH, docs, methods=["GET"], include_in_schema=False)
+    app.add_api_route(f"{DOCS_PATH}/assets/{{name}}", asset, methods=["GET"],
+                      include_in_schema=False)
+    app.add_api_route(str(app.swagger_ui_oauth2_redirect_url), get_swagger_ui_oauth2_redirect_html,
+                      methods=["GET"], include_in_schema=False)
 
 
 def _default_scheduler(engine: Engine, address: tuple[str, int], authkey: bytes | None,

@@ -107,9 +107,14 @@ def test_dockerfile(monkeypatch: pytest.MonkeyPatch) -> None:
                                               (REPO / "pyproject.toml").read_text()).group(1)
                               + '"')
     assert base and requires == f">={base.group(1)}.{base.group(2)}"
-    for line in re.findall(r"^COPY (.+) \S+$", DOCKERFILE, re.M):
+    for line in re.findall(r"^COPY (?!--from)(.+) \S+$", DOCKERFILE, re.M):
         for source in line.split():
             assert (REPO / source).exists(), source
+    # what the server serves from web/: the console and the JS packages of the lock file
+    assert re.search(r"^FROM node:\d+\S* AS web$", DOCKERFILE, re.M)
+    assert "RUN npm ci" in DOCKERFILE and "web/package-lock.json" in DOCKERFILE
+    assert re.search(r"^COPY web/public \./web/public$", DOCKERFILE, re.M)
+    assert re.search(r"^COPY --from=web /web/node_modules \./web/node_modules$", DOCKERFILE, re.M)
     cmd = yaml.safe_load(re.search(r"^CMD (\[.*\])$", DOCKERFILE, re.M).group(1))
     env = dict(re.findall(r"\b(TRACKBENCH_\w+)=(\S+)", DOCKERFILE))
     for name, value in env.items():
