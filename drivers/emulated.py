@@ -696,6 +696,11 @@ class EmulatedBench:
         self.stop_time = self._k * self._h
 
     @property
+    def integrated_time(self) -> float:
+        """The substep grid time the plant has been integrated to: a write() acts from here."""
+        return self._k * self._h
+
+    @property
     def stopped(self) -> bool:
         return self._stop_k >= 0
 

@@ -86,6 +86,8 @@ def test_constant_command_reaches_the_plant_as_sent(clock: RealTimeClock) -> Non
         final = nodes.true_state()
         commands = list(nodes.history)  # before close() adds the stop ramp
         sample = bench.read()
+    # a SYNC still on its way when ``final`` was taken may be in the history: not in ``final``
+    commands = [h for h in commands if h[1] <= final.time]
     first = next(i for i, h in enumerate(commands) if h[2] != 0.0)  # the first write's SYNC
     history = commands[first:]
     assert len(history) >= 249  # the last SYNC may still be on its way
@@ -98,7 +100,9 @@ def test_constant_command_reaches_the_plant_as_sent(clock: RealTimeClock) -> Non
         replay_clock.wait_until(t)
         replay.write(Pair(-left, -right))
     replay_clock.wait_until(final.time)
-    assert replay.true_state().speed == pytest.approx(final.speed, abs=1e-9)
+    replayed = replay.true_state()
+    assert replayed.speed == pytest.approx(final.speed, abs=1e-9), (
+        replayed, final, commands[:3], commands[-3:])
     assert final.speed.left > 2.0  # (600 - 80 N·m Coulomb) / 50 kg·m² over ~0.5 s
     # what read() reports is the sensor frame of the last SYNC: DBC quantum 0.001 rad/s
     accel = (600.0 - 80.0) / 50.0

@@ -487,7 +487,7 @@ class EmulatedCanNodes:
         self._sync_count = 0
         self._last_sync_time: float | None = None
         self._last_sync_wall = time.monotonic()
-        # (SYNC count, plant time, drive torque left, right): the command stream, for tests
+        # (SYNC count, plant time the command acts from, drive torque left, right): for tests
         self.history: deque[tuple[int, float, float, float]] = deque(maxlen=200_000)
         self._closing = threading.Event()
         self._watchdog: threading.Thread | None = None
@@ -543,8 +543,9 @@ class EmulatedCanNodes:
             for drive in self.drives:
                 drive.command(state, dt)
             self._write_plant()
-            self.history.append((self._sync_count, state.time, self.drives[0].torque,
-                                 self.drives[1].torque))
+            # when the command acts: a real-time plant has moved on since ``state`` was taken
+            self.history.append((self._sync_count, self.plant.integrated_time,
+                                 self.drives[0].torque, self.drives[1].torque))
             sample = self.plant.read()  # the same instant: the new command has not acted yet
             for drive in self.drives:
                 drive.sample(state)
