@@ -39,6 +39,9 @@ MAX_SLOPE = math.radians(45.0)
 FRICTION_LAWS = ("element", "track")
 _NODES_Y, _WEIGHTS_Y = np.polynomial.legendre.leggauss(12)  # per piece, along the track
 _NODES_X, _WEIGHTS_X = np.polynomial.legendre.leggauss(6)  # per piece, across the track
+# |w| beyond which a track is taken as locked (w -> -inf) or spinning (w -> +inf): a solver
+# step out there must not divide by a belt speed of exp(-1000) = 0 or overflow
+_W_LIMIT = 30.0
 _TOLERANCE = 1e-9  # on the scaled residual (force / m·g, moment / m·g·L)
 _FD_STEP = 1e-7
 _WARM_STEPS = 8
@@ -367,7 +370,8 @@ def _evaluate(packed, z):
         side_x = half_gauge if k else -half_gauge
         load = max(loads[k], 0.0)
         ground_speed = vy + omega * side_x  # of the track's centreline
-        belt_speed = ground_speed * math.exp(z[k])  # r·omega_sprocket
+        w = min(max(z[k], -_W_LIMIT), _W_LIMIT)
+        belt_speed = ground_speed * math.exp(w)  # r·omega_sprocket
         slip_speed = belt_speed - ground_speed
         forces = _patch_integrals(
             side_x,
@@ -644,6 +648,7 @@ def _result(
         reason = f"residual {residual_max:.2e} too large"
     w_left, w_right, beta = z.tolist()
     left, right = evaluation.tracks.tolist()
+    slips = (1 - math.exp(-min(max(w, -_W_LIMIT), _W_LIMIT)) for w in (w_left, w_right))
     r, omega = p.vehicle.sprocket_radius, p.yaw_rate
     if omega != 0:
         offsets = Pair(-left[_SLIP] / omega, right[_SLIP] / omega)
@@ -657,7 +662,7 @@ def _result(
         speed=p.speed,
         curvature=p.curvature,
         normal_load=Pair(left[_LOAD], right[_LOAD]),
-        slip_ratio=Pair(1 - math.exp(-w_left), 1 - math.exp(-w_right)),  # Eq. 15, w = −ln(1 − δ)
+        slip_ratio=Pair(*slips),  # Eq. 15, w = −ln(1 − δ)
         instant_centre_offset=offsets,
         turn_centre_offset=d,
         side_slip=beta,

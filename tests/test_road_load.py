@@ -223,6 +223,16 @@ def test_no_steady_state_on_a_steep_side_slope():
     assert math.isfinite(r.residual)
 
 
+@pytest.mark.parametrize("speed", [2.0, 5.0])
+def test_a_solver_step_to_a_locked_track_ends_unconverged_not_in_an_exception(speed):
+    """Down a 20° slope in a 20 m turn the hybrid solver's continuation steps out to the inner
+    track's w = −1070 (belt speed exp(−1070) = 0): that must give an answer with its reason,
+    not a division by zero (a loop would lose the run to it)."""
+    r = solve(curvature=0.05, slope=20 * DEG, heading=3.1, speed=speed)
+    assert not r.converged and r.reason == "the solver did not converge"
+    assert all(math.isfinite(v) for v in (*r.slip_ratio, *r.sprocket_torque, r.residual))
+
+
 def test_the_printed_per_track_friction_cannot_hold_a_side_slope():
     """Departure from Eq. 28 (docs/equations.md): with one friction coefficient per track from
     its longitudinal slip, lateral friction only comes with longitudinal slip. Turning across
