@@ -429,6 +429,11 @@ def test_estop_latches_until_reset(api: Api) -> None:
     events = api.ok("GET", "/api/benches/emulated/events",
                     params={"kind": "operator_action"})
     assert events[-1]["message"] == "e-stop by operator" and events[-1]["user"] == "operator"
+    # a disabled bench keeps its latch, and shows it
+    disabled = api.ok("PATCH", "/api/benches/emulated", json={"enabled": False})["status"]
+    assert disabled["state"] == "estopped" and disabled["estop_reason"] == "e-stopped by operator"
+    assert disabled["estopped_at"] is not None
+    api.ok("PATCH", "/api/benches/emulated", json={"enabled": True})
     run = api.ok("POST", "/api/runs", "operator", json={"preset": "straight", "hold": True})
     api.refused("POST", f"/api/runs/{run['id']}/start", 409, "reset it first", role="operator")
     assert api.ok("POST", "/api/benches/emulated/reset", "operator")["status"]["state"] != \

@@ -121,9 +121,15 @@ def bench_status(scheduler: Any, name: str) -> BenchStatusOut:
 
 
 def bench_out(scheduler: Any, bench: Bench) -> BenchOut:
-    # A disabled bench is not asked about: asking makes the scheduler take it up.
-    status = bench_status(scheduler, bench.name) if bench.enabled else \
-        BenchStatusOut(state="offline")
+    # A disabled bench is not asked about (asking makes the scheduler take it up): its row
+    # still holds the e-stop latch, which a disabled bench keeps too.
+    if bench.enabled:
+        status = bench_status(scheduler, bench.name)
+    elif bench.estop_reason is not None:
+        status = BenchStatusOut(state="estopped", estop_reason=bench.estop_reason,
+                                estopped_at=bench.estopped_at)
+    else:
+        status = BenchStatusOut(state="offline")
     return BenchOut(
         id=bench.id, name=bench.name, kind=bench.kind, config=bench.config,
         description=bench.description, enabled=bench.enabled, created_at=bench.created_at,
