@@ -3,7 +3,7 @@
 Run from the repository root: ``.venv/bin/python -m bench.bench_emulated``. A closed 1 kHz loop
 is recorded once; then its commands are replayed into a fresh bench (clock step, read, write:
 what core/loop.py asks of the bench every period) and its samples into a fresh lower layer
-(speed_references, torque_commands, disturbance_estimate: what the loop asks of it). Each is
+(``LowerLayer.cycle``: what the loop asks of it when no delay sits on a reference path). Each is
 timed ``--repeats`` times, interleaved, after one warm-up (numba's compile or cache load stays
 out), and the median and minimum µs per period are reported. The bare loop (clock step only) is
 reported too and subtracted from the bench's figure. Targets: bench <= 5 µs, lower layer <= 2 µs
@@ -129,13 +129,10 @@ def time_bench(rec: Recording) -> float:
 
 
 def time_lower(rec: Recording) -> float:
-    lower = LowerLayer(rec.lower_config)
-    references, commands = lower.speed_references, lower.torque_commands
+    cycle = LowerLayer(rec.lower_config).cycle
     started = time.thread_time()
     for target, sample in zip(rec.targets, rec.samples, strict=True):
-        speed = sample.sprocket_speed
-        commands(references(target, speed), speed, sample.sprocket_torque)
-        lower.disturbance_estimate  # noqa: B018 - the loop records it every period
+        cycle(target, sample.sprocket_speed, sample.sprocket_torque)
     return (time.thread_time() - started) / len(rec.samples) * 1e6
 
 

@@ -38,7 +38,7 @@ from core.terramechanics import (
 MAX_SLOPE = math.radians(45.0)
 FRICTION_LAWS = ("element", "track")
 _NODES_Y, _WEIGHTS_Y = np.polynomial.legendre.leggauss(12)  # per piece, along the track
-_NODES_X, _WEIGHTS_X = np.polynomial.legendre.leggauss(6)  # per piece, across the track
+_NODES_X, _WEIGHTS_X = np.polynomial.legendre.leggauss(4)  # per piece, across the track
 # |w| beyond which a track is taken as locked (w -> -inf) or spinning (w -> +inf): a solver
 # step out there must not divide by a belt speed of exp(-1000) = 0 or overflow
 _W_LIMIT = 30.0
