@@ -221,10 +221,12 @@ def _low_pass_pole(cutoff_hz: float, dt: float) -> float:
 # so that the classes below and LowerLayer share the one implementation.
 
 # a tracker's state row
-_I, _D, _U, _W0, _T0, _STARTED = range(6)
+_TRACKER_STATE = 6
+_I, _D, _U, _W0, _T0, _STARTED = range(_TRACKER_STATE)
 # a tracker's gains row
+_TRACKER_GAINS = 13
 (_G_INERTIA, _G_VISCOUS, _G_COULOMB, _G_SMOOTHING, _G_FRICTION, _G_MAX, _G_INV_REACH, _G_KP,
- _G_DT_KI, _G_ANTI_WINDUP, _G_DOB, _G_Q_POLE, _G_DT) = range(13)  # fmt: skip
+ _G_DT_KI, _G_ANTI_WINDUP, _G_DOB, _G_Q_POLE, _G_DT) = range(_TRACKER_GAINS)  # fmt: skip
 # the coupler's state row and gains row
 _CI, _CC = range(2)
 _C_ENABLED, _C_KP, _C_KI_DT, _C_MAX, _C_ANTI_WINDUP = range(5)
@@ -320,7 +322,7 @@ def _cycle(state, gains, target_l, target_r, speed_l, speed_r, torque_l, torque_
 
 def _tracker_gains(gains: SpeedTrackingGains, bench: BenchModel, dt: float) -> np.ndarray:
     has_friction = bench.viscous_friction != 0.0 or bench.coulomb_friction != 0.0
-    row = np.zeros(13)
+    row = np.zeros(_TRACKER_GAINS)
     row[[_G_INERTIA, _G_VISCOUS, _G_COULOMB, _G_SMOOTHING, _G_FRICTION, _G_MAX]] = (
         bench.inertia, bench.viscous_friction, bench.coulomb_friction,
         bench.friction_smoothing_speed, float(has_friction), bench.max_torque)  # fmt: skip
@@ -356,7 +358,7 @@ class SpeedTracker:
     def __init__(self, gains: SpeedTrackingGains, bench: BenchModel, dt: float = 0.001) -> None:
         _check_dt(dt)
         self._gains = _tracker_gains(gains, bench, dt)
-        self._state = np.zeros(6)
+        self._state = np.zeros(_TRACKER_STATE)
 
     def reset(self) -> None:
         """Back to the state at construction: no integral, no disturbance estimate, no history."""
@@ -531,11 +533,12 @@ class LowerLayer:
         # views of their rows, so that one compiled call takes everything in two arguments.
         left, right = self._trackers
         coupler = self._coupler
-        self._state = np.zeros((4, len(CYCLE_OUTPUTS)))
+        self._state = np.zeros((4, max(len(CYCLE_OUTPUTS), _TRACKER_STATE)))
         self._gains = np.zeros((2, left._gains.size))
         self._gains[0] = left._gains
         self._gains[1, : coupler._gains.size] = coupler._gains
-        left._state, right._state = self._state[1, : _STARTED + 1], self._state[2, : _STARTED + 1]
+        left._state = self._state[1, :_TRACKER_STATE]
+        right._state = self._state[2, :_TRACKER_STATE]
         left._gains = right._gains = self._gains[0]
         coupler._state, coupler._gains = self._state[3, :2], self._gains[1, : coupler._gains.size]
         self._out = self._state[0]
