@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.metadata
+import os
 import subprocess
 import sys
 import types
@@ -108,3 +109,19 @@ def test_value_error_is_reported_without_traceback(run_cli, fake_figures, tmp_pa
     assert result.code == 2
     assert result.err == "error: slope must be below the friction limit\n"
     assert "Traceback" not in result.err
+
+
+def test_the_app_keeps_blas_single_threaded():
+    """Importing the app before numpy leaves OpenBLAS without a busy-waiting worker thread
+    (one thread in the process, where numpy alone starts one per core), unless the user set
+    OPENBLAS_NUM_THREADS."""
+    count = ("import os; "
+             "print(len(os.listdir('/proc/self/task')), os.environ['OPENBLAS_NUM_THREADS'])")
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    out = subprocess.run([sys.executable, "-c", f"import app.cli, numpy; {count}"], env=env,
+                         capture_output=True, text=True, check=True).stdout.split()
+    assert out == ["1", "1"]
+    env["OPENBLAS_NUM_THREADS"] = "2"
+    out = subprocess.run([sys.executable, "-c", f"import app, numpy; {count}"], env=env,
+                         capture_output=True, text=True, check=True).stdout.split()
+    assert out[1] == "2"
