@@ -171,8 +171,11 @@ def test_runs_complete_in_queue_order_with_traces_metrics_and_live_frames(
     assert np.allclose(np.concatenate([f["time"] for f in frames]), trace.time)
     assert np.allclose(np.concatenate([f["channels"]["speed_l"] for f in frames]),
                        trace.channels["speed_l"], rtol=1e-6)
-    assert [m["state"] for m in live if m["type"] == "state"] == ["queued", "running",
-                                                                   "completed"]
+    # "queued" comes from queue(), unless the bench's own once-a-second look for queued runs
+    # took the run between add_runs and queue(); never after "running" (the slot's lock)
+    live_states = [m["state"] for m in live if m["type"] == "state"]
+    assert live_states in (["queued", "running", "completed"], ["running", "completed"]), \
+        live_states
     assert live[-1]["type"] == "end" and live[-1]["state"] == "completed"
 
 
