@@ -15,11 +15,9 @@ import httpx
 import pytest
 from fastapi import FastAPI
 
-from app.server import SWAGGER_DIST, ServerThread, create_app, mount_docs
-from tests.test_console import CHROMIUM, browser  # noqa: F401 (the browser fixture)
+from app.server import ServerThread, create_app, mount_docs
+from tests.test_console import browser  # noqa: F401 (the browser fixture)
 
-needs_swagger_ui = pytest.mark.skipif(not (SWAGGER_DIST / "swagger-ui-bundle.js").exists(),
-                                      reason="needs web/node_modules (make install)")
 # What a page of Swagger UI loads, and the smallest size that is the real file.
 CONTENT_TYPES = {".js": ("javascript", 100_000), ".css": ("text/css", 10_000),
                  ".png": ("image/png", 100)}
@@ -53,7 +51,6 @@ def http(server: ServerThread) -> Iterator[httpx.Client]:
         yield client
 
 
-@needs_swagger_ui
 def test_docs_load_only_local_assets(http: httpx.Client) -> None:
     page = http.get("/docs")
     assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
@@ -95,8 +92,6 @@ def test_without_node_modules_docs_answer_503(tmp_path: Path) -> None:
         assert client.get("/api/openapi.json").status_code == 200  # the server still works
 
 
-@needs_swagger_ui
-@pytest.mark.skipif(not CHROMIUM.exists(), reason="needs Debian's chromium")
 def test_docs_render_without_internet(browser: Any, server: ServerThread) -> None:  # noqa: F811
     context = browser.new_context()
     context.set_default_timeout(10_000)

@@ -21,18 +21,14 @@ def test_version_prints_package_version(run_cli):
 
 
 def test_installed_metadata_matches_package_version():
-    try:
-        installed = importlib.metadata.version("trackbench")
-    except importlib.metadata.PackageNotFoundError:
-        pytest.skip("trackbench is not installed in this environment")
-    assert installed == app.__version__
+    # make install installs it (editable): a missing package is a broken set-up, not a skip
+    assert importlib.metadata.version("trackbench") == app.__version__
 
 
 def test_console_script_runs():
     # The entry point declared in pyproject.toml, next to this interpreter when installed.
     script = Path(sys.executable).parent / "trackbench"
-    if not script.exists():
-        pytest.skip("trackbench console script is not installed")
+    assert script.exists(), f"{script} missing: run make install"
     done = subprocess.run([script, "--version"], capture_output=True, text=True, timeout=60)
     assert done.returncode == 0
     assert done.stdout.strip() == f"trackbench {app.__version__}"

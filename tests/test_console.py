@@ -31,9 +31,6 @@ SHOTS = REPO / "out" / "screenshots"
 TIMEOUT_MS = 20_000
 VIEW3D = {"TRACKBENCH_VIEW3D_PORT": "0"}  # any free port for the 3D view
 
-pytestmark = pytest.mark.skipif(not CHROMIUM.exists(), reason="needs Debian's chromium")
-
-
 def short_spec(name: str, duration: float, speed: float, curvature: float = 0.0,
                slope_deg: float = 0.0) -> dict[str, Any]:
     """Start-up and cruise; with a curvature and slope, a turn on a circular ramp."""
