@@ -29,7 +29,7 @@ from typing import Literal
 import numpy as np
 from numba import njit
 
-from core.pair import Pair
+from core.pair import Pair, tuple_new
 
 # --- validation ---------------------------------------------------------------------------------
 
@@ -54,9 +54,6 @@ def _check_flags(obj: object) -> None:
             raise ValueError(f"{f.name}: must be True or False, got {getattr(obj, f.name)!r}")
 
 
-# _tuple_new(Pair, (left, right)) builds a Pair without NamedTuple.__new__'s argument handling,
-# at about a third of the cost of Pair(left, right): the lower layer builds three per step.
-_tuple_new = tuple.__new__
 
 
 def _clip(value: float, limit: float) -> float:
@@ -617,7 +614,7 @@ class LowerLayer:
         out, coupler = self._out, self._coupler
         _references(out, coupler._state, coupler._gains, self._speed_mode, float(target_l),
                     float(target_r), float(speed_l), float(speed_r))
-        return _tuple_new(Pair, (float(out[0]), float(out[1])))
+        return tuple_new(Pair, (float(out[0]), float(out[1])))
 
     def torque_commands(self, reference: Pair, measured_speed: Pair, measured_torque: Pair) -> Pair:
         """Stage 2: each side's command from its speed reference (speed mode) or from Eq. 9
@@ -642,7 +639,7 @@ class LowerLayer:
             load, inertia = self._road_load, self._equivalent_inertia
             out[2] = left.step(load[0], inertia[0], speed_l)
             out[3] = right.step(load[1], inertia[1], speed_r)
-        return _tuple_new(Pair, (float(out[2]), float(out[3])))
+        return tuple_new(Pair, (float(out[2]), float(out[3])))
 
 
 def _raise_non_finite(**pairs: Pair) -> None:

@@ -33,7 +33,7 @@ from core.control import (
     LowerLayerConfig,
     SpeedTrackingGains,
 )
-from core.pair import Pair
+from core.pair import Pair, tuple_new
 from core.profiles import MAX_DELAY_SAMPLES, CommandDelay, ProfileState, TestProfile
 from core.safety import SafetyLimits, check_sample
 from core.upper import FLAG_BAD_SAMPLE, FLAG_NO_STEADY_STATE, Terrain, UpperConfig, UpperLayer
@@ -80,7 +80,6 @@ CHANNELS: tuple[tuple[str, str], ...] = (
 CHANNEL_NAMES = tuple(name for name, _ in CHANNELS)
 # a row is (time, speeds, torques, steering angle, LowerLayer.cycle's outputs, the upper step's)
 assert CHANNEL_NAMES[6 : 6 + len(CYCLE_OUTPUTS)] == CYCLE_OUTPUTS
-_tuple_new = tuple.__new__  # a Pair from a tuple without NamedTuple.__new__'s argument handling
 CHANNEL_UNITS = dict(CHANNELS)
 FLAG_BITS = {FLAG_BAD_SAMPLE: 1, FLAG_NO_STEADY_STATE: 2}
 
@@ -298,7 +297,7 @@ class _Run:
                        *lower.disturbance_estimate)  # fmt: skip
             else:
                 out = cycle(target, speed, torque)  # CYCLE_OUTPUTS
-            write(_tuple_new(Pair, out[2:4]))
+            write(tuple_new(Pair, out[2:4]))
             record((t, speed[0], speed[1], torque[0], torque[1], sample.steering_angle, *out,
                     *held))  # fmt: skip
         return self._end("completed", "end", f"completed at {self.last_time:.3f} s")

@@ -46,7 +46,7 @@ from numba import njit
 from scipy.linalg import expm
 
 from core.bench_interface import BenchSample, Clock
-from core.pair import Pair
+from core.pair import Pair, tuple_new
 
 SIDES = ("left", "right")
 CHANNELS = ("speed", "torque")
@@ -429,9 +429,6 @@ def _split_torque(value: TorqueEstimate) -> tuple[float, float]:
     return 0.5 * value, 0.5 * value
 
 
-# Pair, BenchSample and TrueState straight from a tuple: a third of the cost of calling the
-# NamedTuple, which matters at one sample per loop period.
-_tuple_new = tuple.__new__
 
 
 class EmulatedBench:
@@ -666,7 +663,7 @@ class EmulatedBench:
             j = 0
         self._noise_i = j + 4
         speed, torque = _measure(self._sides, self._noise, j)
-        return _tuple_new(BenchSample, (now, _tuple_new(Pair, speed), _tuple_new(Pair, torque),
+        return tuple_new(BenchSample, (now, tuple_new(Pair, speed), tuple_new(Pair, torque),
                                         self._steering_angle, self._faults))
 
     def write(self, torque_command: Pair) -> None:
@@ -709,6 +706,6 @@ class EmulatedBench:
         self._advance_to(self._clock.now())
         left, right = self._sides[:, :_COEF].tolist()  # the state columns
         # speed, motor torque, drive torque, motor input, disturbance: TrueState's field order
-        pairs = [_tuple_new(Pair, (left[c], right[c])) for c in (_W, _TM, _TE, _U, _EXT)]
+        pairs = [tuple_new(Pair, (left[c], right[c])) for c in (_W, _TM, _TE, _U, _EXT)]
         # straight from a tuple, like read(): the CAN emulation takes one every period
-        return _tuple_new(TrueState, (self._k * self._h, *pairs, self.stopped))
+        return tuple_new(TrueState, (self._k * self._h, *pairs, self.stopped))
