@@ -28,7 +28,13 @@ from core.safety import SafetyLimits
 from drivers.can import CanBenchConfig, StopReport
 from drivers.can import protocol as p
 from drivers.can.emulated_nodes import EmulatedCanNodes
-from drivers.can.loop import PlantClock, can_bench_for, config_from_dict, loop_config
+from drivers.can.loop import (
+    PlantClock,
+    PlantTiming,
+    can_bench_for,
+    config_from_dict,
+    loop_config,
+)
 from drivers.emulated import TrueState
 from drivers.profile_bench import emulated_bench_for
 
@@ -72,7 +78,7 @@ class CanRun:
 
 def run_over_can(profile: TestProfile, inject: Callable[[EmulatedCanNodes], None] | None = None,
                  stop_request: Callable[[RealTimeClock], str | None] | None = None,
-                 realtime: bool = False, plant_timing: str = "realtime") -> CanRun:
+                 realtime: bool = False, plant_timing: PlantTiming = "realtime") -> CanRun:
     """run_loop over emulated CAN in real time; ``inject`` is called once at INJECT_AT.
     ``realtime``: ask for SCHED_FIFO and mlockall (RealTimeClock's ``realtime``);
     ``plant_timing``: the plant's clock, real time or SYNC (see drivers/can/loop.py)."""

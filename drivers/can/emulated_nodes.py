@@ -455,8 +455,8 @@ class EmulatedCanNodes:
     ``plant`` runs on a real-time clock of its own or the CAN bench's (its time need not be the
     loop's: only its rate matters). ``on_sync(n)`` is called as the n-th SYNC since
     construction is processed, before the plant is read (a plant clock may start or move on
-    there, see drivers/can/loop.py). The nodes boot
-    (boot-up message, PRE-OPERATIONAL) on construction; ``close()`` takes them off the bus.
+    there, see drivers/can/loop.py). The nodes boot (boot-up message, PRE-OPERATIONAL) on
+    construction; ``close()`` takes them off the bus.
     """
 
     def __init__(
