@@ -42,9 +42,9 @@ from sqlalchemy.orm import Session
 from app.live import LiveHub
 from app.storage import (
     FINAL_STATES,
-    Bench,
-    Event,
+    BenchRow,
     EventKind,
+    EventRow,
     Run,
     RunState,
     TraceWriter,
@@ -84,8 +84,8 @@ QUIET_KINDS = ("start", "end", "upper_flag")  # events that do not say why a run
 UserRef = User | str | None
 
 # A bench's row as a slot is made from it (see Scheduler._add_slot).
-_SLOT_COLUMNS = (Bench.id, Bench.name, Bench.kind, Bench.enabled, Bench.estop_reason,
-                 Bench.estopped_at)
+_SLOT_COLUMNS = (BenchRow.id, BenchRow.name, BenchRow.kind, BenchRow.enabled, BenchRow.estop_reason,
+                 BenchRow.estopped_at)
 
 
 class BenchBusy(Exception):
@@ -279,8 +279,8 @@ class Scheduler:
 
     def _ensure_default_bench(self) -> None:
         with session_scope(self.sessions) as session:
-            if session.scalar(select(Bench.id).limit(1)) is None:
-                session.add(Bench(name=DEFAULT_BENCH, kind="emulated",
+            if session.scalar(select(BenchRow.id).limit(1)) is None:
+                session.add(BenchRow(name=DEFAULT_BENCH, kind="emulated",
                                   description="emulated dual-side bench (created at start-up)"))
 
     def refresh_benches(self) -> None:
@@ -322,7 +322,7 @@ class Scheduler:
         if slot is not None:
             return slot
         with self.sessions() as session:
-            row = session.execute(select(*_SLOT_COLUMNS).where(Bench.name == name)).first()
+            row = session.execute(select(*_SLOT_COLUMNS).where(BenchRow.name == name)).first()
         if row is None:
             raise KeyError(f"unknown bench {name!r}")
         return self._add_slot(row)
@@ -471,7 +471,7 @@ class Scheduler:
     def _run_slot(self, run_id: int) -> tuple[_Slot, RunState]:
         with self.sessions() as session:
             row = session.execute(
-                select(Run.state, Bench.name).join(Bench, Run.bench_id == Bench.id)
+                select(Run.state, BenchRow.name).join(BenchRow, Run.bench_id == BenchRow.id)
                 .where(Run.id == run_id)
             ).first()
         if row is None:
@@ -636,7 +636,7 @@ class Scheduler:
         user_id = active.stop_user_id if kind in ("abort", "estop") else None
         with session_scope(self.sessions) as session:
             run = session.get(Run, active.run_id)
-            session.add(Event(run_id=run.id, bench_id=run.bench_id, run_time=run_time,
+            session.add(EventRow(run_id=run.id, bench_id=run.bench_id, run_time=run_time,
                               kind=stored, message=message, user_id=user_id,
                               data={"loop_kind": kind}))
         if kind not in QUIET_KINDS:
@@ -647,9 +647,9 @@ class Scheduler:
         """The bench's e-stop latch (None: released) into its row, with the operator's event,
         in one transaction."""
         with session_scope(self.sessions) as session:
-            session.execute(update(Bench).where(Bench.id == slot.id)
+            session.execute(update(BenchRow).where(BenchRow.id == slot.id)
                             .values(estop_reason=reason, estopped_at=at))
-            session.add(Event(bench_id=slot.id, kind=EventKind.OPERATOR_ACTION,
+            session.add(EventRow(bench_id=slot.id, kind=EventKind.OPERATOR_ACTION,
                               message=message, user_id=user_id))
 
     # -- the bench thread ------------------------------------------------------------------------
@@ -845,7 +845,7 @@ class Scheduler:
     def _config(self, slot: _Slot) -> dict:
         """The bench's configuration (kind-specific JSON: a CAN bench's interface, ids...)."""
         with self.sessions() as session:
-            bench = session.get(Bench, slot.id)
+            bench = session.get(BenchRow, slot.id)
             return dict(bench.config or {}) if bench is not None else {}
 
     def _maybe_spawn(self, slot: _Slot) -> None:

@@ -49,7 +49,7 @@ from tqdm import tqdm
 
 from app.scheduler import TRACE_CHANNELS
 from app.storage import (
-    Bench,
+    BenchRow,
     Run,
     TraceWriter,
     User,
@@ -100,8 +100,8 @@ def long_run(url: str, duration: int, rebuild: bool) -> int:
         return run_id
     with session_scope(sessions) as session:
         # on the emulated bench (a run of its past), so that the server still runs it
-        bench = session.scalar(select(Bench).where(Bench.name == "emulated")) or \
-            Bench(name="emulated", kind="emulated")
+        bench = session.scalar(select(BenchRow).where(BenchRow.name == "emulated")) or \
+            BenchRow(name="emulated", kind="emulated")
         version = create_profile(session, f"{name} {time.time():.0f}",
                                  {**preset("straight").to_dict(), "name": name})
         run = Run(bench=bench, profile_version=version, realtime=False)

@@ -47,9 +47,9 @@ from sqlalchemy import select
 from app.live import Subscription
 from app.scheduler import Scheduler
 from app.storage import (
-    Bench,
-    Event,
+    BenchRow,
     EventKind,
+    EventRow,
     Run,
     create_profile,
     make_engine,
@@ -123,7 +123,7 @@ class Watchers:
 
 def add_run(engine, profile: TestProfile, realtime: bool) -> int:
     with session_scope(make_sessionmaker(engine)) as session:
-        bench = session.query(Bench).filter_by(name=BENCH).one()
+        bench = session.query(BenchRow).filter_by(name=BENCH).one()
         version = create_profile(session, f"{profile.name}-{time.monotonic_ns()}", profile)
         run = Run(profile_version=version, bench=bench, realtime=realtime)
         session.add(run)
@@ -173,8 +173,8 @@ def command_latency(scheduler: Scheduler, repeats: int) -> list[float]:
         scheduler.wait_for(run_id, 60)
         with make_sessionmaker(engine)() as session:
             stop = session.scalars(
-                select(Event.run_time).where(Event.run_id == run_id,
-                                             Event.kind == EventKind.OPERATOR_ACTION)
+                select(EventRow.run_time).where(EventRow.run_id == run_id,
+                                             EventRow.kind == EventKind.OPERATOR_ACTION)
             ).one()
         latencies.append(scheduler.run_clock_origin(BENCH, run_id) + stop - asked)
     scheduler.reset(BENCH, "bench")

@@ -33,7 +33,7 @@ import numpy as np
 from tqdm import tqdm
 
 from app.storage import (
-    Bench,
+    BenchRow,
     Run,
     TraceWriter,
     create_profile,
@@ -65,7 +65,7 @@ def new_run(url: str) -> int:
     engine = make_engine(url)
     with make_sessionmaker(engine)() as session:
         version = create_profile(session, "bench", {"name": "bench"})
-        run = Run(bench=Bench(name="bench"), profile_version=version)
+        run = Run(bench=BenchRow(name="bench"), profile_version=version)
         session.add(run)
         session.commit()
         run_id = run.id

@@ -25,7 +25,7 @@ from app.scheduler import TRACE_CHANNELS
 from app.server import ServerThread, create_app
 from app.storage import (
     Base,
-    Bench,
+    BenchRow,
     Run,
     TraceWriter,
     User,
@@ -418,7 +418,7 @@ def test_benches(api: Api) -> None:
     # (emulated stays enabled: the scheduler notices flag changes only every few seconds)
     api.ok("POST", "/api/benches", json={"name": "used", "enabled": False})
     with session_scope(make_sessionmaker(api.engine)) as session:
-        used = session.scalar(select(Bench).where(Bench.name == "used"))
+        used = session.scalar(select(BenchRow).where(BenchRow.name == "used"))
         session.add(Run(bench=used, profile_version=session.get(Run, held["id"]).profile_version))
     api.refused("DELETE", "/api/benches/used", 409, "disable it instead")
 

@@ -25,9 +25,9 @@ from sqlalchemy import Engine, select
 
 from app.scheduler import TRACE_CHANNELS, BenchBusy, Scheduler
 from app.storage import (
-    Bench,
-    Event,
+    BenchRow,
     EventKind,
+    EventRow,
     Run,
     RunState,
     create_profile,
@@ -64,7 +64,7 @@ def add_runs(engine: Engine, *specs: tuple[TestProfile, bool, dict]) -> list[int
     """Store queued runs on the emulated bench: (profile, realtime, parameters) each."""
     sessions = make_sessionmaker(engine)
     with session_scope(sessions) as session:
-        bench = session.scalar(select(Bench).where(Bench.name == BENCH))
+        bench = session.scalar(select(BenchRow).where(BenchRow.name == BENCH))
         runs = []
         for profile, realtime, parameters in specs:
             name = f"{profile.name}-{time.monotonic_ns()}"
@@ -241,7 +241,8 @@ def test_estop_latches_the_bench_until_reset(ready: Scheduler, engine: Engine) -
     assert ready.wait_for(waiting, TIMEOUT) is RunState.COMPLETED
     with make_sessionmaker(engine)() as session:
         bench_events = session.scalars(
-            select(Event.message).where(Event.run_id.is_(None), Event.bench_id.is_not(None))
+            select(EventRow.message).where(EventRow.run_id.is_(None),
+                                           EventRow.bench_id.is_not(None))
         ).all()
     assert bench_events[-2:] == ["e-stop by alice", "e-stop reset by alice"]
     with pytest.raises(KeyError):
@@ -251,7 +252,7 @@ def test_estop_latches_the_bench_until_reset(ready: Scheduler, engine: Engine) -
 def bench_latch(engine: Engine) -> tuple[str | None, datetime | None]:
     """The e-stop latch stored in the bench's row."""
     with make_sessionmaker(engine)() as session:
-        bench = session.scalar(select(Bench).where(Bench.name == BENCH))
+        bench = session.scalar(select(BenchRow).where(BenchRow.name == BENCH))
         return bench.estop_reason, bench.estopped_at
 
 
@@ -260,7 +261,7 @@ def test_the_estop_latch_survives_a_server_restart_until_reset(
 ) -> None:
     engine = new_database(tmp_path / "trackbench.db")
     with session_scope(make_sessionmaker(engine)) as session:
-        session.add(Bench(name=BENCH))
+        session.add(BenchRow(name=BENCH))
         create_user(session, "alice", "operator", "alice-password")
     first = Scheduler(engine, spawn_local_workers=False)
     first.start()
@@ -304,8 +305,8 @@ def test_the_estop_latch_survives_a_server_restart_until_reset(
     finally:
         third.stop()
     with make_sessionmaker(engine)() as session:
-        actions = session.scalars(select(Event.message).where(
-            Event.kind == EventKind.OPERATOR_ACTION, Event.run_id.is_(None))).all()
+        actions = session.scalars(select(EventRow.message).where(
+            EventRow.kind == EventKind.OPERATOR_ACTION, EventRow.run_id.is_(None))).all()
     assert actions == ["e-stop by alice", "e-stop reset by alice"]
     engine.dispose()
 
@@ -350,7 +351,7 @@ def test_a_server_killed_mid_run_leaves_the_run_interrupted_with_its_data(
 ) -> None:
     engine = new_database(tmp_path / "trackbench.db")
     with session_scope(make_sessionmaker(engine)) as session:
-        session.add(Bench(name=BENCH))
+        session.add(BenchRow(name=BENCH))
     (run_id,) = add_runs(engine, (short(30.0), True, {}))
     server = subprocess.Popen([sys.executable, "-c", SERVER, str(engine.url), str(run_id)],
                               cwd=REPO_ROOT, stdout=subprocess.PIPE, text=True)
@@ -410,12 +411,12 @@ def test_an_emulated_can_bench_runs_its_test_over_the_virtual_can_bus(
     ready: Scheduler, engine: Engine
 ) -> None:
     with session_scope(make_sessionmaker(engine)) as session:
-        session.add(Bench(name="can-demo", kind="emulated-can", config={"bitrate": 1_000_000}))
+        session.add(BenchRow(name="can-demo", kind="emulated-can", config={"bitrate": 1_000_000}))
     ready.refresh_benches()
     assert ready.wait_ready("can-demo", TIMEOUT)
     profile = short(1.5).replace(initial_speed=5.0, control={"lower_rate_hz": 500.0})
     with session_scope(make_sessionmaker(engine)) as session:
-        bench = session.scalar(select(Bench).where(Bench.name == "can-demo"))
+        bench = session.scalar(select(BenchRow).where(BenchRow.name == "can-demo"))
         run = Run(profile_version=create_profile(session, "over-can", profile), bench=bench,
                   realtime=True, parameters={})
         session.add(run)

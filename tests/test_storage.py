@@ -19,10 +19,10 @@ from sqlalchemy.orm import Session
 from app.storage import (
     ApiToken,
     Base,
-    Bench,
+    BenchRow,
     Campaign,
-    Event,
     EventKind,
+    EventRow,
     Profile,
     ProfileVersion,
     Role,
@@ -125,7 +125,7 @@ def test_migration_0002_adds_the_estop_latch_and_its_downgrade_keeps_the_benches
     engine = make_engine(url)
     try:
         with make_sessionmaker(engine)() as session, session.begin():
-            bench = Bench(name="rig", estop_reason="e-stopped by alice", estopped_at=utcnow())
+            bench = BenchRow(name="rig", estop_reason="e-stopped by alice", estopped_at=utcnow())
             # a run on it: the downgrade must not drop and copy the table its runs reference
             session.add(Run(bench=bench, profile_version=create_profile(
                 session, "straight", preset("straight"))))
@@ -138,7 +138,7 @@ def test_migration_0002_adds_the_estop_latch_and_its_downgrade_keeps_the_benches
             assert connection.exec_driver_sql("PRAGMA foreign_key_check").all() == []
         upgrade(url)
         with make_sessionmaker(engine)() as session:
-            bench = session.scalar(select(Bench))
+            bench = session.scalar(select(BenchRow))
             assert bench.name == "rig" and bench.estop_reason is bench.estopped_at is None
     finally:
         engine.dispose()
@@ -180,7 +180,7 @@ def test_sqlite_connections_use_wal_and_enforce_foreign_keys(engine: Engine) -> 
     with pytest.raises(IntegrityError):
         with engine.begin() as connection:
             connection.execute(
-                Event.__table__.insert().values(run_id=999_999, kind="info", message="")
+                EventRow.__table__.insert().values(run_id=999_999, kind="info", message="")
             )
 
 
@@ -197,9 +197,9 @@ def test_database_rejects_a_state_outside_the_enum(engine: Engine, session: Sess
 # --- models ---------------------------------------------------------------------------------
 
 
-def new_run(session: Session, bench: Bench | None = None, **fields: object) -> Run:
+def new_run(session: Session, bench: BenchRow | None = None, **fields: object) -> Run:
     if bench is None:
-        bench = session.scalar(select(Bench).where(Bench.name == "bench-a")) or Bench(
+        bench = session.scalar(select(BenchRow).where(BenchRow.name == "bench-a")) or BenchRow(
             name="bench-a"
         )
     profile = session.scalar(select(Profile).where(Profile.name == "straight"))
@@ -222,7 +222,7 @@ def test_models_round_trip(engine: Engine) -> None:
             Vehicle(name="38 t", params={"mass": 38000.0}, description="paper"),
             Soil(name="clayey", params={"n": 0.5, "k_c": 1.0}),
         ])  # fmt: skip
-        bench = Bench(name="round-trip", kind="emulated", config={"realtime": True})
+        bench = BenchRow(name="round-trip", kind="emulated", config={"realtime": True})
         version = create_profile(session, "ramp", {"name": "ramp", "duration": 10.0}, user=user)
         campaign = Campaign(
             name="sweep", profile_version=version, sweep={"slope_deg": [0, 5, 10]}, created_by=user
@@ -241,7 +241,7 @@ def test_models_round_trip(engine: Engine) -> None:
         transition(run, RunState.COMPLETED, at=when + timedelta(seconds=10))
         run.metrics, run.passed = {"speed_error_pct": 1.2}, True
         run.events.append(
-            Event(
+            EventRow(
                 bench=bench,
                 kind=EventKind.LIMIT_TRIP,
                 message="torque",
@@ -282,7 +282,7 @@ def test_models_round_trip(engine: Engine) -> None:
 
 
 def test_naive_timestamps_are_refused(session: Session) -> None:
-    session.add(Bench(name="naive", created_at=datetime(2024, 1, 1)))
+    session.add(BenchRow(name="naive", created_at=datetime(2024, 1, 1)))
     with pytest.raises(StatementError, match="no timezone"):
         session.flush()
 
@@ -302,7 +302,7 @@ PAIRS = [(old, new) for old in PATH_TO for new in PATH_TO]
 
 
 def run_in(state: str) -> Run:
-    run = Run(bench=Bench(name="sm"), realtime=True)
+    run = Run(bench=BenchRow(name="sm"), realtime=True)
     for step in PATH_TO[state]:
         transition(run, step)
     assert run.state == state

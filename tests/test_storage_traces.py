@@ -16,7 +16,7 @@ from sqlalchemy import Engine, func, select
 from sqlalchemy.exc import OperationalError
 
 from app.storage import (
-    Bench,
+    BenchRow,
     Profile,
     Run,
     TraceData,
@@ -56,7 +56,8 @@ def engine(url: str) -> Engine:
 
 def new_run(engine: Engine) -> int:
     with make_sessionmaker(engine)() as session:
-        bench = session.scalar(select(Bench).where(Bench.name == "traces")) or Bench(name="traces")
+        bench = session.scalar(select(BenchRow).where(BenchRow.name == "traces")) or \
+            BenchRow(name="traces")
         profile = session.scalar(select(Profile).where(Profile.name == "trace-test"))
         if profile is None:
             version = create_profile(session, "trace-test", {"name": "trace-test"})

@@ -15,7 +15,7 @@ from sqlalchemy import select
 from app import __version__
 from app.api import auth, campaigns, library, live_ws, profiles, runs, traces
 from app.api.schemas import HealthOut
-from app.storage import Bench
+from app.storage import BenchRow
 
 API_PREFIX = "/api"
 
@@ -25,7 +25,8 @@ def health(request: Request) -> HealthOut:
     state = request.app.state
     with state.engine.connect() as connection:
         revision = MigrationContext.configure(connection).get_current_revision()
-        rows = connection.execute(select(Bench.name, Bench.enabled).order_by(Bench.id)).all()
+        rows = connection.execute(
+            select(BenchRow.name, BenchRow.enabled).order_by(BenchRow.id)).all()
     benches: dict[str, str] = {}
     for name, enabled in rows:
         benches[name] = "offline"  # a disabled bench is not asked about (see app.api.library)

@@ -30,7 +30,7 @@ from app.api.schemas import (
     SoilIn,
     VehicleIn,
 )
-from app.storage import Bench, Event, Run, Soil, Vehicle
+from app.storage import BenchRow, EventRow, Run, Soil, Vehicle
 from core.profiles import SoilSpec, VehicleSpec
 
 router = APIRouter()
@@ -48,7 +48,7 @@ def _validated_params(spec: type[BaseModel], params: dict[str, Any]) -> dict[str
 
 
 def _check_unique(
-    session: Session, model: Item | type[Bench], name: str, own_id: int | None
+    session: Session, model: Item | type[BenchRow], name: str, own_id: int | None
 ) -> None:
     existing = session.scalar(select(model.id).where(model.name == name))
     if existing is not None and existing != own_id:
@@ -120,7 +120,7 @@ def bench_status(scheduler: Any, name: str) -> BenchStatusOut:
         return BenchStatusOut(state="offline")
 
 
-def bench_out(scheduler: Any, bench: Bench) -> BenchOut:
+def bench_out(scheduler: Any, bench: BenchRow) -> BenchOut:
     # A disabled bench is not asked about (asking makes the scheduler take it up): its row
     # still holds the e-stop latch, which a disabled bench keeps too.
     if bench.enabled:
@@ -137,8 +137,8 @@ def bench_out(scheduler: Any, bench: Bench) -> BenchOut:
     )
 
 
-def get_bench(session: Session, name: str) -> Bench:
-    bench = session.scalar(select(Bench).where(Bench.name == name))
+def get_bench(session: Session, name: str) -> BenchRow:
+    bench = session.scalar(select(BenchRow).where(BenchRow.name == name))
     if bench is None:
         not_found(f"bench {name!r}")
     return bench
@@ -150,16 +150,17 @@ bench_tag = ["benches"]
 @router.get("/benches", response_model=list[BenchOut], tags=bench_tag,
             summary="List benches with their state", responses=AUTHED)
 def list_benches(user: Viewer, session: SessionDep, scheduler: SchedulerDep) -> list[BenchOut]:
-    return [bench_out(scheduler, b) for b in session.scalars(select(Bench).order_by(Bench.id))]
+    benches = session.scalars(select(BenchRow).order_by(BenchRow.id))
+    return [bench_out(scheduler, b) for b in benches]
 
 
 @router.post("/benches", response_model=BenchOut, status_code=status.HTTP_201_CREATED,
              tags=bench_tag, summary="Add a bench (the scheduler takes it up within seconds)",
              responses=AUTHED)
 def add_bench(body: BenchIn, user: Admin, session: SessionDep, scheduler: SchedulerDep) -> BenchOut:
-    _check_unique(session, Bench, body.name, None)
+    _check_unique(session, BenchRow, body.name, None)
     _check_bench_config(body.kind, body.config)
-    bench = Bench(**body.model_dump())
+    bench = BenchRow(**body.model_dump())
     session.add(bench)
     session.commit()
     return bench_out(scheduler, bench)
@@ -204,7 +205,7 @@ def delete_bench(name: Name, user: Admin, session: SessionDep) -> None:
     if bench.enabled:
         conflict(f"bench {name!r} is enabled: disable it first (PATCH enabled=false)")
     runs = session.scalar(select(func.count(Run.id)).where(Run.bench_id == bench.id))
-    events = session.scalar(select(func.count(Event.id)).where(Event.bench_id == bench.id))
+    events = session.scalar(select(func.count(EventRow.id)).where(EventRow.bench_id == bench.id))
     if runs or events:
         conflict(f"bench {name!r} has {runs} run(s) and {events} event(s) on record; "
                  "disable it instead")

@@ -16,13 +16,13 @@ from app.api.schemas import BenchOut, EventOut, Id, Name, RunCreate, RunOut, Run
 from app.api.schemas import TraceSummaryOut as TraceSummary
 from app.storage import (
     FINAL_STATES,
-    Bench,
-    Event,
+    BenchRow,
     EventKind,
+    EventRow,
     ProfileVersion,
     Run,
     RunState,
-    Trace,
+    TraceRow,
     User,
 )
 
@@ -43,7 +43,7 @@ def get_run(session: Session, run_id: int) -> Run:
 
 
 def run_out(session: Session, run: Run) -> RunOut:
-    trace = session.scalar(select(Trace).where(Trace.run_id == run.id))
+    trace = session.scalar(select(TraceRow).where(TraceRow.run_id == run.id))
     parameters = {k: v for k, v in (run.parameters or {}).items() if k != "hold"}
     version = run.profile_version
     return RunOut(
@@ -60,13 +60,13 @@ def run_out(session: Session, run: Run) -> RunOut:
     )
 
 
-def choose_bench(session: Session, name: str | None) -> Bench:
+def choose_bench(session: Session, name: str | None) -> BenchRow:
     """The named bench, else ``emulated``, else the first enabled one; 409 if disabled."""
     if name is not None:
         bench = get_bench(session, name)
     else:
-        bench = session.scalar(select(Bench).where(Bench.name == DEFAULT_BENCH)) or \
-            session.scalar(select(Bench).where(Bench.enabled.is_(True)).order_by(Bench.id))
+        bench = session.scalar(select(BenchRow).where(BenchRow.name == DEFAULT_BENCH)) or \
+            session.scalar(select(BenchRow).where(BenchRow.enabled.is_(True)).order_by(BenchRow.id))
         if bench is None:
             conflict("no bench is configured: add one (POST /api/benches) or name one")
     if not bench.enabled:
@@ -75,7 +75,7 @@ def choose_bench(session: Session, name: str | None) -> Bench:
 
 
 def new_run(
-    version: ProfileVersion, bench: Bench, user: User, *, realtime: bool, hold: bool,
+    version: ProfileVersion, bench: BenchRow, user: User, *, realtime: bool, hold: bool,
     parameters: dict[str, Any] | None = None,
 ) -> Run:
     params = dict(parameters or {})
@@ -122,7 +122,7 @@ def list_runs(
     if state is not None:
         query = query.where(Run.state == state)
     if bench is not None:
-        query = query.join(Run.bench).where(Bench.name == bench)
+        query = query.join(Run.bench).where(BenchRow.name == bench)
     if campaign_id is not None:
         query = query.where(Run.campaign_id == campaign_id)
     total = session.scalar(select(func.count()).select_from(query.subquery())) or 0
@@ -173,7 +173,7 @@ def abort_run(run_id: Id, user: Operator, session: SessionDep,
     return run_out(session, refreshed(session, run))
 
 
-def event_out(event: Event) -> EventOut:
+def event_out(event: EventRow) -> EventOut:
     return EventOut(
         id=event.id, run_id=event.run_id, bench=event.bench.name if event.bench else None,
         time=event.time, run_time=event.run_time, kind=event.kind, message=event.message,
@@ -183,10 +183,10 @@ def event_out(event: Event) -> EventOut:
 
 def _events(session: Session, where: Any, kind: EventKind | None, after: int,
             limit: int) -> list[EventOut]:
-    query = select(Event).where(where, Event.id > after)
+    query = select(EventRow).where(where, EventRow.id > after)
     if kind is not None:
-        query = query.where(Event.kind == kind)
-    return [event_out(e) for e in session.scalars(query.order_by(Event.id).limit(limit))]
+        query = query.where(EventRow.kind == kind)
+    return [event_out(e) for e in session.scalars(query.order_by(EventRow.id).limit(limit))]
 
 
 @router.get("/runs/{run_id}/events", response_model=list[EventOut], tags=["runs"],
@@ -198,7 +198,7 @@ def run_events(
     limit: int = Query(1000, ge=1, le=10000),
 ) -> list[EventOut]:
     get_run(session, run_id)
-    return _events(session, Event.run_id == run_id, kind, after_id, limit)
+    return _events(session, EventRow.run_id == run_id, kind, after_id, limit)
 
 
 @router.get("/runs/{run_id}/metrics", response_model=dict[str, Any], tags=["runs"],
@@ -246,4 +246,4 @@ def bench_events(
     after_id: int = Query(0, ge=0, le=2**62), limit: int = Query(1000, ge=1, le=10000),
 ) -> list[EventOut]:
     bench = get_bench(session, name)
-    return _events(session, Event.bench_id == bench.id, kind, after_id, limit)
+    return _events(session, EventRow.bench_id == bench.id, kind, after_id, limit)

@@ -1,8 +1,10 @@
 """Persistence: SQLAlchemy models, engines and migrations, the run state machine, auth, traces.
 
-The modules: ``models`` (the schema), ``engine`` (engines, sessions, Alembic), ``runs`` (the run
-state machine), ``profiles`` (versioned profiles), ``auth`` (passwords, tokens), ``traces``
-(trace writer and queries). Everything public is re-exported here.
+The modules: ``models`` (the schema; its ORM classes that share a name with a core type end in
+``Row``: ``BenchRow``, ``EventRow``, ``TraceRow``), ``engine`` (engines, sessions, Alembic),
+``run_states`` (the run state machine), ``runs`` (state changes), ``profiles`` (versioned
+profiles), ``auth`` (passwords, tokens), ``traces`` (trace writer and queries). Everything public
+is re-exported here.
 """
 
 from app.storage.auth import (
@@ -31,23 +33,24 @@ from app.storage.engine import (
 from app.storage.models import (
     ApiToken,
     Base,
-    Bench,
+    BenchRow,
     Campaign,
-    Event,
     EventKind,
+    EventRow,
     Profile,
     ProfileVersion,
     Role,
     Run,
     RunState,
     Soil,
-    Trace,
+    TraceRow,
     User,
     Vehicle,
     utcnow,
 )
 from app.storage.profiles import add_version, create_profile, latest_version, profile_version
-from app.storage.runs import FINAL_STATES, TRANSITIONS, check_transition, transition
+from app.storage.run_states import FINAL_STATES, TRANSITIONS, check_transition
+from app.storage.runs import transition
 from app.storage.traces import (
     TraceData,
     TraceInfo,
@@ -66,9 +69,9 @@ __all__ = [
     "TRANSITIONS",
     "ApiToken",
     "Base",
-    "Bench",
+    "BenchRow",
     "Campaign",
-    "Event",
+    "EventRow",
     "EventKind",
     "Profile",
     "ProfileVersion",
@@ -76,7 +79,7 @@ __all__ = [
     "Run",
     "RunState",
     "Soil",
-    "Trace",
+    "TraceRow",
     "TraceData",
     "TraceInfo",
     "TraceWriter",

@@ -35,6 +35,8 @@ from sqlalchemy.engine import Dialect
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship, validates
 from sqlalchemy.types import TypeDecorator
 
+from app.storage.run_states import RunState, as_state, check_transition
+
 # Deterministic constraint names, so that later migrations can drop or alter them by name
 # (SQLite batch migrations need names too).
 NAMING_CONVENTION = {
@@ -74,15 +76,6 @@ class UTCDateTime(TypeDecorator[datetime]):
         if value is None:
             return None
         return value.replace(tzinfo=UTC) if value.tzinfo is None else value.astimezone(UTC)
-
-
-class RunState(enum.StrEnum):
-    QUEUED = "queued"
-    RUNNING = "running"
-    COMPLETED = "completed"
-    ABORTED = "aborted"
-    FAILED = "failed"
-    INTERRUPTED = "interrupted"
 
 
 class Role(enum.StrEnum):
@@ -145,7 +138,7 @@ class Soil(Base):
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 
-class Bench(Base):
+class BenchRow(Base):
     """A test bench: ``kind`` says which driver runs it (``emulated``, ``can``).
 
     ``estop_reason`` is the e-stop latch (``"e-stopped by alice"``; NULL = not latched), kept
@@ -264,7 +257,7 @@ class Campaign(Base):
 class Run(Base):
     """One test run on one bench, of one exact profile version.
 
-    ``state`` follows the state machine in ``app.storage.runs`` (checked on every assignment);
+    ``state`` follows the state machine in ``app.storage.run_states`` (checked on every assignment);
     use ``transition`` to change it, which also sets the timestamps and logs a state event.
     ``parameters`` holds the sweep point of a campaign run (already applied in the version).
     """
@@ -288,13 +281,13 @@ class Run(Base):
     message: Mapped[str] = mapped_column(Text, default="")  # why it failed / was aborted
 
     profile_version: Mapped[ProfileVersion] = relationship()
-    bench: Mapped[Bench] = relationship()
+    bench: Mapped[BenchRow] = relationship()
     campaign: Mapped[Campaign | None] = relationship(back_populates="runs")
     created_by: Mapped[User | None] = relationship()
-    events: Mapped[list[Event]] = relationship(
-        back_populates="run", order_by="Event.id", cascade="all, delete-orphan"
+    events: Mapped[list[EventRow]] = relationship(
+        back_populates="run", order_by="EventRow.id", cascade="all, delete-orphan"
     )
-    trace: Mapped[Trace | None] = relationship(
+    trace: Mapped[TraceRow | None] = relationship(
         back_populates="run", cascade="all, delete-orphan", passive_deletes=True
     )
 
@@ -304,14 +297,12 @@ class Run(Base):
 
     @validates("state")
     def _check_state(self, _key: str, new: RunState | str) -> RunState:
-        from app.storage.runs import as_state, check_transition  # runs.py imports this module
-
         if self.state is not None and as_state(new) is self.state:
             return self.state  # setting the same state again (e.g. session.merge) changes nothing
         return check_transition(self.state, new, run_id=self.id)
 
 
-class Event(Base):
+class EventRow(Base):
     """Something that happened on a bench or in a run, with who and when."""
 
     __tablename__ = "events"
@@ -331,14 +322,14 @@ class Event(Base):
     data: Mapped[dict[str, Any] | None]
 
     run: Mapped[Run | None] = relationship(back_populates="events")
-    bench: Mapped[Bench | None] = relationship()
+    bench: Mapped[BenchRow | None] = relationship()
     user: Mapped[User | None] = relationship()
 
 
 # --- traces: see app.storage.traces for the layout and the algorithms -------------------------
 
 
-class Trace(Base):
+class TraceRow(Base):
     """The header of one run's trace; ``n_samples``/``t_last`` grow with every flush."""
 
     __tablename__ = "traces"

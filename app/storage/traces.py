@@ -49,7 +49,7 @@ from numpy.typing import ArrayLike
 from sqlalchemy import Connection, Engine, func, insert, select, update
 from sqlalchemy.orm import Session
 
-from app.storage.models import Run, Trace, TraceChunk, TraceChunkChannel, TraceSummary
+from app.storage.models import Run, TraceChunk, TraceChunkChannel, TraceRow, TraceSummary
 
 DTYPES = {"float32": "<f4", "float64": "<f8"}
 DEFAULT_POINTS = 2000
@@ -59,7 +59,7 @@ BUCKET_SAMPLES = 16
 FANOUT = 4
 BLOCK_BUCKETS = 256
 
-_TRACES = Trace.__table__
+_TRACES = TraceRow.__table__
 _CHUNKS = TraceChunk.__table__
 _CHANNELS = TraceChunkChannel.__table__
 _SUMMARIES = TraceSummary.__table__
