@@ -24,7 +24,7 @@ DATABASE_HELP = ("database URL (default $TRACKBENCH_DATABASE, else sqlite:///var
 # Figure name on the command line -> (module, writer function).
 FIGURES = {
     "fig6": ("app.figures", "write_fig6"),
-    "sec52": ("app.reproduction", "write_sec52"),
+    "sec52": ("app.sec52", "write_sec52"),
 }
 
 

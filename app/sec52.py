@@ -1,6 +1,7 @@
-"""The §5.2 comparison (paper Figure 12B): target sprocket speeds with and without load
-distribution and slip on a 10° circular ramp, beside the paper's numbers, with plots of J_equ and
-road load per side over one lap."""
+"""``trackbench figures sec52``: the §5.2 comparison (paper Figure 12B): target sprocket speeds
+with and without load distribution and slip on a 10° circular ramp, beside the paper's numbers,
+with plots of J_equ and road load per side over one lap. (The closed-loop cases are in
+``app.reproduce``.)"""
 
 from __future__ import annotations
 
