@@ -10,10 +10,11 @@ import socket
 import subprocess
 import sys
 import threading
-import time
 from pathlib import Path
 
 import httpx
+
+from tests.helpers import eventually
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -44,17 +45,17 @@ class Server:
             start_new_session=True,
         )  # fmt: skip
         threading.Thread(target=self._drain, args=(self.process,), daemon=True).start()
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            assert self.process.poll() is None, "".join(self.output)
-            try:
-                health = httpx.get(f"{self.url}/api/health", timeout=2).json()
-                if health["benches"].get("emulated") == "idle":
-                    return self
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.1)
-        raise AssertionError("the server did not become ready:\n" + "".join(self.output))
+        eventually(self._ready, 60, interval=0.1,
+                   message=lambda: "the server did not become ready:\n" + "".join(self.output))
+        return self
+
+    def _ready(self) -> bool:
+        assert self.process.poll() is None, "".join(self.output)
+        try:
+            health = httpx.get(f"{self.url}/api/health", timeout=2).json()
+        except httpx.HTTPError:
+            return False
+        return health["benches"].get("emulated") == "idle"
 
     def _drain(self, process: subprocess.Popen) -> None:
         for line in process.stdout:

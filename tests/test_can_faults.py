@@ -18,6 +18,7 @@ from drivers.can import CanBench, CanBenchConfig
 from drivers.can import protocol as p
 from drivers.can.emulated_nodes import SYNC_LOSS_CODE, EmulatedCanNodes, emulated_can_bench
 from drivers.emulated import EmulatedBench
+from tests.helpers import eventually
 
 RATE = 500.0
 PERIOD = 1.0 / RATE
@@ -46,15 +47,6 @@ def run_until_trip(bench: CanBench, clock: RealTimeClock, inject: Callable[[], N
     raise AssertionError(f"no trip within {seconds} s")
 
 
-def wait_for(condition: Callable[[], bool], timeout: float = 1.0) -> bool:
-    end = time.monotonic() + timeout
-    while not condition():
-        if time.monotonic() > end:
-            return False
-        time.sleep(0.005)
-    return True
-
-
 def assert_safe(bench: CanBench, nodes: EmulatedCanNodes, samples: list[BenchSample],
                 pattern: str, injected: bool = True) -> tuple[str, ...]:
     """The first fault matches; the trip and the safe state; nothing lost. Returns faults."""
@@ -65,9 +57,9 @@ def assert_safe(bench: CanBench, nodes: EmulatedCanNodes, samples: list[BenchSam
     report = bench.stop_report
     assert report is not None and report.reason[:len(faults)] == faults
     # safe state: the drives make no torque and are out of OPERATION ENABLED
-    assert wait_for(lambda: all(nodes.drive_state(s) not in ("OPERATION ENABLED",
-                                                             "QUICK STOP ACTIVE")
-                                for s in p.SIDES))
+    eventually(lambda: all(nodes.drive_state(s) not in ("OPERATION ENABLED", "QUICK STOP ACTIVE")
+                           for s in p.SIDES), 1.0, interval=0.005,
+               message=lambda: [nodes.drive_state(s) for s in p.SIDES])
     assert [nodes.drive_torque(s) for s in p.SIDES] == [0.0, 0.0]
     time.sleep(0.03)  # the motors' torque lag (3 ms) settles
     state = nodes.true_state()
@@ -182,7 +174,8 @@ def test_send_failure_trips_and_the_drives_protect_themselves(
         samples = run_until_trip(
             bench, clock, lambda: monkeypatch.setattr(bench._network.bus, "send", broken))
         # the commands cannot reach the drives: their own SYNC watchdog takes the torque off
-        assert wait_for(lambda: nodes.drive_state("left") == "FAULT")
+        eventually(lambda: nodes.drive_state("left") == "FAULT", 1.0, interval=0.005,
+                   message=lambda: nodes.drive_state("left"))
         assert_safe(bench, nodes, samples, r"CAN bus: send failed \(CanOperationError: "
                                            r"Transmit buffer full\)")
         assert bench.stop_report.disabled == (False, False)  # nothing could confirm it

@@ -6,7 +6,6 @@ from __future__ import annotations
 import io
 import re
 import sys
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -35,6 +34,7 @@ from app.storage import (
     upgrade,
 )
 from core.profiles import preset
+from tests.helpers import eventually
 
 PASSWORD = "client password"
 
@@ -187,10 +187,8 @@ def test_stopping_the_server_interrupts_a_running_run(database: str, server: Ser
     """Last in this file: it stops the module's server. A graceful stop (the app's shut-down
     stops the scheduler) ends the running run interrupted, its data kept."""
     run = client.create_run(profile_id=client.create_profile(spec("client stop", 30.0))["id"])
-    deadline = time.monotonic() + 30
-    while (client.run(run["id"])["trace"] or {}).get("n_samples", 0) < 500:
-        assert time.monotonic() < deadline
-        time.sleep(0.1)
+    eventually(lambda: (client.run(run["id"])["trace"] or {}).get("n_samples", 0) >= 500,
+               interval=0.1, message=lambda: client.run(run["id"]))
     server.stop()
     engine = make_engine(database)
     with make_sessionmaker(engine)() as session:

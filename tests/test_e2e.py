@@ -10,7 +10,6 @@ from __future__ import annotations
 import io
 import re
 import sys
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -26,6 +25,7 @@ from app.client import ApiError, Client
 from app.scheduler import TRACE_CHANNELS
 from app.storage import Base, make_engine
 from core.profiles import preset
+from tests.helpers import eventually
 from tests.server_process import Server
 
 PASSWORDS = {"vera": "viewer password", "otto": "operator password"}
@@ -66,12 +66,8 @@ class Lab:
 
     def quiet(self) -> None:
         """Wait until no run is active (so row counts only change by what a test does)."""
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline:
-            if self.admin.bench("emulated")["status"]["state"] == "idle":
-                return
-            time.sleep(0.1)
-        raise AssertionError("the bench did not become idle")
+        eventually(lambda: self.admin.bench("emulated")["status"]["state"] == "idle",
+                   interval=0.1, message="the bench did not become idle")
 
     def unchanged(self, call: Any, status: int, match: str) -> Any:
         """Run ``call`` (which must raise ApiError ``status`` mentioning ``match``) and check
@@ -310,10 +306,8 @@ def test_restart_mid_run_interrupts_it(lab: Lab) -> None:
     and keeps its data; the bench works again."""
     otto = lab.client("otto")
     run = otto.create_run(profile_id=otto.create_profile(spec("e2e crash", 30.0))["id"])
-    deadline = time.monotonic() + 30
-    while (otto.run(run["id"])["trace"] or {}).get("n_samples", 0) < 1000:
-        assert time.monotonic() < deadline, otto.run(run["id"])
-        time.sleep(0.2)
+    eventually(lambda: (otto.run(run["id"])["trace"] or {}).get("n_samples", 0) >= 1000,
+               interval=0.2, message=lambda: otto.run(run["id"]))
     worker_pid = otto.bench("emulated")["status"]["worker"]
     lab.server.kill()
     kept = row_counts(lab.engine)["trace_chunks"]

@@ -42,6 +42,7 @@ from app.storage import (
 from app.storage.engine import REPO_ROOT
 from app.worker import main as worker_main
 from core.profiles import TestProfile, preset
+from tests.helpers import eventually
 
 BENCH = "emulated"
 TIMEOUT = 60.0  # s: generous, for a loaded machine; nothing is timed
@@ -85,15 +86,14 @@ def get_run(engine: Engine, run_id: int) -> Run:
 
 def wait_samples(engine: Engine, run_id: int, n: int) -> None:
     """Until at least n samples of the run are stored (flushed)."""
-    deadline = time.monotonic() + TIMEOUT
-    while time.monotonic() < deadline:
+
+    def stored() -> bool:
         try:
-            if trace_info(engine, run_id).n_samples >= n:
-                return
+            return trace_info(engine, run_id).n_samples >= n
         except ValueError:  # no trace yet
-            pass
-        time.sleep(0.05)
-    raise AssertionError(f"run {run_id}: fewer than {n} samples stored after {TIMEOUT} s")
+            return False
+
+    eventually(stored, TIMEOUT, message=f"run {run_id}: {n} samples stored")
 
 
 @pytest.fixture(scope="module")
@@ -376,10 +376,7 @@ def test_a_server_killed_mid_run_leaves_the_run_interrupted_with_its_data(
     finally:
         scheduler.stop()
     # the orphaned worker noticed the server was gone and exited
-    deadline = time.monotonic() + TIMEOUT
-    while _alive(worker_pid) and time.monotonic() < deadline:
-        time.sleep(0.05)
-    assert not _alive(worker_pid)
+    eventually(lambda: not _alive(worker_pid), TIMEOUT, message=f"worker {worker_pid} exited")
 
 
 def _alive(pid: int) -> bool:

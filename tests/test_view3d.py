@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import math
 import threading
-import time
 from collections.abc import Iterator
 
 import numpy as np
@@ -24,6 +23,7 @@ from app.view3d import (
     vehicle_orientation,
 )
 from core.profiles import preset
+from tests.helpers import eventually
 
 PROFILE = preset("load-steering-test")
 VEHICLE, SOIL = PROFILE.vehicle.to_params(), PROFILE.soil.to_params()
@@ -154,13 +154,6 @@ def trace(seconds: float = 4.0) -> tuple[np.ndarray, dict[str, np.ndarray]]:
                "vehicle_speed": np.full(t.size, 4.0), "curvature": np.full(t.size, 0.02)}
 
 
-def wait_for(condition: object, timeout: float = 10.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not condition():
-        assert time.monotonic() < deadline, "condition not met in time"
-        time.sleep(0.02)
-
-
 def test_a_finished_run_is_scrubbed_and_a_running_one_followed() -> None:
     hub = LiveHub()
     runs = {1: RunInfo(1, VEHICLE, SOIL, live=False), 2: RunInfo(2, VEHICLE, SOIL, live=True)}
@@ -190,10 +183,12 @@ def test_a_finished_run_is_scrubbed_and_a_running_one_followed() -> None:
         t = np.arange(50) / 1000.0
         frame = {name: np.full(t.size, value) for name, value in sample(8, 45, 3.0, 0.01).items()}
         hub.publish(2, {"type": "frame", "run_id": 2, "time": t, "channels": frame})
-        wait_for(lambda: view.vehicle_scene.state is not None
-                 and view.vehicle_scene.state.heading == pytest.approx(math.radians(45)))
+        eventually(lambda: view.vehicle_scene.state is not None
+                   and view.vehicle_scene.state.heading == pytest.approx(math.radians(45)),
+                   10.0, interval=0.02, message="the 3D view did not follow the live frame")
         hub.publish(2, {"type": "end", "run_id": 2, "state": "completed"})
-        wait_for(lambda: not view.run.live and not view._gui["time"].disabled)
+        eventually(lambda: not view.run.live and not view._gui["time"].disabled, 10.0,
+                   interval=0.02, message="the 3D view did not end the live run")
     finally:
         view.stop()
     assert not [t for t in threading.enumerate() if t.name == "view3d-run2"]
