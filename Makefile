@@ -6,7 +6,7 @@ STAMP := $(VENV)/.install-stamp
 
 WEB   := web/node_modules/.install-stamp
 
-.PHONY: run test install system
+.PHONY: run test test-fast install system
 
 # Everything the project needs: the venv with the pinned Python deps, the console's JS deps
 # from the lock file, and Debian's chromium for the browser tests.
@@ -38,4 +38,12 @@ test: install
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/pytest -q; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "pytest collected no tests" >&2; exit 1; fi; \
+	exit $$rc
+
+# Lint, then only the fast, pure tests (marker "unit": no server, subprocess, database, CAN bus
+# or browser); needs only the venv. `make test` still runs everything.
+test-fast: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/pytest -q -m unit; rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "pytest selected no unit tests" >&2; exit 1; fi; \
 	exit $$rc

@@ -39,6 +39,8 @@ from app.storage import (
 )
 from core.profiles import preset, preset_names
 
+pytestmark = pytest.mark.integration
+
 PASSWORD = "correct horse"
 ROLES = ("viewer", "operator", "admin")
 

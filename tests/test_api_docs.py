@@ -18,6 +18,8 @@ from fastapi import FastAPI
 from app.server import ServerThread, create_app, mount_docs
 from tests.test_console import browser  # noqa: F401 (the browser fixture)
 
+pytestmark = pytest.mark.integration
+
 # What a page of Swagger UI loads, and the smallest size that is the real file.
 CONTENT_TYPES = {".js": ("javascript", 100_000), ".css": ("text/css", 10_000),
                  ".png": ("image/png", 100)}
@@ -92,6 +94,7 @@ def test_without_node_modules_docs_answer_503(tmp_path: Path) -> None:
         assert client.get("/api/openapi.json").status_code == 200  # the server still works
 
 
+@pytest.mark.browser
 def test_docs_render_without_internet(browser: Any, server: ServerThread) -> None:  # noqa: F811
     context = browser.new_context()
     context.set_default_timeout(10_000)

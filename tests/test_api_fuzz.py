@@ -39,6 +39,8 @@ from app.storage import (
     upgrade,
 )
 
+pytestmark = pytest.mark.fuzz
+
 MAX_EXAMPLES = 10  # per operation: ~45 operations, a few hundred requests in all
 CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance,
           response_headers_conformance, response_schema_conformance, negative_data_rejection]

@@ -16,6 +16,8 @@ from drivers.can import protocol as p
 from drivers.can.emulated_nodes import EmulatedCanNodes, emulated_can_bench
 from drivers.emulated import EmulatedBench, EmulatorParams, SensorParams, SideParams
 
+pytestmark = pytest.mark.integration
+
 RATE = 500.0  # Hz: half the loop's default, kind to a busy 2-core CI machine
 PERIOD = 1.0 / RATE
 QUIET = SensorParams(speed_noise=0.0, speed_quantum=0.0, torque_noise=0.0, torque_quantum=0.0)

@@ -7,6 +7,8 @@ import pytest
 from drivers.can import CanBench, CanBenchConfig, FrameLoad, bus_load, check_bus_load, frame_bits
 from drivers.can.bench import expected_bus_load, expected_frames
 
+pytestmark = pytest.mark.unit
+
 
 def test_standard_frame_bits_with_worst_case_stuffing() -> None:
     # 47 + 8n bits, plus one stuff bit per 4 of the 34 + 8n stuffed bits (Davis et al. 2007)

@@ -12,6 +12,8 @@ from drivers.can import protocol as p
 from drivers.can.emulated_nodes import EmulatedCanNodes, emulated_can_bench
 from drivers.emulated import EmulatedBench
 
+pytestmark = pytest.mark.integration
+
 CONFIG = CanBenchConfig(interface="virtual", channel="", loop_rate=500.0,
                         heartbeat_timeout=0.5, feedback_timeout=0.2, bringup_timeout=0.5)
 

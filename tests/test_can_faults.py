@@ -20,6 +20,8 @@ from drivers.can.emulated_nodes import SYNC_LOSS_CODE, EmulatedCanNodes, emulate
 from drivers.emulated import EmulatedBench
 from tests.helpers import eventually
 
+pytestmark = pytest.mark.integration
+
 RATE = 500.0
 PERIOD = 1.0 / RATE
 CONFIG = CanBenchConfig(interface="virtual", channel="", loop_rate=RATE, heartbeat_timeout=0.5,

@@ -38,6 +38,8 @@ from drivers.can.loop import (
 from drivers.emulated import TrueState
 from drivers.profile_bench import emulated_bench_for
 
+pytestmark = pytest.mark.integration
+
 RATE = 500.0  # Hz, the lower layer: kind to a busy 2-core machine (1 kHz: bench/)
 PERIOD = 1.0 / RATE
 # Watchdogs wider than a dedicated bench computer needs (the defaults: 20 ms without feedback,

@@ -11,6 +11,8 @@ import pytest
 from core import realtime_clock
 from core.realtime_clock import LatenessStats, RealTimeClock, lateness_stats
 
+pytestmark = pytest.mark.unit
+
 
 def test_lateness_percentiles_overruns_and_missed_periods() -> None:
     lateness = [i * 1e-6 for i in range(1000)]  # 0 .. 999 µs

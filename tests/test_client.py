@@ -36,6 +36,8 @@ from app.storage import (
 from core.profiles import preset
 from tests.helpers import eventually
 
+pytestmark = pytest.mark.integration
+
 PASSWORD = "client password"
 
 

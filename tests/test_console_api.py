@@ -25,6 +25,8 @@ from app.storage import (
 from core.profiles import preset
 from core.safety import SafetyLimits
 
+pytestmark = pytest.mark.integration
+
 RADIUS = preset("straight").vehicle.sprocket_radius
 
 

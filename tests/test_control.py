@@ -31,6 +31,8 @@ from core.control import (
 )
 from core.pair import Pair
 
+pytestmark = pytest.mark.unit
+
 DT = 0.001
 SPEED = 17.5  # rad/s, 5 m/s on the paper's 0.286 m sprockets
 DRIVE = 9000.0  # N·m, the order of Table 1's sprocket torques

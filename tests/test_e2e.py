@@ -28,6 +28,8 @@ from core.profiles import preset
 from tests.helpers import eventually
 from tests.server_process import Server
 
+pytestmark = pytest.mark.integration
+
 PASSWORDS = {"vera": "viewer password", "otto": "operator password"}
 
 

@@ -24,6 +24,8 @@ from drivers.emulated import (
     VehicleUnderTestParams,
 )
 
+pytestmark = pytest.mark.unit
+
 QUIET = SensorParams(speed_noise=0.0, speed_quantum=0.0, torque_noise=0.0, torque_quantum=0.0)
 FRICTIONLESS = ShaftParams(inertia=50.0, viscous_friction=0.0, coulomb_friction=0.0)
 

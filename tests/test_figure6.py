@@ -21,6 +21,8 @@ from core import figure6
 from core.params import PAPER_SOIL, PAPER_VEHICLE
 from core.road_load import solve_steady_turn
 
+pytestmark = pytest.mark.unit
+
 SLOPES_DEG = (0, 5, 10, 15, 20)
 HEADINGS_DEG = tuple(range(0, 181, 15))
 RADII = (20.0, 30.0, 50.0, 100.0, 200.0)

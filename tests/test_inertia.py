@@ -8,6 +8,8 @@ import pytest
 from core.inertia import CASES, DRAG_ACCEL_SCALE, STANDSTILL_SPEED, split_inertia
 from core.params import PAPER_VEHICLE, G
 
+pytestmark = pytest.mark.unit
+
 V = PAPER_VEHICLE
 M = V.mass
 R = V.sprocket_radius

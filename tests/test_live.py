@@ -12,6 +12,8 @@ import pytest
 
 from app.live import HISTORY_CHUNK_SAMPLES, LiveHub, Subscription
 
+pytestmark = pytest.mark.unit
+
 RATE = 1000.0
 RUN = 7
 

@@ -15,6 +15,8 @@ from core.safety import SafetyLimits
 from drivers.emulated import DriveFault
 from drivers.profile_bench import emulated_bench_for
 
+pytestmark = pytest.mark.unit
+
 
 def run(profile: TestProfile, **options) -> LoopResult:
     clock = VirtualClock()

@@ -17,6 +17,8 @@ from core.metrics import (
 )
 from core.profiles import preset
 
+pytestmark = pytest.mark.unit
+
 DT = 0.001
 
 

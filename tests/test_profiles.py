@@ -24,6 +24,8 @@ from core.profiles import (
 )
 from core.profiles import TestProfile as Profile  # renamed: pytest would try to collect it
 
+pytestmark = pytest.mark.unit
+
 
 def base(**changes: Any) -> dict[str, Any]:
     """A small valid profile as plain data (paper vehicle and soil by default)."""

@@ -14,6 +14,8 @@ from bench.reference_model import _compaction_resistance, _pressure, reference_s
 from core.params import PAPER_SOIL, PAPER_VEHICLE, SoilParams
 from core.road_load import solve_steady_turn
 
+pytestmark = pytest.mark.unit
+
 V, S = PAPER_VEHICLE, PAPER_SOIL
 DEG = math.radians(1)
 TORQUE_TOLERANCE = 0.005  # of the larger side's torque: the benchmark's target

@@ -15,6 +15,8 @@ from core.road_load import (
 )
 from core.terramechanics import compaction_resistance, friction_coefficient, pressure
 
+pytestmark = pytest.mark.unit
+
 V, S = PAPER_VEHICLE, PAPER_SOIL
 DEG = math.radians(1)
 

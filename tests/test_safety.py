@@ -10,6 +10,8 @@ from core.bench_interface import BenchSample
 from core.pair import Pair
 from core.safety import SafetyLimits, check_sample
 
+pytestmark = pytest.mark.unit
+
 LIMITS = SafetyLimits()
 
 

@@ -44,6 +44,8 @@ from app.worker import main as worker_main
 from core.profiles import TestProfile, preset
 from tests.helpers import eventually
 
+pytestmark = pytest.mark.integration
+
 BENCH = "emulated"
 TIMEOUT = 60.0  # s: generous, for a loaded machine; nothing is timed
 

@@ -15,6 +15,8 @@ from app.simulate import read_parquet
 from core.loop import CHANNEL_NAMES
 from core.profiles import preset, profile_from_dict
 
+pytestmark = pytest.mark.unit
+
 SHORT = preset("pulse-disturbance").replace(
     name="short-pulse",
     duration=6.0,

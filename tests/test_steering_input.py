@@ -12,6 +12,8 @@ from core.steering_input import (
     yaw_rate_demand,
 )
 
+pytestmark = pytest.mark.unit
+
 MAP = {"free_travel": 0.1, "max_angle": 2.1, "max_yaw_rate": 0.5}
 
 

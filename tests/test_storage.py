@@ -56,6 +56,8 @@ from app.storage import (
 from app.storage.engine import REPO_ROOT, alembic_config
 from core.profiles.presets import preset, preset_names
 
+pytestmark = pytest.mark.integration
+
 TABLES = {
     "vehicles", "soils", "benches", "users", "api_tokens", "profiles", "profile_versions",
     "campaigns", "runs", "events", "traces", "trace_chunks", "trace_chunk_channels",

@@ -35,6 +35,8 @@ from app.storage import (
 from app.storage.engine import REPO_ROOT
 from app.storage.models import TraceChunk, TraceChunkChannel, TraceSummary
 
+pytestmark = pytest.mark.integration
+
 RATE = 1000.0
 # Small pyramid parameters: many levels and block boundaries with little data.
 SMALL = {"bucket_samples": 4, "fanout": 2, "block_buckets": 8}

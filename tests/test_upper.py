@@ -17,6 +17,8 @@ from core.upper import (
     UpperLayer,
 )
 
+pytestmark = pytest.mark.unit
+
 V, S = PAPER_VEHICLE, PAPER_SOIL
 DEG = math.radians(1)
 CONFIG = UpperConfig(V, S)

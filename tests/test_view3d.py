@@ -25,6 +25,8 @@ from app.view3d import (
 from core.profiles import preset
 from tests.helpers import eventually
 
+pytestmark = pytest.mark.integration
+
 PROFILE = preset("load-steering-test")
 VEHICLE, SOIL = PROFILE.vehicle.to_params(), PROFILE.soil.to_params()
 
