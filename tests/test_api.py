@@ -281,7 +281,10 @@ def test_health_needs_no_token(api: Api) -> None:
     health = api.http.get("/api/health").json()
     assert health["status"] == "ok"
     assert health["database_revision"] is not None
-    assert health["benches"] == {"emulated": "offline"}  # the scheduler made it; no worker
+    with make_sessionmaker(api.engine)() as session:
+        names = set(session.scalars(select(BenchRow.name)))  # test_benches may have added some
+    assert set(health["benches"]) == names
+    assert health["benches"]["emulated"] == "offline"  # the scheduler made it; no worker
 
 
 def test_openapi_documents_every_operation(api: Api) -> None:

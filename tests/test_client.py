@@ -7,6 +7,7 @@ import io
 import re
 import sys
 from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -54,8 +55,9 @@ def database(tmp_path_factory: pytest.TempPathFactory) -> str:
     return f"sqlite:///{tmp_path_factory.mktemp('client')}/client.db"
 
 
-@pytest.fixture(scope="module")
-def server(database: str) -> Iterator[ServerThread]:
+@contextmanager
+def serving(database: str) -> Iterator[ServerThread]:
+    """A server on ``database`` with the operator cleo, once its emulated bench is ready."""
     upgrade(database)
     engine = make_engine(database)
     printed: list[str] = []
@@ -67,6 +69,12 @@ def server(database: str) -> Iterator[ServerThread]:
         admin.post("/users", {"name": "cleo", "role": "operator", "password": PASSWORD})
         scheduler = thread.server.config.app.state.scheduler
         assert scheduler.wait_ready("emulated", timeout=60)
+        yield thread
+
+
+@pytest.fixture(scope="module")
+def server(database: str) -> Iterator[ServerThread]:
+    with serving(database) as thread:
         yield thread
 
 
@@ -184,14 +192,15 @@ def test_worker_and_campaign_commands_need_their_settings(run_cli: Any,
     assert result.code == 2 and "TRACKBENCH_TOKEN" in result.err
 
 
-def test_stopping_the_server_interrupts_a_running_run(database: str, server: ServerThread,
-                                                      client: Client) -> None:
-    """Last in this file: it stops the module's server. A graceful stop (the app's shut-down
-    stops the scheduler) ends the running run interrupted, its data kept."""
-    run = client.create_run(profile_id=client.create_profile(spec("client stop", 30.0))["id"])
-    eventually(lambda: (client.run(run["id"])["trace"] or {}).get("n_samples", 0) >= 500,
-               interval=0.1, message=lambda: client.run(run["id"]))
-    server.stop()
+def test_stopping_the_server_interrupts_a_running_run(tmp_path: Path) -> None:
+    """A graceful stop (the app's shut-down stops the scheduler) ends the running run
+    interrupted, its data kept. On a server of its own, so the module's keeps running."""
+    database = f"sqlite:///{tmp_path}/stop.db"
+    with serving(database) as server, Client.login(server.url, "cleo", PASSWORD) as client:
+        run = client.create_run(profile_id=client.create_profile(spec("client stop", 30.0))["id"])
+        eventually(lambda: (client.run(run["id"])["trace"] or {}).get("n_samples", 0) >= 500,
+                   interval=0.1, message=lambda: client.run(run["id"]))
+        server.stop()
     engine = make_engine(database)
     with make_sessionmaker(engine)() as session:
         stored = session.get(Run, run["id"])

@@ -239,8 +239,10 @@ def test_bad_input_changes_nothing(lab: Lab) -> None:
 
 
 def test_malformed_websocket_requests(lab: Lab) -> None:
-    vera = lab.client("vera")
-    run_id = vera.runs(limit=1)["items"][0]["id"]
+    vera, otto = lab.client("vera"), lab.client("otto")
+    ended = otto.create_run(profile_id=otto.create_profile(spec("e2e websocket", 1.0))["id"],
+                            realtime=False)
+    run_id = otto.wait_run(ended["id"], timeout=30)["id"]
 
     def refused(url: str) -> Any:
         async def connect() -> None:
