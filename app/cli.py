@@ -11,12 +11,12 @@ import argparse
 import getpass
 import importlib
 import json
-import os
 import sys
 from pathlib import Path
 from typing import Any
 
 from app import __version__
+from app.settings import Settings, format_address, load_settings, parse_address
 
 DATABASE_HELP = ("database URL (default $TRACKBENCH_DATABASE, else sqlite:///var/trackbench.db); "
                  "PostgreSQL works too")
@@ -69,36 +69,27 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
 # --- server, users, database, worker, campaigns -------------------------------------------------
 
-ENV_HOST = "TRACKBENCH_HOST"
-ENV_PORT = "TRACKBENCH_PORT"
-ENV_WORKER_LISTEN = "TRACKBENCH_WORKER_LISTEN"  # HOST:PORT the server takes workers on
-ENV_LOCAL_WORKERS = "TRACKBENCH_LOCAL_WORKERS"  # "0": spawn no local workers (compose)
-ENV_BENCH = "TRACKBENCH_BENCH"
-ENV_CONNECT = "TRACKBENCH_CONNECT"
-ENV_SERVER = "TRACKBENCH_SERVER"
+# Options fall back to app/settings.py's environment variables (the defaults below).
 
 
-def _address(text: str, option: str) -> tuple[str, int]:
-    host, sep, port = text.rpartition(":")
-    if not sep or not host or not port.isdigit() or not 0 <= int(port) < 65536:
-        raise ValueError(f"{option}: expected HOST:PORT, got {text!r}")
-    return host.strip("[]"), int(port)
+def _address_option(option: str, free_port_ok: bool = False) -> Any:
+    """An argparse ``type`` for a HOST:PORT option: the parsed (host, port)."""
+    def parse(text: str) -> tuple[str, int]:
+        try:
+            return parse_address(text, option, free_port_ok=free_port_ok)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
 
-
-def _worker_key() -> bytes | None:
-    from app.worker import WORKER_KEY_ENV
-
-    key = os.environ.get(WORKER_KEY_ENV)
-    return key.encode() if key else None
+    return parse
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
     """Start the server (REST API, live WebSocket) and its bench workers."""
     from app.server import serve
 
-    serve(args.host, args.port, args.database,
-          worker_address=_address(args.worker_listen, "--worker-listen"),
-          authkey=_worker_key(), spawn_local_workers=not args.no_local_workers)
+    serve(args.host, args.port, args.database, worker_address=args.worker_listen,
+          authkey=load_settings().worker_key_bytes,
+          spawn_local_workers=not args.no_local_workers)
     return 0
 
 
@@ -144,30 +135,21 @@ def cmd_db_upgrade(args: argparse.Namespace) -> int:
 
 def cmd_worker(args: argparse.Namespace) -> int:
     """Run a bench worker that connects to a server (key from $TRACKBENCH_WORKER_KEY)."""
-    import logging
+    from app.worker import run_worker
 
-    from app.worker import WORKER_KEY_ENV, main
-
-    if not args.bench or not args.connect:
-        raise ValueError(f"--bench and --connect are needed (or ${ENV_BENCH}, ${ENV_CONNECT})")
-    key = _worker_key()
-    if key is None:
-        raise ValueError(f"the environment variable {WORKER_KEY_ENV} (the shared key) is not set")
-    logging.basicConfig(level=logging.INFO,
-                        format=f"worker {args.bench}: %(levelname)s %(message)s")
-    return main(args.bench, _address(args.connect, "--connect"), key)
+    return run_worker(args.bench, args.connect, kind=args.kind, config=args.config)
 
 
 def _client(args: argparse.Namespace) -> Any:  # an app.client.Client
-    from app.client import TOKEN_ENV, Client
+    from app.client import Client
 
     if not args.server:
-        raise ValueError(f"--server: the server's URL is needed (or ${ENV_SERVER})")
+        raise ValueError("--server: the server's URL is needed (or $TRACKBENCH_SERVER)")
     if args.user:
         return Client.login(args.server, args.user, _read_password(args.password_stdin))
-    token = os.environ.get(TOKEN_ENV)
+    token = load_settings().token
     if not token:
-        raise ValueError(f"log in with --user NAME --password-stdin, or set ${TOKEN_ENV}")
+        raise ValueError("log in with --user NAME --password-stdin, or set $TRACKBENCH_TOKEN")
     return Client(args.server, token)
 
 
@@ -202,7 +184,10 @@ def cmd_campaign_run(args: argparse.Namespace) -> int:
     return 0 if ok else 1
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(settings: Settings | None = None) -> argparse.ArgumentParser:
+    """The parser; options default to ``settings`` (default: read from the environment, so
+    ValueError naming a variable whose value is bad)."""
+    env = settings if settings is not None else load_settings()
     parser = argparse.ArgumentParser(
         prog="trackbench",
         description="Test management for a dual-side load-simulation bench for tracked vehicles.",
@@ -237,19 +222,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(handler=cmd_reproduce)
 
     p = commands.add_parser("serve", help="start the server and its bench workers")
-    p.add_argument("--host", default=os.environ.get(ENV_HOST, "127.0.0.1"),
-                   help=f"address to listen on (default 127.0.0.1, or ${ENV_HOST})")
-    p.add_argument("--port", type=int, default=os.environ.get(ENV_PORT, "8000"),
-                   help=f"HTTP port (default 8000, or ${ENV_PORT})")
+    p.add_argument("--host", default=env.host,
+                   help=f"address to listen on (now {env.host}; $TRACKBENCH_HOST)")
+    p.add_argument("--port", type=int, default=env.port,
+                   help=f"HTTP port (now {env.port}; $TRACKBENCH_PORT)")
     p.add_argument("--database", metavar="URL", help=DATABASE_HELP)
-    p.add_argument("--worker-listen", metavar="HOST:PORT",
-                   default=os.environ.get(ENV_WORKER_LISTEN, "127.0.0.1:0"),
-                   help="where bench workers connect (default 127.0.0.1 on a free port, "
-                        f"or ${ENV_WORKER_LISTEN})")
-    p.add_argument("--no-local-workers", action="store_true",
-                   default=os.environ.get(ENV_LOCAL_WORKERS, "1") == "0",
+    p.add_argument("--worker-listen", metavar="HOST:PORT", default=env.worker_listen,
+                   type=_address_option("--worker-listen", free_port_ok=True),
+                   help=f"where bench workers connect (now {format_address(env.worker_listen)}"
+                        f", port 0: a free one; $TRACKBENCH_WORKER_LISTEN)")
+    p.add_argument("--no-local-workers", action="store_true", default=not env.local_workers,
                    help="start no worker processes: workers connect on their own "
-                        f"(or ${ENV_LOCAL_WORKERS}=0)")
+                        "(or $TRACKBENCH_LOCAL_WORKERS=0)")
     p.set_defaults(handler=cmd_serve)
 
     p = commands.add_parser("users", help="manage users")
@@ -268,11 +252,17 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--database", metavar="URL", help=DATABASE_HELP)
     q.set_defaults(handler=cmd_db_upgrade)
 
-    p = commands.add_parser("worker", help="run a bench worker that connects to a server")
-    p.add_argument("--bench", default=os.environ.get(ENV_BENCH),
-                   help=f"the bench it drives (or ${ENV_BENCH})")
-    p.add_argument("--connect", metavar="HOST:PORT", default=os.environ.get(ENV_CONNECT),
-                   help=f"the server's worker address (or ${ENV_CONNECT})")
+    p = commands.add_parser("worker", help="run a bench worker that connects to a server "
+                                           "(also: python -m app.worker)")
+    p.add_argument("--bench", default=env.bench,
+                   help="the bench it drives (or $TRACKBENCH_BENCH)")
+    p.add_argument("--connect", metavar="HOST:PORT", default=env.connect,
+                   type=_address_option("--connect"),
+                   help="the server's worker address (or $TRACKBENCH_CONNECT)")
+    p.add_argument("--kind", help="the bench's kind if the server does not say: emulated "
+                                  "(default), can or emulated-can")
+    p.add_argument("--config", help="the bench's config if the server does not say: a JSON "
+                                    "object, or @FILE holding one")
     p.set_defaults(handler=cmd_worker)
 
     p = commands.add_parser("campaign", help="scripted campaigns on a server")
@@ -280,8 +270,8 @@ def build_parser() -> argparse.ArgumentParser:
     q = campaign.add_parser("run", help="queue a campaign from SPEC.yaml, follow it, print "
                                         "the metrics table")
     q.add_argument("spec", metavar="SPEC.yaml", help="the campaign (see docs/server.md)")
-    q.add_argument("--server", metavar="URL", default=os.environ.get(ENV_SERVER),
-                   help=f"e.g. http://127.0.0.1:8000 (or ${ENV_SERVER})")
+    q.add_argument("--server", metavar="URL", default=env.server,
+                   help="e.g. http://127.0.0.1:8000 (or $TRACKBENCH_SERVER)")
     q.add_argument("--user", help="log in as this user (else the token in $TRACKBENCH_TOKEN)")
     q.add_argument("--password-stdin", action="store_true",
                    help="read the password from standard input")
@@ -293,7 +283,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    try:
+        parser = build_parser()
+    except ValueError as exc:  # a bad environment variable, named in the message
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     try:
         args = parser.parse_args(argv)
     except SystemExit as exc:

@@ -26,7 +26,6 @@ import numpy as np
 import yaml
 
 FINAL_STATES = frozenset({"completed", "aborted", "failed", "interrupted"})
-TOKEN_ENV = "TRACKBENCH_TOKEN"
 
 
 class ApiError(Exception):

@@ -16,20 +16,12 @@ an event says so). The kind and config come from the server — the welcome's in
 options, ``{"kind": ..., "config": {...}}`` — or, for a server that sends neither, from the
 worker's command line (``--kind``, ``--config``); the default is ``emulated``.
 
-Protocol (pickled tuples):
-
-- worker → server: ``("hello", bench, info)`` (info: pid, host and the kind it was started
-  with); ``("heartbeat",)`` after a second with nothing else to send; per run
-  ``("started", run_id, t0)`` (t0: ``time.time()`` at loop time 0 of a real-time run, else
-  None), ``("frames", run_id, rows)`` every ``frame_interval`` s of loop time (rows in
-  ``CHANNEL_NAMES`` order), ``("event", run_id, time, kind, message)``, and
-  ``("done", run_id, status, metrics_or_None)`` (a real-time run's lateness, RealTimeClock's
-  ``as_metrics()``, and on a CAN bench the ``can_*`` counters of drivers/can/loop.can_metrics).
-- server → worker: ``("start", run_id, profile_dict, realtime[, options])`` (options:
-  ``{"frame_interval": s, "bench": {"kind": ..., "config": {...}}}``, each optional),
-  ``("abort", run_id, user)``, ``("estop", user)``, ``("shutdown",)``. The server answers the
-  hello with ``("welcome", info)`` (info: ``{"bench": name}``, optionally ``"kind"`` and
-  ``"config"``) or ``("reject", reason)``.
+The messages are app/protocol.py's (Hello, Started, Frames, RunEvent, Done, Heartbeat one way;
+Welcome, Reject, Start, Abort, EStop, Shutdown the other). ``Done.metrics`` holds a real-time
+run's lateness (RealTimeClock's ``as_metrics()``) and on a CAN bench the ``can_*`` counters of
+drivers/can/loop.can_metrics. ``run_test`` itself reports through an in-process callback of
+tuples without the run id (``("started", t0)``, ``("frames", rows)``, ``("event", time, kind,
+message)``), which ``_Worker.send_for`` turns into those messages.
 
 Two threads keep the loop away from the network: a reader sets what the loop's
 ``stop_request`` returns (polled every upper step, 10 ms), a sender pickles and sends what the
@@ -39,7 +31,6 @@ stopped (the bench ramps its torque down) and the worker exits.
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import os
@@ -54,6 +45,22 @@ from multiprocessing.connection import Client, Connection
 from pathlib import Path
 from typing import Any
 
+from app import protocol
+from app.protocol import (
+    Abort,
+    Done,
+    EStop,
+    Frames,
+    Heartbeat,
+    Hello,
+    Reject,
+    RunEvent,
+    Shutdown,
+    Start,
+    Started,
+    Welcome,
+)
+from app.settings import Settings, load_settings
 from core.bench_interface import Bench, Clock, VirtualClock
 from core.loop import CHANNEL_NAMES, Event, run_loop
 from core.profiles import TestProfile, preset, profile_from_dict
@@ -64,7 +71,6 @@ from drivers.profile_bench import bench_disturbances, emulated_bench_for
 
 logger = logging.getLogger(__name__)
 
-WORKER_KEY_ENV = "TRACKBENCH_WORKER_KEY"
 FRAME_INTERVAL = 0.05  # s of loop time per frames message
 HEARTBEAT_INTERVAL = 1.0  # s without anything to send before a heartbeat
 CONNECT_TIMEOUT = 30.0  # s to keep retrying a refused connection (the server starting up)
@@ -112,14 +118,6 @@ class BenchSpec:
         return default if default is not None else cls()
 
 
-def parse_address(text: str) -> tuple[str, int]:
-    """``HOST:PORT`` as a (host, port) tuple; ValueError naming the problem."""
-    host, sep, port = text.rpartition(":")
-    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
-        raise ValueError(f"--connect: expected HOST:PORT, got {text!r}")
-    return host.strip("[]"), int(port)
-
-
 class _Worker:
     """One connection's worth of worker: the reader and sender threads and the run loop."""
 
@@ -129,8 +127,8 @@ class _Worker:
         self.bench_name = bench_name
         self.bench = bench  # from the command line, if the server does not say
         self.bench_info = bench_info  # the server's welcome info
-        self.commands: queue.Queue[tuple | None] = queue.Queue()
-        self.outbox: queue.Queue[tuple | None] = queue.Queue()
+        self.commands: queue.Queue[tuple[int, Start] | None] = queue.Queue()
+        self.outbox: queue.Queue[protocol.WorkerMessage | None] = queue.Queue()
         self.lost = threading.Event()
         self.shutdown = False
         self._lock = threading.Lock()
@@ -143,30 +141,32 @@ class _Worker:
     def read_commands(self) -> None:
         while True:
             try:
-                message = self.conn.recv()
+                message = protocol.receive(self.conn, protocol.SERVER_MESSAGES)
             except (EOFError, OSError) as exc:
                 self._lose(f"connection to the server closed ({type(exc).__name__})")
                 return
+            except protocol.ProtocolError as exc:
+                logger.warning("ignoring a message from the server: %s", exc)
+                continue
             if not self._command(message):
                 return
 
-    def _command(self, message: tuple) -> bool:
-        kind = message[0] if isinstance(message, tuple) and message else None
+    def _command(self, message: protocol.ServerMessage) -> bool:
         with self._lock:
-            if kind == "start":
+            if isinstance(message, Start):
                 self._starts += 1
-                self.commands.put((self._starts, *message[1:]))
-            elif kind == "abort":
-                self._aborts[message[1]] = f"abort: by {message[2]}"
-            elif kind == "estop":
-                self._estop = (self._starts, f"estop: by {message[1]}")
-            elif kind == "shutdown":
+                self.commands.put((self._starts, message))
+            elif isinstance(message, Abort):
+                self._aborts[message.run_id] = f"abort: by {message.user}"
+            elif isinstance(message, EStop):
+                self._estop = (self._starts, f"estop: by {message.user}")
+            elif isinstance(message, Shutdown):
                 self.shutdown = True
                 self._estop = (self._starts, "abort: worker shutting down")
                 self.commands.put(None)
                 return False
             else:
-                logger.warning("ignoring an unknown command %r", kind)
+                logger.warning("ignoring a %s outside the hello", type(message).__name__)
         return True
 
     def send_messages(self) -> None:
@@ -174,11 +174,11 @@ class _Worker:
             try:
                 message = self.outbox.get(timeout=HEARTBEAT_INTERVAL)
             except queue.Empty:
-                message = ("heartbeat",)
+                message = Heartbeat()
             if message is None:
                 return
             try:
-                self.conn.send(message)
+                protocol.send(self.conn, message)
             except (OSError, ValueError) as exc:
                 self._lose(f"sending to the server failed ({type(exc).__name__}: {exc})")
                 return
@@ -190,7 +190,7 @@ class _Worker:
             self.lost.set()
             self.commands.put(None)
 
-    def send(self, message: tuple) -> None:
+    def send(self, message: protocol.WorkerMessage) -> None:
         if not self.lost.is_set():
             self.outbox.put(message)
 
@@ -221,33 +221,41 @@ class _Worker:
         threads[1].join(timeout=5.0)
         return 0 if self.shutdown else 1
 
-    def execute(self, seq: int, run_id: int, spec: dict, realtime: bool,
-                options: dict | None = None) -> None:
-        options = options or {}
+    def execute(self, seq: int, start: Start) -> None:
+        run_id = start.run_id
         try:
-            profile = profile_from_dict(spec)
+            profile = profile_from_dict(start.profile)
         except ValueError as exc:
-            self.send(("event", run_id, 0.0, "fault", f"invalid profile: {exc}"))
-            self.send(("done", run_id, "failed", None))
+            self._fail(run_id, f"invalid profile: {exc}")
             return
         try:
-            bench = BenchSpec.from_info(options.get("bench") or self.bench_info, self.bench)
+            bench = BenchSpec.from_info(start.bench or self.bench_info, self.bench)
         except ValueError as exc:
-            self.send(("event", run_id, 0.0, "fault", f"invalid bench configuration: {exc}"))
-            self.send(("done", run_id, "failed", None))
+            self._fail(run_id, f"invalid bench configuration: {exc}")
             return
-        frame_interval = float(options.get("frame_interval", FRAME_INTERVAL))
+        frame_interval = FRAME_INTERVAL if start.frame_interval is None else start.frame_interval
         status, lateness = run_test(
-            profile, realtime, self.send_for(run_id), self.stop_request(seq, run_id),
+            profile, start.realtime, self.send_for(run_id), self.stop_request(seq, run_id),
             frame_interval=frame_interval, bench=bench,
         )
-        self.send(("done", run_id, status, lateness))
+        self.send(Done(run_id, status, lateness))
         with self._lock:
             self._aborts.pop(run_id, None)
 
+    def _fail(self, run_id: int, message: str) -> None:
+        self.send(RunEvent(run_id, 0.0, "fault", message))
+        self.send(Done(run_id, "failed", None))
+
     def send_for(self, run_id: int) -> Callable[[tuple], None]:
+        """run_test's callback: its tuples as the messages of run ``run_id``."""
         def send(message: tuple) -> None:
-            self.send((message[0], run_id, *message[1:]))
+            kind = message[0]
+            if kind == "started":
+                self.send(Started(run_id, message[1]))
+            elif kind == "frames":
+                self.send(Frames(run_id, message[1]))
+            else:  # "event"
+                self.send(RunEvent(run_id, *message[1:]))
 
         return send
 
@@ -403,17 +411,13 @@ def main(
         logger.error("server at %s:%d refused the connection: %s", *address, exc)
         return 2
     with conn:
-        conn.send(("hello", bench_name, {"pid": os.getpid(), "host": os.uname().nodename,
-                                         "kind": (bench or BenchSpec()).kind,
-                                         "channels": list(CHANNEL_NAMES)}))
-        try:
-            reply = conn.recv() if conn.poll(HELLO_TIMEOUT) else ("no answer to the hello",)
-        except (EOFError, OSError) as exc:
-            reply = (f"connection closed ({type(exc).__name__})",)
-        if reply[0] != "welcome":
+        protocol.send(conn, Hello(bench_name, tuple(CHANNEL_NAMES), os.getpid(),
+                                  os.uname().nodename, (bench or BenchSpec()).kind))
+        reply = _answer_to_hello(conn)
+        if not isinstance(reply, Welcome):
             logger.error("server did not take bench %r: %s", bench_name, reply)
             return 2
-        info = reply[1] if len(reply) > 1 and isinstance(reply[1], Mapping) else None
+        info = reply.bench_info()
         try:
             kind = BenchSpec.from_info(info, bench).kind
         except ValueError as exc:  # each run then fails with this reason
@@ -421,6 +425,19 @@ def main(
             kind = "invalid"
         logger.info("bench %r (%s): connected to %s:%d", bench_name, kind, *address)
         return _Worker(conn, bench_name, bench, info).serve()
+
+
+def _answer_to_hello(conn: Connection) -> Welcome | str:
+    """The server's Welcome, else why not (its Reject's reason, a timeout, a broken link)."""
+    try:
+        if not conn.poll(HELLO_TIMEOUT):
+            return "no answer to the hello"
+        reply = protocol.receive(conn, (Welcome, Reject))
+    except (EOFError, OSError) as exc:
+        return f"connection closed ({type(exc).__name__})"
+    except protocol.ProtocolError as exc:
+        return str(exc)
+    return reply if isinstance(reply, Welcome) else f"rejected: {reply.reason}"
 
 
 def bench_spec_from_args(kind: str | None, config: str | None) -> BenchSpec | None:
@@ -442,27 +459,32 @@ def bench_spec_from_args(kind: str | None, config: str | None) -> BenchSpec | No
     return BenchSpec(kind or "emulated", data)
 
 
-def cli(argv: Sequence[str] | None = None) -> int:
-    """``python -m app.worker --bench NAME --connect HOST:PORT``; the key from the env."""
-    parser = argparse.ArgumentParser(prog="app.worker", description=__doc__.splitlines()[0])
-    parser.add_argument("--bench", required=True, help="the bench this worker drives")
-    parser.add_argument("--connect", required=True, help="the server's worker port, HOST:PORT")
-    parser.add_argument("--kind", choices=BENCH_KINDS,
-                        help="the bench's kind if the server does not say (default emulated)")
-    parser.add_argument("--config", default=None,
-                        help="the bench's config: a JSON object, or @FILE holding one")
-    args = parser.parse_args(argv)
-    key = os.environ.get(WORKER_KEY_ENV)
-    if not key:
-        parser.error(f"the environment variable {WORKER_KEY_ENV} (the shared key) is not set")
-    try:
-        address = parse_address(args.connect)
-        bench = bench_spec_from_args(args.kind, args.config)
-    except ValueError as exc:
-        parser.error(str(exc))
+def run_worker(bench_name: str | None, address: tuple[str, int] | None, *,
+               kind: str | None = None, config: str | None = None,
+               settings: Settings | None = None) -> int:
+    """The one worker entry point, behind ``trackbench worker`` and ``python -m app.worker``:
+    serve ``bench_name`` for the server at ``address`` (see ``main``), the shared key from
+    $TRACKBENCH_WORKER_KEY; ``kind`` and ``config`` as ``--kind``/``--config`` take them
+    (``bench_spec_from_args``). ValueError naming what is missing or bad."""
+    settings = settings if settings is not None else load_settings()
+    if not bench_name or address is None:
+        raise ValueError("--bench and --connect are needed (or $TRACKBENCH_BENCH, "
+                         "$TRACKBENCH_CONNECT)")
+    key = settings.worker_key_bytes
+    if key is None:
+        raise ValueError("the environment variable TRACKBENCH_WORKER_KEY (the shared key) is "
+                         "not set")
+    bench = bench_spec_from_args(kind, config)
     logging.basicConfig(level=logging.INFO,
-                        format=f"worker {args.bench}: %(levelname)s %(message)s")
-    return main(args.bench, address, key.encode(), bench=bench)
+                        format=f"worker {bench_name}: %(levelname)s %(message)s")
+    return main(bench_name, address, key, bench=bench)
+
+
+def cli(argv: Sequence[str] | None = None) -> int:
+    """``python -m app.worker ARGS``: exactly ``trackbench worker ARGS`` (the same parser)."""
+    from app.cli import main as trackbench  # the command line's top; imported when run
+
+    return trackbench(["worker", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":

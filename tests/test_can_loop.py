@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
+from app.protocol import Done, Start
 from app.worker import BenchSpec, _Worker, bench_spec_from_args, run_test
 from core.bench_interface import VirtualClock
 from core.loop import LoopResult, run_loop
@@ -326,11 +327,11 @@ def test_worker_takes_the_bench_from_the_server(info: dict | None, options: dict
     """From a run's start options, else from the welcome's info: a bad one fails the run."""
     worker = _Worker(None, "rig", None, info)  # type: ignore[arg-type] # no connection
     spec = steering_profile(1.0).model_dump(mode="json")
-    worker.execute(1, 7, spec, True, options)
+    worker.execute(1, Start(7, spec, True, bench=options.get("bench")))
     sent = [worker.outbox.get_nowait() for _ in range(worker.outbox.qsize())]
-    assert sent[-1] == ("done", 7, "failed", None)
-    assert sent[0][:4] == ("event", 7, 0.0, "fault")
-    assert sent[0][4].startswith(f"invalid bench configuration: {message}")
+    assert sent[-1] == Done(7, "failed", None)
+    assert (sent[0].run_id, sent[0].time, sent[0].kind) == (7, 0.0, "fault")
+    assert sent[0].message.startswith(f"invalid bench configuration: {message}")
 
 
 @pytest.mark.parametrize(("kind", "config", "message"), [

@@ -63,7 +63,7 @@ def test_server_command_and_ports(monkeypatch: pytest.MonkeyPatch) -> None:
     volume, mount = server["volumes"][0].split(":")
     assert args.database is None  # from the environment, as the storage reads it:
     assert server["environment"]["TRACKBENCH_DATABASE"].startswith(f"sqlite:///{mount}/")
-    assert args.worker_listen == "0.0.0.0:7000"
+    assert args.worker_listen == ("0.0.0.0", 7000)
     health = " ".join(server["healthcheck"]["test"])
     url = re.search(r"http://127\.0\.0\.1:(\d+)(/\S+?)'", health)
     assert url and int(url.group(1)) == args.port
@@ -75,11 +75,11 @@ def test_worker_command_reaches_the_server(monkeypatch: pytest.MonkeyPatch) -> N
     args = parsed(worker, monkeypatch)
     assert args.handler.__name__ == "cmd_worker"
     assert args.bench == "emulated"  # the bench the server creates when there is none
-    host, port = args.connect.split(":")
+    host, port = args.connect
     assert host == "server"
     listen = COMPOSE["services"]["server"]["environment"]["TRACKBENCH_WORKER_LISTEN"]
     assert listen.endswith(f":{port}")
-    assert port in DOCKERFILE.split("EXPOSE", 1)[1].splitlines()[0].split()
+    assert str(port) in DOCKERFILE.split("EXPOSE", 1)[1].splitlines()[0].split()
 
 
 def test_environment_variables_exist_in_the_code() -> None:

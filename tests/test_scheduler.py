@@ -23,6 +23,8 @@ import numpy as np
 import pytest
 from sqlalchemy import Engine, select
 
+from app import protocol
+from app.protocol import Heartbeat, Hello, Reject, Started, Welcome
 from app.scheduler import TRACE_CHANNELS, BenchBusy, Scheduler
 from app.storage import (
     Bench,
@@ -41,6 +43,7 @@ from app.storage import (
 )
 from app.storage.engine import REPO_ROOT
 from app.worker import main as worker_main
+from core.loop import CHANNEL_NAMES
 from core.profiles import TestProfile, preset
 
 BENCH = "emulated"
@@ -188,10 +191,10 @@ def test_a_held_run_waits_for_start_and_start_checks_the_run_and_the_bench(
     assert ready.wait_for(other, TIMEOUT) is RunState.COMPLETED
     assert get_run(engine, held).state is RunState.QUEUED  # queued first, but held
     with pytest.raises(ValueError, match="not queued"):
-        ready.start(other)
+        ready.start_run(other)
     with pytest.raises(KeyError):
-        ready.start(10**9)
-    ready.start(held, "alice")
+        ready.start_run(10**9)
+    ready.start_run(held, "alice")
     assert ready.wait_for(held, TIMEOUT) is RunState.COMPLETED
     assert "started by alice" in get_run(engine, held).events[0].message
 
@@ -202,7 +205,7 @@ def test_abort_of_a_queued_and_of_a_running_run(ready: Scheduler, engine: Engine
     ready.queue(queued)
     wait_samples(engine, running, 1000)
     with pytest.raises(BenchBusy, match=f"running run {running}"):
-        ready.start(queued)
+        ready.start_run(queued)
 
     ready.abort(queued, "alice")
     assert get_run(engine, queued).state is RunState.ABORTED  # at once
@@ -234,7 +237,7 @@ def test_estop_latches_the_bench_until_reset(ready: Scheduler, engine: Engine) -
     status = ready.bench_status(BENCH)
     assert status["state"] == "estopped" and status["worker_alive"]
     with pytest.raises(BenchBusy, match="e-stopped"):
-        ready.start(waiting)
+        ready.start_run(waiting)
     assert ready.wait_for(waiting, 1.5) is None  # the latch holds it back
 
     ready.reset(BENCH, "alice")
@@ -286,7 +289,7 @@ def test_the_estop_latch_survives_a_server_restart_until_reset(
         assert (status["estop_reason"], status["estopped_at"]) == (
             latched["estop_reason"], latched["estopped_at"])
         with pytest.raises(BenchBusy, match="e-stopped by alice; reset it first"):
-            second.start(run_id)
+            second.start_run(run_id)
         second.queue(run_id)
         assert second.wait_for(run_id, 1.5) is None  # the latch holds it back
         second.reset(BENCH, "alice")
@@ -400,10 +403,45 @@ def test_workers_need_the_key_and_a_known_bench(ready: Scheduler) -> None:
 
 def test_a_worker_recording_other_channels_is_rejected(ready: Scheduler) -> None:
     conn = Client(ready.address, authkey=ready.authkey)
-    conn.send(("hello", BENCH, {"pid": 0, "channels": ["time", "speed_r", "speed_l"]}))
-    reply = conn.recv()
+    protocol.send(conn, Hello(BENCH, ("time", "speed_r", "speed_l")))
+    reply = protocol.receive(conn, (Welcome, Reject))
     conn.close()
-    assert reply[0] == "reject" and "other channels" in reply[1]
+    assert isinstance(reply, Reject) and "other channels" in reply.reason
+
+
+def test_a_malformed_hello_is_rejected_and_a_bad_message_does_not_end_the_reader(
+    ready: Scheduler, engine: Engine, caplog: pytest.LogCaptureFixture
+) -> None:
+    conn = Client(ready.address, authkey=ready.authkey)
+    conn.send(("hello", BENCH, {}))  # the tuples of an older version
+    reply = protocol.receive(conn, (Welcome, Reject))
+    conn.close()
+    assert isinstance(reply, Reject) and "expected a Hello" in reply.reason
+
+    # A worker of its own that sends garbage, then a message of the wrong kind, then runs.
+    with session_scope(make_sessionmaker(engine)) as session:
+        session.add(Bench(name="remote", kind="can", config={}))
+    conn = Client(ready.address, authkey=ready.authkey)
+    protocol.send(conn, Hello("remote", CHANNEL_NAMES))
+    assert isinstance(protocol.receive(conn, (Welcome, Reject)), Welcome)
+    with caplog.at_level(logging.WARNING, logger="app.scheduler"):
+        conn.send_bytes(b"not a pickle")
+        conn.send(Welcome("remote"))  # a server's message, not a worker's
+        conn.send(Started("one", None))  # a field of the wrong type
+        protocol.send(conn, Heartbeat())
+        deadline = time.monotonic() + TIMEOUT
+        while caplog.text.count("bench remote: ignoring a worker message") < 3:
+            assert time.monotonic() < deadline, caplog.text
+            time.sleep(0.02)
+    assert "undecodable message" in caplog.text
+    assert "unexpected message Welcome(" in caplog.text
+    assert "Started.run_id: expected int, got 'one'" in caplog.text
+    assert ready.bench_status("remote")["worker_alive"]  # the reader goes on
+    conn.close()
+    deadline = time.monotonic() + TIMEOUT
+    while ready.bench_status("remote")["worker_alive"]:
+        assert time.monotonic() < deadline
+        time.sleep(0.02)
 
 
 def test_an_emulated_can_bench_runs_its_test_over_the_virtual_can_bus(

@@ -5,7 +5,6 @@ run, and the 3D view (``app.view3d``) it links to. Mounted under ``/api/console`
 
 from __future__ import annotations
 
-import os
 import threading
 import time
 from typing import Annotated, Any
@@ -19,6 +18,7 @@ from app.api.deps import SessionDep, Viewer
 from app.api.errors import AUTHED, CONFLICT, NOT_FOUND, conflict, not_found
 from app.api.runs import get_run
 from app.api.schemas import Id, _In
+from app.settings import load_settings
 from app.storage import read_trace, trace_info
 from core.loop import CHANNEL_UNITS
 from core.metrics import relative_error_pct
@@ -27,9 +27,6 @@ from core.safety import SafetyLimits
 
 router = APIRouter(prefix="/console", tags=["console"])
 
-VIEW3D_PORT_ENV = "TRACKBENCH_VIEW3D_PORT"
-VIEW3D_HOST_ENV = "TRACKBENCH_VIEW3D_HOST"
-DEFAULT_VIEW3D_PORT = 8080  # viser's own default; the next free port is taken if it is busy
 KMH_PER_MS = 3.6
 _view3d_lock = threading.Lock()
 
@@ -160,10 +157,10 @@ def view3d(request: Request) -> Any:
     state = request.app.state
     with _view3d_lock:
         if getattr(state, "view3d", None) is None:
-            host = os.environ.get(VIEW3D_HOST_ENV) or _local_host(request)
-            port = int(os.environ.get(VIEW3D_PORT_ENV) or DEFAULT_VIEW3D_PORT)
+            settings = load_settings()  # TRACKBENCH_VIEW3D_HOST, TRACKBENCH_VIEW3D_PORT
+            host = settings.view3d_host or _local_host(request)
             view = View3D(*storage_loaders(state.engine), state.scheduler.hub,
-                          host=host, port=port)
+                          host=host, port=settings.view3d_port)
             view.start()
             state.view3d = view
         return state.view3d

@@ -148,7 +148,7 @@ def start_run(run_id: Id, user: Operator, session: SessionDep,
     if run.state is not RunState.QUEUED:
         conflict(f"run {run_id} is {run.state.value}: only a queued run can be started")
     try:
-        scheduler.start(run_id, actor(user))
+        scheduler.start_run(run_id, actor(user))
     except BenchBusy as exc:
         conflict(f"bench {run.bench.name!r} cannot start run {run_id} now: {exc}")
     except ValueError as exc:

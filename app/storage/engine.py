@@ -11,7 +11,6 @@ The schema is created and changed only by Alembic (``migrations/``): ``upgrade(u
 
 from __future__ import annotations
 
-import os
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -25,10 +24,12 @@ from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session, sessionmaker
 
+from app.settings import DEFAULT_DATABASE_URL as DEFAULT_DATABASE_URL  # re-exported
+from app.settings import env_name, load_settings
+
 REPO_ROOT = Path(__file__).resolve().parents[2]
 MIGRATIONS_DIR = REPO_ROOT / "migrations"
-DEFAULT_DATABASE_URL = "sqlite:///var/trackbench.db"  # relative to the working directory
-DATABASE_URL_ENV = "TRACKBENCH_DATABASE"  # read by migrations/env.py when no URL is given
+DATABASE_URL_ENV = env_name("database_url")  # read by migrations/env.py when no URL is given
 
 
 def _sqlite_pragmas(dbapi_connection: Any, _record: Any) -> None:
@@ -107,4 +108,4 @@ def head_revision() -> str:
 
 def database_url(url: str | None = None) -> str:
     """``url`` if given, else $TRACKBENCH_DATABASE, else the default SQLite file."""
-    return url or os.environ.get(DATABASE_URL_ENV) or DEFAULT_DATABASE_URL
+    return url or load_settings().database_url

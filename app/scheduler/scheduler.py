@@ -1,0 +1,578 @@
+"""The Scheduler: the object the API calls. It keeps each bench's queue (one run at a time,
+in order, held runs waiting for ``start_run``) and the e-stop policy (a latch, stored, that
+no run passes until ``reset``), and wires the other parts together: the worker link
+(link.py), worker supervision (supervisor.py) and the recorder (recorder.py).
+
+Each bench has a *bench* thread that owns its storage: it takes the bench's inbox (worker
+messages, a lost worker, wake-ups), has the recorder store frames, events and ends, and starts
+the next queued run. The API calls ``queue``, ``start_run``, ``abort``, ``estop``, ``reset``
+and ``bench_status`` from its own threads.
+"""
+
+from __future__ import annotations
+
+import logging
+import secrets
+import threading
+import time
+from queue import Empty
+from typing import Any
+
+from sqlalchemy import Engine, select, update
+
+from app.live import LiveHub
+from app.protocol import (
+    Abort,
+    Done,
+    EStop,
+    Frames,
+    Hello,
+    Reject,
+    RunEvent,
+    Shutdown,
+    Start,
+    Welcome,
+    WorkerMessage,
+)
+from app.scheduler.link import WorkerLink, WorkerListener
+from app.scheduler.recorder import (
+    FLUSH_PERIOD,
+    Recorder,
+    frames_table,
+    publish_event,
+    publish_frames,
+)
+from app.scheduler.slot import (
+    SLOT_COLUMNS,
+    BenchSlot,
+    FromWorker,
+    InboxItem,
+    StopBench,
+    UserRef,
+    Wake,
+    WorkerLost,
+    iso,
+    user_id,
+)
+from app.scheduler.supervisor import WorkerSupervisor, reap
+from app.storage import (
+    FINAL_STATES,
+    Bench,
+    Event,
+    EventKind,
+    Run,
+    RunState,
+    User,
+    make_sessionmaker,
+    session_scope,
+    transition,
+    utcnow,
+)
+from app.worker import FRAME_INTERVAL
+from core.loop import CHANNEL_NAMES
+from core.profiles import profile_from_dict
+
+logger = logging.getLogger(__name__)
+
+DEFAULT_BENCH = "emulated"
+
+
+class BenchBusy(Exception):
+    """The bench cannot start that run now: it is running another, e-stopped or offline."""
+
+
+class Scheduler:
+    """Queues, starts and supervises runs on the benches (see the module docstring).
+
+    ``start()`` starts the scheduler (recovery, the worker link, the threads), ``stop()``
+    stops it; ``start_run(run_id)`` starts one run now."""
+
+    def __init__(
+        self,
+        engine: Engine,
+        *,
+        worker_address: tuple[str, int] = ("127.0.0.1", 0),
+        authkey: bytes | None = None,
+        spawn_local_workers: bool = True,
+        frame_interval: float = FRAME_INTERVAL,
+        hub: LiveHub | None = None,
+    ) -> None:
+        self.engine = engine
+        self.sessions = make_sessionmaker(engine)
+        self.hub = hub if hub is not None else LiveHub()
+        self.authkey = authkey if authkey is not None else secrets.token_hex(32).encode()
+        self.spawn_local_workers = spawn_local_workers
+        self.frame_interval = frame_interval
+        self.recorder = Recorder(engine, self.sessions)
+        self._bind = worker_address
+        self._listener: WorkerListener | None = None
+        self._supervisor: WorkerSupervisor | None = None
+        self._slots: dict[str, BenchSlot] = {}
+        self._slots_lock = threading.Lock()
+        self._stopping = threading.Event()
+        self._finished = threading.Condition()
+        self._started = False
+
+    # -- life cycle -----------------------------------------------------------------------------
+
+    @property
+    def address(self) -> tuple[str, int]:
+        """The (host, port) workers connect to."""
+        if self._listener is None:
+            raise RuntimeError("Scheduler.address: the scheduler is not started")
+        return self._listener.address
+
+    def start(self) -> None:
+        """Recover from a previous server, listen for workers, start the bench threads and
+        the supervision of the workers."""
+        if self._started:
+            raise RuntimeError("Scheduler.start: already started")
+        self._started = True
+        self.recorder.interrupt_orphans()
+        self._ensure_default_bench()
+        self._listener = WorkerListener(self._bind, self.authkey, admit=self._admit,
+                                        deliver=self._deliver, lost=self._lost,
+                                        stopping=self._stopping)
+        self._listener.start()
+        self.refresh_benches()
+        self._supervisor = WorkerSupervisor(
+            lambda: list(self._slots.values()), address=self.address, authkey=self.authkey,
+            spawn_local_workers=self.spawn_local_workers, refresh=self.refresh_benches,
+            stopping=self._stopping)
+        self._supervisor.start()
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Interrupt running runs, shut the workers down and join every thread."""
+        if not self._started or self._stopping.is_set():
+            return
+        self._stopping.set()
+        slots = list(self._slots.values())
+        for slot in slots:
+            slot.inbox.put(StopBench())  # interrupts its run and tells its worker to shut down
+        for slot in slots:
+            if slot.thread is not None:
+                slot.thread.join(timeout)
+            reap(slot.process, timeout)
+            if slot.link is not None:
+                slot.link.close()  # a remote worker: just hang up
+        if self._supervisor is not None:
+            self._supervisor.join(timeout)
+        if self._listener is not None:
+            self._listener.join(timeout)
+
+    def __enter__(self) -> Scheduler:
+        self.start()
+        return self
+
+    def __exit__(self, *_: Any) -> None:
+        self.stop()
+
+    def _ensure_default_bench(self) -> None:
+        with session_scope(self.sessions) as session:
+            if session.scalar(select(Bench.id).limit(1)) is None:
+                session.add(Bench(name=DEFAULT_BENCH, kind="emulated",
+                                  description="emulated dual-side bench (created at start-up)"))
+
+    def refresh_benches(self) -> None:
+        """Take up the enabled benches in the database that have no slot yet, and note which
+        benches were enabled or disabled (a disabled bench starts no run and gets no worker
+        spawned; a worker it has stays connected)."""
+        with self.sessions() as session:
+            benches = session.execute(select(*SLOT_COLUMNS)).all()
+        for row in benches:
+            slot = self._slots.get(row.name)
+            if slot is not None:  # its latch is the slot's own now (set first, then stored)
+                slot.enabled = bool(row.enabled)
+            elif row.enabled:
+                self._add_slot(row)
+
+    def _add_slot(self, row: Any) -> BenchSlot:
+        """The bench's slot (a row of ``SLOT_COLUMNS``), made and its thread started if new;
+        a new slot takes up the e-stop latch stored in the row."""
+        with self._slots_lock:
+            slot = self._slots.get(row.name)
+            if slot is None:
+                if self._stopping.is_set():
+                    raise RuntimeError("the scheduler is stopping")
+                slot = self._slots[row.name] = BenchSlot.from_row(row)
+                if slot.estopped is not None:
+                    logger.warning("bench %s: still latched (%s at %s); no run starts on it "
+                                   "until an operator resets it", slot.name, slot.estopped,
+                                   iso(slot.estopped_at))
+                slot.thread = threading.Thread(target=self._bench_loop, args=(slot,),
+                                               name=f"bench-{row.name}", daemon=True)
+                slot.thread.start()
+        return slot
+
+    def _slot(self, name: str) -> BenchSlot:
+        """The bench's slot; KeyError for a bench not in the database."""
+        slot = self._slots.get(name)
+        if slot is not None:
+            return slot
+        with self.sessions() as session:
+            row = session.execute(select(*SLOT_COLUMNS).where(Bench.name == name)).first()
+        if row is None:
+            raise KeyError(f"unknown bench {name!r}")
+        return self._add_slot(row)
+
+    # -- the API's calls ------------------------------------------------------------------------
+
+    def queue(self, run_id: int) -> None:
+        """Wake the run's bench: the run (already stored, state queued) starts in its turn.
+
+        The bench threads also look for queued runs every second, so this only makes it prompt;
+        a run no longer queued (its bench took it already) is left alone. KeyError for an
+        unknown run."""
+        slot, _ = self._run_slot(run_id)
+        with slot.lock:  # a run starts under this lock: "queued" cannot overtake "running"
+            with self.sessions() as session:
+                state = session.scalar(select(Run.state).where(Run.id == run_id))
+            if state is not RunState.QUEUED:
+                return
+            self.hub.publish(run_id, {"type": "state", "run_id": run_id, "state": "queued"})
+        slot.inbox.put(Wake())
+
+    def start_run(self, run_id: int, user: UserRef = None) -> None:
+        """Start a queued (or held) run now; BenchBusy if its bench cannot, ValueError if the
+        run is not queued, KeyError if there is no such run."""
+        slot, state = self._run_slot(run_id)
+        if state is not RunState.QUEUED:
+            raise ValueError(f"run {run_id} is {state.value}, not queued")
+        with slot.lock:
+            self._check_free(slot)
+            self._begin(slot, run_id, user)
+
+    def abort(self, run_id: int, user: UserRef = None) -> None:
+        """A queued run is aborted at once; a running one is told to stop (it ends aborted,
+        its data kept). ValueError for a run already over, KeyError for an unknown run."""
+        slot, _ = self._run_slot(run_id)
+        with slot.lock:
+            active = slot.active
+            if active is not None and active.run_id == run_id:
+                with self.sessions() as session:  # before the worker can answer
+                    active.stop_user_id, name = user_id(session, user)
+                if slot.link is not None:
+                    slot.link.send(Abort(run_id, name))
+                return
+            with session_scope(self.sessions) as session:
+                run = session.get(Run, run_id)
+                if run.state in FINAL_STATES:
+                    raise ValueError(f"run {run_id} is already {run.state.value}")
+                uid, name = user_id(session, user)
+                when = "before it started" if run.state is RunState.QUEUED else "(no worker had it)"
+                transition(run, RunState.ABORTED, message=f"aborted by {name} {when}",
+                           user=session.get(User, uid) if uid else None)
+        self._publish_end(run_id, "aborted", f"aborted by {name} {when}", None)
+
+    def estop(self, bench_name: str, user: UserRef = None) -> None:
+        """Emergency stop: the running run ends aborted and the bench is latched e-stopped
+        (no run starts, also after a server restart) until ``reset``. KeyError for an unknown
+        bench."""
+        slot = self._slot(bench_name)
+        with slot.lock:
+            with self.sessions() as session:  # before the worker can answer
+                uid, name = user_id(session, user)
+            # Latched and sent first: the stop never waits for the database write.
+            slot.estopped, slot.estopped_at = f"e-stopped by {name}", utcnow()
+            if slot.active is not None:
+                slot.active.stop_user_id = uid
+            if slot.link is not None:
+                slot.link.send(EStop(name))
+            try:
+                self._store_latch(slot, slot.estopped, slot.estopped_at, f"e-stop by {name}",
+                                  uid)
+            except Exception:
+                logger.exception("bench %s: storing the e-stop latch failed; it holds only "
+                                 "until the server restarts", bench_name)
+                raise
+        logger.warning("bench %s: e-stop by %s", bench_name, name)
+
+    def reset(self, bench_name: str, user: UserRef = None) -> None:
+        """Release the bench's e-stop latch (a no-op if it is not latched)."""
+        slot = self._slot(bench_name)
+        with slot.lock:
+            if slot.estopped is None:
+                return
+            with self.sessions() as session:
+                uid, name = user_id(session, user)
+            # Stored first: if that fails, the bench stays latched.
+            self._store_latch(slot, None, None, f"e-stop reset by {name}", uid)
+            slot.estopped = slot.estopped_at = None
+        slot.inbox.put(Wake())
+
+    def bench_status(self, name: str) -> dict[str, Any]:
+        """``state`` (idle | running | estopped | offline), ``run_id``, ``worker_alive`` and
+        details. KeyError for an unknown bench."""
+        slot = self._slot(name)
+        with slot.lock:
+            link, active = slot.link, slot.active
+            if slot.estopped is not None:
+                state = "estopped"
+            elif active is not None:
+                state = "running"
+            elif link is None:
+                state = "offline"
+            else:
+                state = "idle"
+            return {
+                "name": slot.name,
+                "state": state,
+                "run_id": active.run_id if active is not None else None,
+                "worker_alive": link is not None,
+                "enabled": slot.enabled,
+                "estopped": slot.estopped is not None,
+                "estop_reason": slot.estopped,
+                "estopped_at": iso(slot.estopped_at),
+                "worker": dict(link.info) if link is not None else None,
+            }
+
+    def bench_statuses(self) -> list[dict[str, Any]]:
+        """``bench_status`` of every bench the scheduler runs."""
+        return [self.bench_status(name) for name in sorted(self._slots)]
+
+    def wait_ready(self, bench_name: str, timeout: float | None = None) -> bool:
+        """Wait until the bench has a connected worker; False on timeout."""
+        slot = self._slot(bench_name)
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while slot.link is None:
+            if deadline is not None and time.monotonic() >= deadline:
+                return False
+            time.sleep(0.02)
+        return True
+
+    def wait_for(self, run_id: int, timeout: float | None = None) -> RunState | None:
+        """Wait until the run is in a final state and return it; None on timeout."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        with self._finished:
+            while True:
+                with self.sessions() as session:
+                    state = session.scalar(select(Run.state).where(Run.id == run_id))
+                if state is None:
+                    raise KeyError(f"unknown run {run_id}")
+                if state in FINAL_STATES:
+                    return state
+                left = None if deadline is None else deadline - time.monotonic()
+                if left is not None and left <= 0:
+                    return None
+                self._finished.wait(min(left, 1.0) if left is not None else 1.0)
+
+    def _run_slot(self, run_id: int) -> tuple[BenchSlot, RunState]:
+        with self.sessions() as session:
+            row = session.execute(
+                select(Run.state, Bench.name).join(Bench, Run.bench_id == Bench.id)
+                .where(Run.id == run_id)
+            ).first()
+        if row is None:
+            raise KeyError(f"unknown run {run_id}")
+        return self._slot(row.name), row.state
+
+    def _check_free(self, slot: BenchSlot) -> None:
+        if not slot.enabled:
+            raise BenchBusy(f"bench {slot.name} is disabled")
+        if slot.estopped is not None:
+            raise BenchBusy(f"bench {slot.name} is {slot.estopped}; reset it first")
+        if slot.active is not None:
+            raise BenchBusy(f"bench {slot.name} is running run {slot.active.run_id}")
+        if slot.link is None:
+            raise BenchBusy(f"bench {slot.name} is offline (no worker connected)")
+
+    def _store_latch(self, slot: BenchSlot, reason: str | None, at: Any, message: str,
+                     uid: int | None) -> None:
+        """The bench's e-stop latch (None: released) into its row, with the operator's event,
+        in one transaction."""
+        with session_scope(self.sessions) as session:
+            session.execute(update(Bench).where(Bench.id == slot.id)
+                            .values(estop_reason=reason, estopped_at=at))
+            session.add(Event(bench_id=slot.id, kind=EventKind.OPERATOR_ACTION,
+                              message=message, user_id=uid))
+
+    # -- the queue (under the slot's lock) ------------------------------------------------------
+
+    def _begin(self, slot: BenchSlot, run_id: int, user: UserRef = None) -> None:
+        """queued → running, a trace writer, and the start command to the worker."""
+        with session_scope(self.sessions) as session:
+            run = session.get(Run, run_id)
+            if run is None or run.state is not RunState.QUEUED:
+                state = run.state.value if run is not None else "gone"
+                raise ValueError(f"run {run_id} is {state}, not queued")
+            uid, name = user_id(session, user)
+            spec, realtime = dict(run.profile_version.spec), bool(run.realtime)
+            how = f"started by {name}" if user is not None else "started from the queue"
+            event = transition(run, RunState.RUNNING,
+                               user=session.get(User, uid) if uid else None)
+            event.message = f"queued → running ({how})"
+        try:
+            profile = profile_from_dict(spec)
+        except ValueError as exc:
+            self.recorder.fail(run_id, f"invalid profile: {exc}")
+            self._publish_end(run_id, "failed", f"invalid profile: {exc}", False)
+            return
+        slot.active = self.recorder.begin(run_id, profile)
+        self.hub.publish(run_id, {"type": "state", "run_id": run_id, "state": "running"})
+        # a failed send: the link's reader reports the worker lost, which fails the run
+        slot.link.send(Start(run_id, spec, realtime, frame_interval=self.frame_interval))
+        logger.info("bench %s: run %d started (%s)", slot.name, run_id,
+                    "real time" if realtime else "as fast as possible")
+
+    def _dispatch(self, slot: BenchSlot) -> None:
+        """Start the bench's next queued run (not held) if the bench is free."""
+        if self._stopping.is_set():
+            return
+        with slot.lock:
+            busy = slot.active is not None or slot.estopped is not None
+            if busy or slot.link is None or not slot.enabled:
+                return
+            with self.sessions() as session:
+                rows = session.execute(
+                    select(Run.id, Run.parameters)
+                    .where(Run.bench_id == slot.id, Run.state == RunState.QUEUED)
+                    .order_by(Run.created_at, Run.id)
+                ).all()
+            for run_id, parameters in rows:  # held runs wait for start_run(run_id)
+                if not (parameters or {}).get("hold"):
+                    self._begin(slot, run_id)
+                    return
+
+    def _publish_end(self, run_id: int, state: str, message: str, passed: bool | None) -> None:
+        self.hub.publish(run_id, {"type": "state", "run_id": run_id, "state": state})
+        self.hub.publish(run_id, {"type": "end", "run_id": run_id, "state": state,
+                                  "message": message, "passed": passed})
+        with self._finished:
+            self._finished.notify_all()
+
+    # -- the worker link's calls (a worker's reader thread) -------------------------------------
+
+    def _admit(self, link: WorkerLink, hello: Hello) -> Reject | None:
+        """Welcome a worker that said hello and attach it to its bench, or say why not."""
+        try:
+            slot = self._slot(hello.bench)
+        except KeyError:
+            return Reject(f"unknown bench {hello.bench!r}")
+        if hello.channels != CHANNEL_NAMES:
+            # rows carry no names: a worker of another version would store speed_l as torque_l
+            return Reject("the worker records other channels than this server stores (another "
+                          "trackbench version?): update both to the same version")
+        with self.sessions() as session:
+            bench = session.get(Bench, slot.id)
+            config = dict(bench.config or {}) if bench is not None else {}
+        with slot.lock:  # welcomed before attached: no Start can overtake the Welcome
+            if self._stopping.is_set():
+                return Reject("the server is stopping")
+            if slot.link is not None:
+                return Reject(f"bench {hello.bench!r} already has a worker")
+            link.send(Welcome(hello.bench, slot.kind, config))
+            slot.link, slot.failures = link, 0
+        logger.info("bench %s: worker connected (%s)", hello.bench, link.info)
+        slot.inbox.put(Wake())
+        return None
+
+    def _deliver(self, link: WorkerLink, message: WorkerMessage) -> None:
+        """A run's message: to the live hub at once, then to the bench's thread to store."""
+        slot = self._slots[link.bench]
+        if isinstance(message, Frames):
+            table = frames_table(message.rows)
+            publish_frames(self.hub, message.run_id, table, link.t0.get(message.run_id))
+            slot.inbox.put(FromWorker(link, message, table))
+        elif isinstance(message, RunEvent):
+            publish_event(self.hub, message.run_id, message.time, message.kind,
+                          message.message)
+            slot.inbox.put(FromWorker(link, message))
+        elif isinstance(message, Done):
+            slot.inbox.put(FromWorker(link, message))
+        else:
+            logger.warning("bench %s: unexpected %s from its worker", link.bench,
+                           type(message).__name__)
+
+    def _lost(self, link: WorkerLink, reason: str) -> None:
+        self._slots[link.bench].inbox.put(WorkerLost(link, reason))
+
+    # -- the bench thread -----------------------------------------------------------------------
+
+    def _bench_loop(self, slot: BenchSlot) -> None:
+        while True:
+            try:
+                item: InboxItem | None = slot.inbox.get(timeout=FLUSH_PERIOD)
+            except Empty:
+                item = None  # a tick: flush what waits, look at the queue
+            try:
+                if isinstance(item, StopBench):
+                    self._shutdown_bench(slot)
+                    return
+                self._handle(slot, item)
+                self.recorder.flush_if_due(slot.active)
+                self._dispatch(slot)
+            except Exception:
+                logger.exception("bench %s: handling %s failed", slot.name,
+                                 type(item).__name__)
+
+    def _handle(self, slot: BenchSlot, item: InboxItem | None) -> None:
+        if isinstance(item, WorkerLost):
+            self._worker_lost(slot, item.link, item.reason)
+        if not isinstance(item, FromWorker):
+            return
+        message, active = item.message, slot.active
+        if item.link is not slot.link or active is None or active.run_id != message.run_id:
+            return  # from a worker or a run we no longer track
+        if isinstance(message, Frames):
+            self.recorder.store_frames(active, item.table)
+        elif isinstance(message, RunEvent):
+            self.recorder.store_event(active, message.time, message.kind, message.message)
+        elif isinstance(message, Done):
+            self._finish(slot, message.status, message.metrics, "", complete=True)
+
+    def _finish(self, slot: BenchSlot, status: str, lateness: dict | None, why: str,
+                complete: bool) -> None:
+        active = slot.active
+        try:
+            message, metrics = self.recorder.finish(active, status, lateness, why, complete)
+        finally:  # the bench is free even if storing failed (a restart then interrupts it)
+            with slot.lock:
+                slot.active = None
+        self._publish_end(active.run_id, status, message, metrics.get("passed"))
+        logger.info("bench %s: run %d %s%s", slot.name, active.run_id, status,
+                    f" ({message})" if message else "")
+
+    def _worker_lost(self, slot: BenchSlot, link: WorkerLink, reason: str) -> None:
+        with slot.lock:
+            if slot.link is link:
+                slot.link = None
+            process = slot.process  # before the supervisor can spawn a new one
+        link.close()
+        exit_code = reap(process, 2.0)
+        if exit_code is not None:
+            reason += f"; worker process exited with code {exit_code}"
+        logger.warning("bench %s: worker lost (%s)", slot.name, reason)
+        if slot.active is None:
+            return
+        message = f"worker lost mid-run: {reason}"
+        try:
+            self.recorder.store_event(slot.active, None, "fault", message)
+        except Exception:
+            logger.exception("run %d: storing the fault event failed", slot.active.run_id)
+        self._finish(slot, "failed", None, message, complete=False)
+
+    def _shutdown_bench(self, slot: BenchSlot) -> None:
+        active = slot.active
+        if active is not None:
+            why = "the server stopped while the run was running"
+            self.recorder.interrupt(active, why)
+            slot.active = None
+            self._publish_end(active.run_id, "interrupted", why, False)
+        if slot.link is not None:
+            slot.link.send(Shutdown())
+
+    # -- introspection (tests, benchmarks) -------------------------------------------------------
+
+    def worker_pid(self, bench_name: str) -> int | None:
+        """The pid of the bench's local worker process, if it has one running."""
+        process = self._slot(bench_name).process
+        return process.pid if process is not None and process.poll() is None else None
+
+    def run_clock_origin(self, bench_name: str, run_id: int) -> float | None:
+        """Wall time (``time.time()``) of the run's loop time 0, for a real-time run."""
+        link = self._slot(bench_name).link
+        return link.t0.get(run_id) if link is not None else None
+
+    def pending(self, bench_name: str) -> int:
+        """Messages waiting for the bench's thread (a storage backlog)."""
+        return self._slot(bench_name).inbox.qsize()

@@ -1,0 +1,120 @@
+"""A bench as the scheduler runs it (``BenchSlot``), the run it executes (``ActiveRun``) and
+what its bench thread's inbox carries.
+
+The inbox serialises everything that touches a bench's storage on its one thread: worker
+messages (``FromWorker``), a lost worker (``WorkerLost``), a nudge to look at the queue
+(``Wake``) and the order to stop (``StopBench``).
+"""
+
+from __future__ import annotations
+
+import subprocess
+import threading
+import time
+from dataclasses import dataclass, field
+from datetime import datetime
+from queue import Queue
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from app.protocol import WorkerMessage
+from app.storage import Bench, TraceWriter, User
+from core.profiles import TestProfile
+
+if TYPE_CHECKING:
+    from app.scheduler.link import WorkerLink
+
+UserRef = User | str | None
+
+# A bench's row as a slot is made from it (see Scheduler._add_slot).
+SLOT_COLUMNS = (Bench.id, Bench.name, Bench.kind, Bench.enabled, Bench.estop_reason,
+                Bench.estopped_at)
+
+
+@dataclass
+class ActiveRun:
+    """The run a bench is executing, as its bench thread tracks it."""
+
+    run_id: int
+    profile: TestProfile
+    writer: TraceWriter
+    started: float = field(default_factory=time.perf_counter)
+    last_flush: float = field(default_factory=time.monotonic)
+    stop_user_id: int | None = None  # who aborted or e-stopped it
+    end_message: str = ""  # the last event that says why it ended
+    storage_error: bool = False
+
+
+@dataclass(frozen=True)
+class Wake:
+    """Look at the queue now (a run was queued, a worker connected, a latch was reset)."""
+
+
+@dataclass(frozen=True)
+class StopBench:
+    """The scheduler is stopping: interrupt the run, shut the worker down, end the thread."""
+
+
+@dataclass(frozen=True)
+class WorkerLost:
+    link: WorkerLink
+    reason: str
+
+
+@dataclass(frozen=True)
+class FromWorker:
+    """A worker's message about a run, as its reader received it (Frames with ``table``, the
+    rows as one array, already made for the live hub)."""
+
+    link: WorkerLink
+    message: WorkerMessage
+    table: np.ndarray | None = None
+
+
+InboxItem = Wake | StopBench | WorkerLost | FromWorker
+
+
+class BenchSlot:
+    """A bench as the scheduler runs it: its worker link and process, its run, its latch."""
+
+    def __init__(self, bench_id: int, name: str, kind: str, enabled: bool,
+                 estopped: str | None = None, estopped_at: datetime | None = None) -> None:
+        self.id, self.name, self.kind, self.enabled = bench_id, name, kind, enabled
+        self.lock = threading.RLock()
+        self.inbox: Queue[InboxItem] = Queue()
+        self.link: WorkerLink | None = None
+        self.process: subprocess.Popen | None = None
+        self.active: ActiveRun | None = None
+        # The e-stop latch: why and when, while latched. Stored in the bench's row too
+        # (estop_reason, estopped_at), so a new server starts with it latched.
+        self.estopped = estopped
+        self.estopped_at = estopped_at
+        self.spawn_after = 0.0  # monotonic time before which no respawn
+        self.failures = 0  # spawns in a row that died before saying hello
+        self.thread: threading.Thread | None = None
+
+    @classmethod
+    def from_row(cls, row: Any) -> BenchSlot:
+        """A slot from a row of ``SLOT_COLUMNS`` (with its stored e-stop latch)."""
+        return cls(row.id, row.name, row.kind, bool(row.enabled), row.estop_reason,
+                   row.estopped_at)
+
+
+def user_name(user: UserRef) -> str:
+    if user is None:
+        return "unknown user"
+    return user.name if isinstance(user, User) else str(user)
+
+
+def user_id(session: Session, user: UserRef) -> tuple[int | None, str]:
+    """(id, name) of a user given as a User, a name or None."""
+    if user is None or isinstance(user, User):
+        return (user.id if user is not None else None), user_name(user)
+    return session.scalar(select(User.id).where(User.name == user)), user_name(user)
+
+
+def iso(when: datetime | None) -> str | None:
+    return when.isoformat() if when is not None else None
