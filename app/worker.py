@@ -12,9 +12,10 @@ real-time run, else on a ``VirtualClock`` (as fast as possible). The bench's kin
   (drivers/can/loop.py), for demos and CI.
 
 A CAN bench runs in real time only (a run asked for as fast as possible runs in real time, and
-an event says so). The kind and config come from the server — the welcome's info or a start's
-options, ``{"kind": ..., "config": {...}}`` — or, for a server that sends neither, from the
-worker's command line (``--kind``, ``--config``); the default is ``emulated``.
+an event says so). The kind and config come from the server — the ``Welcome``'s ``kind`` and
+``config``, or a ``Start``'s ``bench``, ``{"kind": ..., "config": {...}}`` — or, for a server
+that sends neither, from the worker's command line (``--kind``, ``--config``); the default is
+``emulated``.
 
 The messages are app/protocol.py's (Hello, Started, Frames, RunEvent, Done, Heartbeat one way;
 Welcome, Reject, Start, Abort, EStop, Shutdown the other). ``Done.metrics`` holds a real-time
