@@ -223,14 +223,15 @@ def build_parser(settings: Settings | None = None) -> argparse.ArgumentParser:
 
     p = commands.add_parser("serve", help="start the server and its bench workers")
     p.add_argument("--host", default=env.host,
-                   help=f"address to listen on (now {env.host}; $TRACKBENCH_HOST)")
+                   help=f"address to listen on (default {env.host}; set by $TRACKBENCH_HOST)")
     p.add_argument("--port", type=int, default=env.port,
-                   help=f"HTTP port (now {env.port}; $TRACKBENCH_PORT)")
+                   help=f"HTTP port (default {env.port}; set by $TRACKBENCH_PORT)")
     p.add_argument("--database", metavar="URL", help=DATABASE_HELP)
     p.add_argument("--worker-listen", metavar="HOST:PORT", default=env.worker_listen,
                    type=_address_option("--worker-listen", free_port_ok=True),
-                   help=f"where bench workers connect (now {format_address(env.worker_listen)}"
-                        f", port 0: a free one; $TRACKBENCH_WORKER_LISTEN)")
+                   help="where bench workers connect (default "
+                        f"{format_address(env.worker_listen)}, port 0: a free one; set by "
+                        "$TRACKBENCH_WORKER_LISTEN)")
     p.add_argument("--no-local-workers", action="store_true", default=not env.local_workers,
                    help="start no worker processes: workers connect on their own "
                         "(or $TRACKBENCH_LOCAL_WORKERS=0)")
