@@ -420,7 +420,7 @@ def test_a_malformed_hello_is_rejected_and_a_bad_message_does_not_end_the_reader
 
     # A worker of its own that sends garbage, then a message of the wrong kind, then runs.
     with session_scope(make_sessionmaker(engine)) as session:
-        session.add(Bench(name="remote", kind="can", config={}))
+        session.add(BenchRow(name="remote", kind="can", config={}))
     conn = Client(ready.address, authkey=ready.authkey)
     protocol.send(conn, Hello("remote", CHANNEL_NAMES))
     assert isinstance(protocol.receive(conn, (Welcome, Reject)), Welcome)
