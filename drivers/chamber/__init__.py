@@ -1,0 +1,1 @@
+"""Environmental chamber: a PLC over Modbus TCP (pymodbus), its register map, an emulated PLC."""
