@@ -202,6 +202,33 @@ def cmd_campaign_run(args: argparse.Namespace) -> int:
     return 0 if ok else 1
 
 
+def cmd_chamber_emulate(args: argparse.Namespace) -> int:
+    """Run the emulated chamber PLC (a Modbus TCP server) in the foreground until Ctrl-C."""
+    from drivers.chamber.emulated_plc import ChamberDynamics, ChamberModel, EmulatedChamberPlc
+    from drivers.chamber.register_map import load_register_map
+
+    register_map = load_register_map(args.map)  # a RegisterMapError (ValueError) lists problems
+    options = {"heating_rate_k_per_min": args.heating_rate,
+               "cooling_rate_k_per_min": args.cooling_rate,
+               "temperature_time_constant_s": args.time_constant}
+    dynamics = ChamberDynamics(**{k: v for k, v in options.items() if v is not None})
+    plc = EmulatedChamberPlc(args.host, args.port, register_map, ChamberModel(dynamics))
+    try:
+        plc.start()
+    except OSError as exc:
+        raise ValueError(f"--port: {exc}") from None
+    print(f"emulated chamber PLC: Modbus TCP on {plc.host}:{plc.port}, map "
+          f"{register_map.source} (Ctrl-C stops)", file=sys.stderr, flush=True)
+    try:
+        plc.wait()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        plc.stop()
+    print("emulated chamber PLC stopped", file=sys.stderr)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="trackbench",
@@ -288,6 +315,22 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--poll", type=float, default=0.5, help="seconds between status polls")
     q.add_argument("--no-progress", action="store_true", help="do not show a progress bar")
     q.set_defaults(handler=cmd_campaign_run)
+
+    p = commands.add_parser("chamber", help="the environmental chamber's PLC (Modbus TCP)")
+    chamber = p.add_subparsers(dest="chamber_command", metavar="ACTION", required=True)
+    q = chamber.add_parser("emulate", help="run the emulated chamber PLC, a Modbus TCP server, "
+                                           "until Ctrl-C (see docs/chamber.md)")
+    q.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
+    q.add_argument("--port", type=int, default=5020, help="Modbus TCP port (default 5020)")
+    q.add_argument("--map", metavar="FILE",
+                   help="register map YAML (default drivers/chamber/default_map.yaml)")
+    q.add_argument("--heating-rate", type=float, metavar="K_PER_MIN",
+                   help="largest heating rate (default 3 K/min)")
+    q.add_argument("--cooling-rate", type=float, metavar="K_PER_MIN",
+                   help="largest cooling rate (default 2 K/min)")
+    q.add_argument("--time-constant", type=float, metavar="S",
+                   help="first-order time constant of the air temperature (default 120 s)")
+    q.set_defaults(handler=cmd_chamber_emulate)
 
     return parser
 
