@@ -189,6 +189,7 @@ class EmulatedChamberPlc:
         self._started.wait()
         if self._start_error is not None:
             self._thread.join()
+            self._thread = None
             raise OSError(f"emulated chamber PLC: cannot listen on {self.host}:{self.port}: "
                           f"{self._start_error}")
         return self
