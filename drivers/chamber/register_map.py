@@ -274,10 +274,9 @@ def _parse_signal(index: int, entry: Any, word_order: str, problems: list[str]) 
         return None
     name = entry.get("name")
     where = f"signals[{index}] ({name})" if isinstance(name, str) else f"signals[{index}]"
-    found: list[str] = []
+    found: list[str] = []  # this signal's problems
     if not isinstance(name, str) or not name.isidentifier():
         found.append(f"name: must be an identifier, got {name!r}")
-    found += [f"unknown key {key!r}" for key in sorted(set(entry) - SIGNAL_KEYS, key=str)]
     address = entry.get("address")
     if isinstance(address, bool) or not isinstance(address, int) or \
             not 0 <= address <= MAX_ADDRESS:
@@ -285,7 +284,8 @@ def _parse_signal(index: int, entry: Any, word_order: str, problems: list[str]) 
     type_name = entry.get("type")
     if type_name not in TYPES:
         found.append(f"type: unknown type {type_name!r} (one of {', '.join(TYPES)})")
-    usable = not any(p.startswith(("name", "address", "type")) for p in found)
+    usable = not found
+    found += [f"unknown key {key!r}" for key in sorted(set(entry) - SIGNAL_KEYS, key=str)]
     access = entry.get("access")
     if access not in ACCESS:
         found.append(f"access: must be 'r' or 'rw', got {access!r}")
