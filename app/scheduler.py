@@ -57,14 +57,14 @@ from app.storage import (
     utcnow,
 )
 from app.worker import FRAME_INTERVAL, WORKER_KEY_ENV
-from core.loop import CHANNEL_NAMES
+from core.loop import TRACE_COLUMNS
 from core.metrics import json_safe, run_metrics
 from core.profiles import TestProfile, profile_from_dict
 
 logger = logging.getLogger(__name__)
 
 DEFAULT_BENCH = "emulated"
-TRACE_CHANNELS = CHANNEL_NAMES[1:]  # "time" is the trace's own column
+TRACE_CHANNELS = TRACE_COLUMNS[1:]  # "time" is the trace's own column
 FLUSH_PERIOD = 1.0  # s of wall time: the longest a received frame waits to be stored
 HANDSHAKE_TIMEOUT = 5.0  # s for a new connection to authenticate and say hello
 HEARTBEAT_TIMEOUT = 10.0  # s of silence after which a worker counts as hung
@@ -758,7 +758,7 @@ class Scheduler:
             slot = self._slot(name) if name is not None else None
         except KeyError:
             slot, reason = None, f"unknown bench {name!r}"
-        if slot is not None and info.get("channels") != list(CHANNEL_NAMES):
+        if slot is not None and info.get("channels") != list(TRACE_COLUMNS):
             # rows carry no names: a worker of another version would store speed_l as torque_l
             reason = ("the worker records other channels than this server stores (another "
                       "trackbench version?): update both to the same version")
@@ -798,7 +798,7 @@ class Scheduler:
                 link.t0[message[1]] = message[2]
                 continue
             if kind == "frames":
-                table = np.asarray(message[2], dtype=float).reshape(-1, len(CHANNEL_NAMES))
+                table = np.asarray(message[2], dtype=float).reshape(-1, len(TRACE_COLUMNS))
                 self._publish_frames(link, message[1], table)
                 slot.inbox.put(("frames", link, message[1], table))
             elif kind == "event":

@@ -26,7 +26,7 @@ from matplotlib.figure import Figure
 from tqdm import tqdm
 
 from core.bench_interface import VirtualClock
-from core.loop import CHANNEL_NAMES, CHANNEL_UNITS, LoopResult, Trace, run_loop
+from core.loop import CHANNEL_UNITS, TRACE_COLUMNS, LoopResult, TraceArrays, run_loop
 from core.metrics import json_safe, run_metrics
 from core.profiles import TestProfile, load_profile, preset, preset_names
 from drivers.profile_bench import emulated_bench_for
@@ -39,7 +39,7 @@ class HeadlessRun:
     metrics: dict[str, Any]
 
     @property
-    def trace(self) -> Trace:
+    def trace(self) -> TraceArrays:
         assert self.result.trace is not None
         return self.result.trace
 
@@ -113,25 +113,25 @@ def write_run(run: HeadlessRun, out_dir: Path) -> list[Path]:
     return paths
 
 
-def write_csv(trace: Trace, path: Path) -> Path:
+def write_csv(trace: TraceArrays, path: Path) -> Path:
     """All channels, header ``name [unit]``; full float precision."""
-    header = ",".join(f"{name} [{CHANNEL_UNITS[name]}]" for name in CHANNEL_NAMES)
-    table = np.column_stack([trace[name] for name in CHANNEL_NAMES])
+    header = ",".join(f"{name} [{CHANNEL_UNITS[name]}]" for name in TRACE_COLUMNS)
+    table = np.column_stack([trace[name] for name in TRACE_COLUMNS])
     np.savetxt(path, table, delimiter=",", header=header, comments="", fmt="%.9g")
     return path
 
 
-def write_parquet(trace: Trace, path: Path) -> Path:
+def write_parquet(trace: TraceArrays, path: Path) -> Path:
     """All channels as float64 columns; each field's metadata holds its unit."""
     fields = [pa.field(name, pa.float64(), metadata={"unit": CHANNEL_UNITS[name]})
-              for name in CHANNEL_NAMES]
-    table = pa.table([pa.array(trace[name]) for name in CHANNEL_NAMES],
+              for name in TRACE_COLUMNS]
+    table = pa.table([pa.array(trace[name]) for name in TRACE_COLUMNS],
                      schema=pa.schema(fields))
     pq.write_table(table, path)
     return path
 
 
-def read_parquet(path: Path) -> Trace:
+def read_parquet(path: Path) -> TraceArrays:
     table = pq.read_table(path)
     return {name: table.column(name).to_numpy() for name in table.column_names}
 

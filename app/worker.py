@@ -22,7 +22,7 @@ Protocol (pickled tuples):
   with); ``("heartbeat",)`` after a second with nothing else to send; per run
   ``("started", run_id, t0)`` (t0: ``time.time()`` at loop time 0 of a real-time run, else
   None), ``("frames", run_id, rows)`` every ``frame_interval`` s of loop time (rows in
-  ``CHANNEL_NAMES`` order), ``("event", run_id, time, kind, message)``, and
+  ``TRACE_COLUMNS`` order), ``("event", run_id, time, kind, message)``, and
   ``("done", run_id, status, metrics_or_None)`` (a real-time run's lateness, RealTimeClock's
   ``as_metrics()``, and on a CAN bench the ``can_*`` counters of drivers/can/loop.can_metrics).
 - server → worker: ``("start", run_id, profile_dict, realtime[, options])`` (options:
@@ -55,7 +55,7 @@ from pathlib import Path
 from typing import Any
 
 from core.bench_interface import Bench, Clock, VirtualClock
-from core.loop import CHANNEL_NAMES, Event, run_loop
+from core.loop import TRACE_COLUMNS, LoopEvent, run_loop
 from core.profiles import TestProfile, preset, profile_from_dict
 from core.realtime_clock import RealTimeClock
 from drivers.can import CanBench, CanBenchConfig
@@ -307,7 +307,7 @@ def run_test(
     for note in notes:
         send(("event", 0.0, "start", note))
 
-    def event(e: Event) -> None:
+    def event(e: LoopEvent) -> None:
         send(("event", e.time, e.kind, e.message))
 
     metrics: dict[str, Any] = {}
@@ -405,7 +405,7 @@ def main(
     with conn:
         conn.send(("hello", bench_name, {"pid": os.getpid(), "host": os.uname().nodename,
                                          "kind": (bench or BenchSpec()).kind,
-                                         "channels": list(CHANNEL_NAMES)}))
+                                         "channels": list(TRACE_COLUMNS)}))
         try:
             reply = conn.recv() if conn.poll(HELLO_TIMEOUT) else ("no answer to the hello",)
         except (EOFError, OSError) as exc:

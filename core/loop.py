@@ -12,8 +12,9 @@ the two lower-layer stages: the side then tracks its target that much later (pap
 Torque pulses and sensor biases belong to the bench (the emulator injects them), adhesion to
 the terrain the upper layer sees.
 
-Every period records one row of ``CHANNELS``; rows are handed out in blocks (``on_block``) while
-the run goes on and kept for the result unless ``keep_trace=False``.
+Every period records one row, its values in ``TRACE_COLUMNS`` order (``CHANNEL_SPECS`` describes
+each); rows are handed out in blocks (``on_block``) while the run goes on and kept for the result
+unless ``keep_trace=False``.
 """
 
 from __future__ import annotations
@@ -38,9 +39,10 @@ from core.profiles import MAX_DELAY_SAMPLES, CommandDelay, ProfileState, TestPro
 from core.safety import SafetyLimits, check_sample
 from core.upper import FLAG_BAD_SAMPLE, FLAG_NO_STEADY_STATE, Terrain, UpperConfig, UpperLayer
 
-# (name, unit) of each recorded channel, in row order: first what changes every lower-layer
-# period, then what the upper layer holds between its steps. Per-side channels end in _l / _r.
-CHANNELS: tuple[tuple[str, str], ...] = (
+# The description of each recorded channel, (name, unit), in row order: first what changes every
+# lower-layer period, then what the upper layer holds between its steps. Per-side channels end
+# in _l / _r.
+CHANNEL_SPECS: tuple[tuple[str, str], ...] = (
     ("time", "s"),
     ("speed_l", "rad/s"),  # measured sprocket speed
     ("speed_r", "rad/s"),
@@ -77,19 +79,22 @@ CHANNELS: tuple[tuple[str, str], ...] = (
     ("delay_r", "s"),
     ("flags", "bits"),  # FLAG_BITS
 )
-CHANNEL_NAMES = tuple(name for name, _ in CHANNELS)
+# the order of the values in a recorded row, "time" first (the keys of a TraceArrays alike)
+TRACE_COLUMNS = tuple(name for name, _ in CHANNEL_SPECS)
 # a row is (time, speeds, torques, steering angle, LowerLayer.cycle's outputs, the upper step's)
-assert CHANNEL_NAMES[6 : 6 + len(CYCLE_OUTPUTS)] == CYCLE_OUTPUTS
-CHANNEL_UNITS = dict(CHANNELS)
+assert TRACE_COLUMNS[6 : 6 + len(CYCLE_OUTPUTS)] == CYCLE_OUTPUTS
+CHANNEL_UNITS = dict(CHANNEL_SPECS)  # name -> unit
 FLAG_BITS = {FLAG_BAD_SAMPLE: 1, FLAG_NO_STEADY_STATE: 2}
 
-Trace = dict[str, np.ndarray]
+TraceArrays = dict[str, np.ndarray]  # a recorded run: one float array per column
 StopRequest = Callable[[], str | None]
 """Polled every upper step: None to go on, or why to stop ("abort: ..." or "estop: ...")."""
 
 
 @dataclass(frozen=True)
-class Event:
+class LoopEvent:
+    """Something that happened in a run, on the loop's clock (not the storage's Event row)."""
+
     time: float  # s, on the loop's clock
     kind: str  # "start", "end", "limit_trip", "fault", "abort", "estop", "upper_flag"
     message: str
@@ -99,8 +104,8 @@ class Event:
 class LoopResult:
     status: str  # "completed", "aborted" or "failed"
     end_time: float  # s, the last recorded period
-    events: list[Event] = field(default_factory=list)
-    trace: Trace | None = None  # None when keep_trace=False
+    events: list[LoopEvent] = field(default_factory=list)
+    trace: TraceArrays | None = None  # None when keep_trace=False
 
 
 def lower_layer_config(
@@ -179,14 +184,14 @@ def run_loop(
     stop_request: StopRequest | None = None,
     on_block: Callable[[list[tuple]], None] | None = None,
     block_steps: int = 100,
-    on_event: Callable[[Event], None] | None = None,
+    on_event: Callable[[LoopEvent], None] | None = None,
     progress: Callable[[float], None] | None = None,
     keep_trace: bool = True,
 ) -> LoopResult:
     """Run ``profile`` on ``bench`` from clock time 0 to the profile's duration.
 
     ``cross_coupling`` overrides the profile's switch; ``lower_config`` replaces the lower layer
-    the profile configures (for experiments on the controllers). Rows (tuples in CHANNELS
+    the profile configures (for experiments on the controllers). Rows (tuples in TRACE_COLUMNS
     order) reach ``on_block`` every ``block_steps`` periods and at the end; events reach
     ``on_event`` as they happen; ``progress`` gets the simulated time once per upper step.
     Any safety trip, bench fault or stop request stops the bench (torque ramps to zero) and
@@ -203,7 +208,6 @@ def run_loop(
     except Exception as exc:
         bench.stop()
         run.emit("fault", f"loop error: {type(exc).__name__}: {exc}")
-        status = "failed"
         raise
     finally:
         if on_block is not None and block:
@@ -227,10 +231,10 @@ def _recorder(rows, block, on_block, block_steps, keep_trace) -> Callable[[tuple
     return record
 
 
-def rows_to_trace(rows: list[tuple]) -> Trace:
+def rows_to_trace(rows: list[tuple]) -> TraceArrays:
     """Recorded rows as one float array per channel."""
-    table = np.array(rows, dtype=float).reshape(-1, len(CHANNEL_NAMES))
-    return {name: table[:, i].copy() for i, name in enumerate(CHANNEL_NAMES)}
+    table = np.array(rows, dtype=float).reshape(-1, len(TRACE_COLUMNS))
+    return {name: table[:, i].copy() for i, name in enumerate(TRACE_COLUMNS)}
 
 
 class _Run:
@@ -239,7 +243,7 @@ class _Run:
     def __init__(self, profile, bench, clock, lower_config, safety, on_event) -> None:
         self.profile, self.bench, self.clock, self.safety = profile, bench, clock, safety
         self.on_event = on_event
-        self.events: list[Event] = []
+        self.events: list[LoopEvent] = []
         self.last_time = 0.0
         r = profile.vehicle.sprocket_radius
         start = profile.initial_speed / r
@@ -251,7 +255,7 @@ class _Run:
         self.flags_seen: set[str] = set()
 
     def emit(self, kind: str, message: str) -> None:
-        event = Event(self.last_time, kind, message)
+        event = LoopEvent(self.last_time, kind, message)
         self.events.append(event)
         if self.on_event is not None:
             self.on_event(event)

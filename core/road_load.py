@@ -104,20 +104,6 @@ def _normal_loads(mass, cg_height, track_gauge, slope, heading, speed, curvature
     return half_weight - shift, half_weight + shift
 
 
-def lateral_pressure_offset(
-    vehicle: VehicleParams,
-    slope: float,
-    heading: float,
-    speed: float,
-    curvature: float,
-    side_slip: float = 0.0,
-) -> float:
-    """x0 of Eq. 20: how far the resultant normal force lies left of the middle, m."""
-    values = (vehicle.mass, slope, heading, speed, curvature, side_slip)
-    lateral = _lateral_load(*(float(x) for x in values))
-    return -vehicle.cg_height * lateral / (vehicle.mass * G * math.cos(slope))  # Eq. 20
-
-
 def longitudinal_pressure_offset(
     vehicle: VehicleParams,
     slope: float,

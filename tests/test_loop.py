@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from core.bench_interface import VirtualClock
-from core.loop import CHANNEL_NAMES, LoopResult, lower_layer_config, run_loop
+from core.loop import TRACE_COLUMNS, LoopResult, lower_layer_config, run_loop
 from core.metrics import run_metrics
 from core.profiles import TestProfile, preset
 from core.safety import SafetyLimits
@@ -48,7 +48,7 @@ def delay_runs() -> dict[bool, LoopResult]:
 
 def test_the_trace_records_every_channel_at_the_lower_rate(pulse_runs) -> None:
     trace = pulse_runs[True].trace
-    assert set(trace) == set(CHANNEL_NAMES)
+    assert set(trace) == set(TRACE_COLUMNS)
     assert trace["time"].size == 16_000
     np.testing.assert_allclose(np.diff(trace["time"]), 0.001, atol=1e-9)
     # the upper layer's channels are held between its 10 ms steps
@@ -97,7 +97,7 @@ def test_the_same_seed_gives_the_same_trace_and_another_seed_another() -> None:
                           disturbances=[])
     first, again = run(short).trace, run(short).trace
     other = run(short.replace(seed=1)).trace
-    for name in CHANNEL_NAMES:
+    for name in TRACE_COLUMNS:
         np.testing.assert_array_equal(first[name], again[name])
     assert np.mean(first["speed_l"] != other["speed_l"]) > 0.9
 

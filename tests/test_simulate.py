@@ -12,7 +12,7 @@ import yaml
 
 from app.cli import main
 from app.simulate import read_parquet
-from core.loop import CHANNEL_NAMES
+from core.loop import TRACE_COLUMNS
 from core.profiles import preset, profile_from_dict
 
 SHORT = preset("pulse-disturbance").replace(
@@ -53,9 +53,9 @@ def test_simulate_prints_the_metrics_and_writes_trace_plots_and_profile(
     assert 0.05 < metrics["sync_deviation_max"] < 0.5  # the pulse shows, and CCC holds it
 
     trace = read_parquet(tmp_path / "trace.parquet")
-    assert list(trace) == list(CHANNEL_NAMES) and trace["time"].size == 6000
+    assert list(trace) == list(TRACE_COLUMNS) and trace["time"].size == 6000
     csv = np.loadtxt(tmp_path / "trace.csv", delimiter=",", skiprows=1)
-    np.testing.assert_allclose(csv[:, CHANNEL_NAMES.index("speed_l")], trace["speed_l"],
+    np.testing.assert_allclose(csv[:, TRACE_COLUMNS.index("speed_l")], trace["speed_l"],
                                rtol=1e-8)
     assert np.abs(trace["sync_error"]).max() == pytest.approx(metrics["sync_deviation_max"])
     for name in ("speeds.png", "torques.png", "sync.png"):
@@ -146,7 +146,7 @@ DOC = Path(__file__).resolve().parents[1] / "docs" / "test-runs.md"
 
 def test_the_user_document_lists_every_channel_and_its_example_is_a_valid_profile() -> None:
     text = DOC.read_text()
-    for name in CHANNEL_NAMES:
+    for name in TRACE_COLUMNS:
         assert f"`{name}`" in text, name
     example = re.search(r"```yaml\n(.*?)```", text, re.S).group(1)
     profile = profile_from_dict(yaml.safe_load(example))

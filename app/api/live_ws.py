@@ -29,7 +29,7 @@ from fastapi.responses import JSONResponse
 from app.api.errors import error_item
 from app.api.exports import unit
 from app.storage import FINAL_STATES, Run, User, user_for_token
-from core.loop import CHANNEL_NAMES
+from core.loop import TRACE_COLUMNS
 from core.metrics import json_safe
 
 router = APIRouter()
@@ -76,7 +76,7 @@ def parse_run_id(text: str) -> int:
 def parse_channels(text: str | None) -> list[str] | None:
     if text is None:
         return None
-    available = [c for c in CHANNEL_NAMES if c != "time"]
+    available = [c for c in TRACE_COLUMNS if c != "time"]
     names = [n.strip() for n in text.split(",") if n.strip() and n.strip() != "time"]
     unknown = [n for n in names if n not in available]
     if not names or unknown:
@@ -133,7 +133,7 @@ async def live(websocket: WebSocket, run_id: str) -> None:
         await refuse(websocket, refused)
         return
     await websocket.accept()
-    channels = names or [c for c in CHANNEL_NAMES if c != "time"]
+    channels = names or [c for c in TRACE_COLUMNS if c != "time"]
     await websocket.send_text(encode({
         "type": "hello", "run_id": number, "state": state, "channels": channels,
         "units": {c: unit(c) for c in ["time", *channels]}, "rate": rate}))

@@ -1,7 +1,9 @@
-"""Test profiles: the validated schema of a load-simulation test, loading, and presets."""
+"""Test profiles: the validated schema of a load-simulation test, its compiled schedule,
+loading, and presets."""
 
 from core.profiles.loading import ProfileError, field_path, load_profile, profile_from_dict
 from core.profiles.presets import PRESETS, VEHICLE_30T, preset, preset_names
+from core.profiles.schedule import DisturbanceState, ProfileState
 from core.profiles.schema import (
     DEFAULT_ADHESION,
     MAX_DELAY_SAMPLES,
@@ -10,9 +12,7 @@ from core.profiles.schema import (
     CommandDelay,
     ControlConfig,
     Disturbance,
-    DisturbanceState,
     Limits,
-    ProfileState,
     Segment,
     SensorBias,
     SoilSpec,

@@ -16,9 +16,7 @@ from __future__ import annotations
 
 import json
 import math
-from bisect import bisect_right
-from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from collections.abc import Sequence
 from functools import cached_property
 from typing import Annotated, Any, ClassVar, Literal, NoReturn, Self
 
@@ -38,6 +36,13 @@ from pydantic_core import PydanticCustomError
 
 from core.pair import Pair
 from core.params import PAPER_SOIL, PAPER_VEHICLE, SoilParams, VehicleParams
+from core.profiles.schedule import (
+    DisturbanceState,
+    HeadingMode,
+    ProfileState,
+    Schedule,
+    compile_schedule,
+)
 from core.steering_input import SteeringMap
 
 TIME_TOLERANCE = 1e-9  # s; segment boundaries closer than this count as equal
@@ -47,7 +52,6 @@ MAX_ADHESION = 1.5  # same ceiling as SoilParams.E1: higher is a typo, not a gro
 DEFAULT_ADHESION = 0.8  # firm dry ground (on the paper's soil, E1 = 0.44 binds first)
 
 Side = Literal["left", "right"]
-HeadingMode = Literal["fixed", "follow-yaw"]
 LineError = dict[str, Any]
 
 # ---------------------------------------------------------------------------------------------
@@ -412,84 +416,8 @@ Disturbance = Annotated[
     TorquePulse | CommandDelay | SensorBias | AdhesionChange, Field(discriminator="type")
 ]
 DISTURBANCE_TYPES = ("torque-pulse", "delay", "sensor-bias", "adhesion-change")
-_SIDE_INDEX = {"left": 0, "right": 1}
 _SEGMENT = TypeAdapter(Segment)
 _DISTURBANCE: TypeAdapter[Any] = TypeAdapter(Disturbance)
-
-# ---------------------------------------------------------------------------------------------
-# what the loop reads at run time
-
-
-@dataclass(frozen=True, slots=True)
-class ProfileState:
-    """The profile's demands at one instant, SI.
-
-    Follow-yaw heading: θ(t) = ``heading`` + ψ(t) − ψ(``heading_since``), ψ the vehicle's yaw
-    as the loop integrates it; fixed heading: θ(t) = ``heading``. Exactly one of
-    ``steering_wheel_angle`` (rad) and ``curvature`` (1/m) is not None.
-    """
-
-    segment_index: int
-    speed: float  # target vehicle speed, m/s
-    acceleration: float  # target vehicle acceleration, m/s²
-    steering_wheel_angle: float | None
-    curvature: float | None
-    slope: float  # rad
-    heading_mode: HeadingMode
-    heading: float  # rad
-    heading_since: float  # s
-    adhesion: Pair
-
-
-@dataclass(frozen=True, slots=True)
-class DisturbanceState:
-    """Disturbances active at one instant, per side, SI, for the bench emulator to inject."""
-
-    torque: Pair  # N·m, sum of the active torque pulses
-    delay: Pair  # s, command-path delay
-    speed_bias: Pair  # rad/s
-    torque_bias: Pair  # N·m
-
-
-@dataclass(frozen=True, slots=True)
-class _SegmentRow:
-    start: float
-    start_speed: float
-    acceleration: float
-    steering_wheel_angle: float | None
-    curvature: float | None
-    slope: float
-    heading_mode: HeadingMode
-    heading: float
-    heading_since: float
-
-
-@dataclass(frozen=True, slots=True)
-class _Piecewise:
-    """A piecewise-constant signal: values[k] on [times[k], times[k + 1]); times[0] = 0."""
-
-    times: tuple[float, ...]
-    values: tuple[Any, ...]
-
-    def at(self, t: float) -> Any:
-        return self.values[max(bisect_right(self.times, t) - 1, 0)]
-
-
-def _piecewise(breakpoints: Iterable[float], value_at: Any) -> _Piecewise:
-    times = tuple(sorted({0.0, *breakpoints}))
-    return _Piecewise(times, tuple(value_at(t) for t in times))
-
-
-@dataclass(frozen=True, slots=True)
-class _Schedule:
-    """Everything ``state_at``/``disturbances_at`` need, precomputed once (no pydantic)."""
-
-    duration: float
-    segment_starts: tuple[float, ...]
-    rows: tuple[_SegmentRow, ...]
-    adhesion: _Piecewise
-    disturbances: _Piecewise
-
 
 # ---------------------------------------------------------------------------------------------
 # the profile
@@ -567,8 +495,8 @@ class TestProfile(_Frozen):
         _ = self._schedule  # compile now: the first run-time call stays as cheap as the rest
 
     @cached_property
-    def _schedule(self) -> _Schedule:
-        return _compile(self)
+    def _schedule(self) -> Schedule:
+        return compile_schedule(self)
 
     # -- run time -----------------------------------------------------------------------------
 
@@ -578,24 +506,11 @@ class TestProfile(_Frozen):
         schedule = self._schedule
         if not -TIME_TOLERANCE <= t <= schedule.duration + TIME_TOLERANCE:
             raise ValueError(f"t: must be within [0, {schedule.duration}] s, got {t!r}")
-        index = max(bisect_right(schedule.segment_starts, t) - 1, 0)
-        row = schedule.rows[index]
-        return ProfileState(
-            segment_index=index,
-            speed=row.start_speed + row.acceleration * (t - row.start),
-            acceleration=row.acceleration,
-            steering_wheel_angle=row.steering_wheel_angle,
-            curvature=row.curvature,
-            slope=row.slope,
-            heading_mode=row.heading_mode,
-            heading=row.heading,
-            heading_since=row.heading_since,
-            adhesion=schedule.adhesion.at(t),
-        )
+        return schedule.state_at(t)
 
     def disturbances_at(self, t: float) -> DisturbanceState:
         """Disturbances active at time t: summed torque pulses, latest delay and biases."""
-        return self._schedule.disturbances.at(t)
+        return self._schedule.disturbances_at(t)
 
     @property
     def stable_window(self) -> tuple[float, float]:
@@ -723,100 +638,3 @@ def _disturbance_errors(
                 )
                 errors.append(_line_error((index, "delay"), message, event.delay))
     return errors
-
-
-# ---------------------------------------------------------------------------------------------
-# precomputation for state_at and disturbances_at
-
-
-def _compile(profile: TestProfile) -> _Schedule:
-    rows = _segment_rows(profile.segments, profile.initial_speed)
-    events = profile.disturbances
-    pulse_ends = [d.end for d in events if isinstance(d, TorquePulse)]
-    return _Schedule(
-        duration=profile.duration,
-        segment_starts=tuple(row.start for row in rows),
-        rows=rows,
-        adhesion=_piecewise(
-            [segment.start for segment in profile.segments]
-            + [d.start for d in events if isinstance(d, AdhesionChange)],
-            lambda t: _adhesion_at(profile, t),
-        ),
-        disturbances=_piecewise(
-            [d.start for d in events] + pulse_ends, lambda t: _disturbances_at(events, t)
-        ),
-    )
-
-
-def _adhesion_at(profile: TestProfile, t: float) -> Pair:
-    """Segment adhesion, overridden per side by the latest adhesion change started by t."""
-    starts = [segment.start for segment in profile.segments]
-    adhesion = profile.segments[max(bisect_right(starts, t) - 1, 0)].adhesion.as_pair()
-    values = list(adhesion)
-    changes = sorted(  # stable: list order breaks ties, the later event wins
-        (d for d in profile.disturbances if isinstance(d, AdhesionChange) and d.start <= t),
-        key=lambda d: d.start,
-    )
-    for change in changes:
-        values[_SIDE_INDEX[change.side]] = change.value
-    return Pair(*values)
-
-
-def _disturbances_at(events: Sequence[Any], t: float) -> DisturbanceState:
-    torque = [0.0, 0.0]
-    delay = [0.0, 0.0]
-    bias = {"speed": [0.0, 0.0], "torque": [0.0, 0.0]}
-    for event in sorted(events, key=lambda d: d.start):
-        if event.start > t:
-            break
-        side = _SIDE_INDEX[event.side]
-        if isinstance(event, TorquePulse) and t < event.end:
-            torque[side] += event.amplitude
-        elif isinstance(event, CommandDelay):
-            delay[side] = event.delay
-        elif isinstance(event, SensorBias):
-            bias[event.channel][side] = event.value
-    return DisturbanceState(
-        torque=Pair(*torque),
-        delay=Pair(*delay),
-        speed_bias=Pair(*bias["speed"]),
-        torque_bias=Pair(*bias["torque"]),
-    )
-
-
-def _segment_rows(segments: Sequence[Segment], initial_speed: float) -> tuple[_SegmentRow, ...]:
-    rows = []
-    speed = initial_speed
-    previous: _SegmentRow | None = None
-    for segment in segments:
-        end_speed = segment.end_speed(speed)
-        heading, since = _resolve_heading(segment, previous)
-        curvature = segment.curvature
-        if curvature is None and segment.steering_wheel_angle_deg is None:
-            curvature = 0.0  # neither given: straight
-        row = _SegmentRow(
-            start=segment.start,
-            start_speed=speed,
-            acceleration=(end_speed - speed) / (segment.end - segment.start),
-            steering_wheel_angle=segment.steering_wheel_angle,
-            curvature=curvature,
-            slope=segment.slope,
-            heading_mode=segment.heading_mode,
-            heading=heading,
-            heading_since=since,
-        )
-        rows.append(row)
-        previous, speed = row, end_speed
-    return tuple(rows)
-
-
-def _resolve_heading(segment: Segment, previous: _SegmentRow | None) -> tuple[float, float]:
-    """(heading in rad, time it was set) of a segment; see ``Segment`` for the rules."""
-    if segment.heading_deg is not None:
-        return math.radians(segment.heading_deg), segment.start
-    if previous is None:
-        return 0.0, segment.start
-    continues_turn = segment.heading_mode == "follow-yaw" == previous.heading_mode
-    if continues_turn:
-        return previous.heading, previous.heading_since
-    return previous.heading, segment.start
