@@ -23,37 +23,14 @@ sides costs well under a microsecond besides the call.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
 from numba import njit
 
 from core.pair import Pair, tuple_new
-
-# --- validation ---------------------------------------------------------------------------------
-
-
-def _check_fields(obj: object, positive: tuple[str, ...], non_negative: tuple[str, ...]) -> None:
-    """ValueError naming the first field that is not a finite number in its allowed range."""
-    for name in positive + non_negative:
-        value = getattr(obj, name)
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ValueError(f"{name}: must be a number, got {value!r}")
-        if not math.isfinite(value):
-            raise ValueError(f"{name}: must be finite, got {value!r}")
-        if name in positive and value <= 0:
-            raise ValueError(f"{name}: must be > 0, got {value!r}")
-        if value < 0:
-            raise ValueError(f"{name}: must be >= 0, got {value!r}")
-
-
-def _check_flags(obj: object) -> None:
-    for f in fields(obj):  # type: ignore[arg-type]
-        if f.type in ("bool", bool) and not isinstance(getattr(obj, f.name), bool):
-            raise ValueError(f"{f.name}: must be True or False, got {getattr(obj, f.name)!r}")
-
-
+from core.validation import check_fields, check_flag, finite, in_range, one_of
 
 
 def _clip(value: float, limit: float) -> float:
@@ -75,7 +52,7 @@ class BenchModel:
     max_torque: float = 40_000.0  # N·m, load motor limit at the sprocket (commands clip to ±)
 
     def __post_init__(self) -> None:
-        _check_fields(
+        check_fields(
             self,
             positive=("inertia", "friction_smoothing_speed", "max_torque"),
             non_negative=("viscous_friction", "coulomb_friction"),
@@ -123,12 +100,9 @@ class SpeedTrackingGains:
     dob_cutoff_hz: float = 1.0  # Hz, Q-filter cut-off of the disturbance observer
 
     def __post_init__(self) -> None:
-        _check_flags(self)
-        _check_fields(
-            self,
-            positive=("reach_time", "dob_cutoff_hz"),
-            non_negative=("kp", "ki"),
-        )
+        check_flag("anti_windup", self.anti_windup)
+        check_flag("dob_enabled", self.dob_enabled)
+        check_fields(self, positive=("reach_time", "dob_cutoff_hz"), non_negative=("kp", "ki"))
 
 
 @dataclass(frozen=True)
@@ -147,7 +121,7 @@ class TorqueModeGains:
     acceleration_cutoff_hz: float = 1.0
 
     def __post_init__(self) -> None:
-        _check_fields(self, positive=("acceleration_cutoff_hz",), non_negative=())
+        check_fields(self, positive=("acceleration_cutoff_hz",))
 
 
 @dataclass(frozen=True)
@@ -167,8 +141,9 @@ class CrossCouplingGains:
     anti_windup: bool = True  # stop integrating while the correction is clamped
 
     def __post_init__(self) -> None:
-        _check_flags(self)
-        _check_fields(self, positive=("max_correction",), non_negative=("kp", "ki"))
+        check_flag("enabled", self.enabled)
+        check_flag("anti_windup", self.anti_windup)
+        check_fields(self, positive=("max_correction",), non_negative=("kp", "ki"))
 
 
 ControlMode = Literal["speed", "torque"]
@@ -186,9 +161,8 @@ class LowerLayerConfig:
     cross_coupling: CrossCouplingGains = field(default_factory=CrossCouplingGains)
 
     def __post_init__(self) -> None:
-        _check_fields(self, positive=("dt",), non_negative=())
-        if self.mode not in ("speed", "torque"):
-            raise ValueError(f"mode: must be 'speed' or 'torque', got {self.mode!r}")
+        check_fields(self, positive=("dt",))
+        one_of("mode", self.mode, ("speed", "torque"))
         for name, kind in (
             ("bench", BenchModel),
             ("tracking", SpeedTrackingGains),
@@ -197,11 +171,6 @@ class LowerLayerConfig:
         ):
             if not isinstance(getattr(self, name), kind):
                 raise ValueError(f"{name}: must be a {kind.__name__}")
-
-
-def _check_dt(dt: float) -> None:
-    if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not math.isfinite(dt) or dt <= 0:
-        raise ValueError(f"dt: must be a finite number > 0, got {dt!r}")
 
 
 def _low_pass_pole(cutoff_hz: float, dt: float) -> float:
@@ -353,7 +322,7 @@ class SpeedTracker:
     __slots__ = ("_state", "_gains")
 
     def __init__(self, gains: SpeedTrackingGains, bench: BenchModel, dt: float = 0.001) -> None:
-        _check_dt(dt)
+        in_range("dt", dt, 0.0, low_open=True)
         self._gains = _tracker_gains(gains, bench, dt)
         self._state = np.zeros(_TRACKER_STATE)
 
@@ -411,7 +380,7 @@ class TorqueModeController:
                  "_started")  # fmt: skip
 
     def __init__(self, gains: TorqueModeGains, bench: BenchModel, dt: float = 0.001) -> None:
-        _check_dt(dt)
+        in_range("dt", dt, 0.0, low_open=True)
         self._bench = bench
         self._pole = _low_pass_pole(gains.acceleration_cutoff_hz, dt)
         self._dt = dt
@@ -463,7 +432,7 @@ class CrossCoupler:
     __slots__ = ("_state", "_gains")
 
     def __init__(self, gains: CrossCouplingGains, dt: float = 0.001) -> None:
-        _check_dt(dt)
+        in_range("dt", dt, 0.0, low_open=True)
         self._gains = np.array([float(gains.enabled), gains.kp, gains.ki * dt,
                                 gains.max_correction, float(gains.anti_windup)])
         self._state = np.zeros(2)
@@ -493,6 +462,7 @@ class CrossCoupler:
 # --- both sides together ------------------------------------------------------------------------
 
 
+_SIDES = ("left", "right")
 CYCLE_OUTPUTS = ("reference_l", "reference_r", "command_l", "command_r", "sync_error",
                  "correction", "disturbance_l", "disturbance_r")  # what LowerLayer.cycle returns
 
@@ -578,15 +548,12 @@ class LowerLayer:
 
     def set_road_load(self, road_load_torque: Pair, equivalent_inertia: Pair) -> None:
         """Torque mode: the road load T_l (N·m) and J_equ (kg·m²) per side for the next steps."""
-        for side in (0, 1):
-            if not math.isfinite(road_load_torque[side]):
-                raise ValueError(f"road_load_torque: must be finite, got {road_load_torque!r}")
-            if not (math.isfinite(equivalent_inertia[side]) and equivalent_inertia[side] > 0):
-                raise ValueError(
-                    f"equivalent_inertia: must be finite and > 0, got {equivalent_inertia!r}"
-                )
-        self._road_load = Pair(*road_load_torque)
-        self._equivalent_inertia = Pair(*equivalent_inertia)
+        # once per upper-layer step, not per period: the edge where the upper layer's values enter
+        self._road_load = Pair(*(finite(f"road_load_torque.{side}", value)
+                                 for side, value in zip(_SIDES, road_load_torque, strict=True)))
+        self._equivalent_inertia = Pair(*(
+            in_range(f"equivalent_inertia.{side}", value, 0.0, low_open=True)
+            for side, value in zip(_SIDES, equivalent_inertia, strict=True)))  # fmt: skip
 
     def step(self, target: Pair, measured_speed: Pair, measured_torque: Pair) -> Pair:
         """Torque commands (N·m, positive brakes) from ω*(n+1), ω(n) and T_e(n) per side."""

@@ -57,7 +57,7 @@ from dataclasses import dataclass
 
 from core.pair import Pair
 from core.params import G, VehicleParams
-from core.validation import finite
+from core.validation import finite, in_range
 
 # Loads are "equal" when they differ by at most 1 % of their sum: below that the split differs
 # from ½ by under 0.5 %, less than the normal-load model's own accuracy.
@@ -127,11 +127,8 @@ def _pair(name: str, value: Sequence[float]) -> Pair:
 
 
 def _non_negative_pair(name: str, value: Sequence[float]) -> Pair:
-    pair = _pair(name, value)
-    if pair.left < 0 or pair.right < 0:
-        side, number = ("left", pair.left) if pair.left < 0 else ("right", pair.right)
-        raise ValueError(f"{name}.{side}: must be >= 0, got {number!r}")
-    return pair
+    left, right = _pair(name, value)
+    return Pair(in_range(f"{name}.left", left, 0.0), in_range(f"{name}.right", right, 0.0))
 
 
 def _load_masses(mass: float, normal_load: Pair) -> Pair:

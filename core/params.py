@@ -31,16 +31,40 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields
 
+from core.validation import check_fields, in_range
+
 G = 9.81  # m/s², standard gravity used throughout
 
+Bounds = tuple[float, float]  # (low, high), both included
 
-def _check_positive(obj: object, *names: str) -> None:
-    for name in names:
-        value = getattr(obj, name)
-        if not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise ValueError(f"{name}: must be a finite number, got {value!r}")
-        if value <= 0:
-            raise ValueError(f"{name}: must be > 0, got {value!r}")
+# The plausible range of each vehicle field (docs/test-runs.md gives the reasons): from the
+# smallest tracked carriers to the heaviest crawlers a 200 t bench could hold.
+VEHICLE_RANGES: dict[str, Bounds] = {
+    "mass": (100.0, 200_000.0),  # kg
+    "track_gauge": (0.3, 8.0),  # m
+    "sprocket_radius": (0.05, 1.5),  # m
+    "cg_height": (0.05, 5.0),  # m
+    "contact_length": (0.2, 15.0),  # m
+    "track_width": (0.02, 2.0),  # m
+    "drag_coefficient": (0.0, 3.0),  # 1
+    "frontal_area": (0.01, 60.0),  # m²
+    "air_density": (0.5, 2.0),  # kg/m³
+    "track_mass": (0.0, 100_000.0),  # kg per track (and less than half the mass)
+    "rotating_inertia": (0.0, 1e5),  # kg·m² per side at the sprocket
+}
+# yaw_inertia against the uniform box m(L² + B²)/12 of the contact footprint
+YAW_INERTIA_FACTOR: Bounds = (0.1, 10.0)
+# Bekker and Eq. 28 constants: > 0 (k_c, k_phi, E2 also need > 0), at most ~10-20 times the
+# stiffest soil of Wong's table (shared/data/bekker-soils.csv)
+SOIL_RANGES: dict[str, Bounds] = {
+    "k_c": (0.0, 1e6),  # N/m^(n+1), > 0
+    "k_phi": (0.0, 1e8),  # N/m^(n+2), > 0
+    "n": (0.05, 2.0),  # 1
+    "E1": (0.0, 1.5),  # peak friction coefficient, > 0
+    "E2": (0.0, 1000.0),  # 1, > 0
+}
+SOIL_POSITIVE = ("k_c", "k_phi", "E1", "E2")
+MAX_NAME_LENGTH = 200  # characters of a name (soil, profile, ...)
 
 
 @dataclass(frozen=True)
@@ -64,22 +88,10 @@ class VehicleParams:
         if self.yaw_inertia is None:
             box = self.mass * (self.contact_length**2 + self.track_gauge**2) / 12.0
             object.__setattr__(self, "yaw_inertia", box)
-        _check_positive(
-            self,
-            "mass",
-            "track_gauge",
-            "sprocket_radius",
-            "cg_height",
-            "contact_length",
-            "track_width",
-            "yaw_inertia",
-            "frontal_area",
-            "air_density",
-        )
-        for name in ("drag_coefficient", "track_mass", "rotating_inertia"):
-            value = getattr(self, name)
-            if not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
-                raise ValueError(f"{name}: must be a finite number >= 0, got {value!r}")
+        check_fields(self, ranges=VEHICLE_RANGES)
+        box = self.mass * (self.contact_length**2 + self.track_gauge**2) / 12.0
+        low, high = YAW_INERTIA_FACTOR
+        in_range("yaw_inertia", self.yaw_inertia, low * box, high * box, unit="kg·m²")
         if self.track_width >= self.track_gauge:
             raise ValueError(
                 f"track_width: must be smaller than track_gauge ({self.track_gauge} m) "
@@ -121,9 +133,9 @@ class SoilParams:
     name: str = ""
 
     def __post_init__(self) -> None:
-        _check_positive(self, "k_c", "k_phi", "n", "E1", "E2")
-        if self.E1 > 1.5:
-            raise ValueError(f"E1: peak friction coefficient must be <= 1.5, got {self.E1}")
+        check_fields(self, positive=SOIL_POSITIVE, ranges=SOIL_RANGES)
+        if not isinstance(self.name, str) or len(self.name) > MAX_NAME_LENGTH:
+            raise ValueError(f"name: must be a text of at most {MAX_NAME_LENGTH} characters")
 
     @property
     def max_slope(self) -> float:

@@ -34,6 +34,7 @@ from core.terramechanics import (
     loaded_range,
     pressure_at,
 )
+from core.validation import finite, in_range, one_of
 
 MAX_SLOPE = math.radians(45.0)
 FRICTION_LAWS = ("element", "track")
@@ -88,11 +89,11 @@ def normal_loads(
     With signed curvature: F_l,r = m·g·cos(gamma)/2 ∓ (h_c/B)·(m·v²·kappa·cos(beta)
     − m·g·sin(gamma)·sin(theta)). A left turn (kappa > 0) loads the right (outer) track.
     """
-    _check_finite(
-        slope=slope, heading=heading, speed=speed, curvature=curvature, side_slip=side_slip
-    )
-    values = (vehicle.mass, vehicle.cg_height, vehicle.track_gauge, slope, heading, speed)
-    left, right = _normal_loads(*(float(x) for x in (*values, curvature, side_slip)))
+    state = (slope, heading, speed, curvature, side_slip)
+    names = ("slope", "heading", "speed", "curvature", "side_slip")
+    checked = [finite(name, value) for name, value in zip(names, state, strict=True)]
+    geometry = (vehicle.mass, vehicle.cg_height, vehicle.track_gauge)
+    left, right = _normal_loads(*geometry, *checked)
     return Pair(left, right)
 
 
@@ -252,34 +253,37 @@ class _Evaluation(NamedTuple):
     tipping: bool  # a track, or one end of the tracks, lifts off the ground
 
 
-def _check_finite(**values: float) -> None:
-    for name, value in values.items():
-        if not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise ValueError(f"{name}: must be a finite number, got {value!r}")
-
-
-def _validate(vehicle, soil, slope, heading, speed, curvature, friction) -> None:
+def check_model(vehicle: VehicleParams, soil: SoilParams, friction: str = "element") -> None:
+    """ValueError unless the solver can use these: a VehicleParams, a SoilParams and one of
+    FRICTION_LAWS (the upper layer checks them once, at its construction)."""
     if not isinstance(vehicle, VehicleParams):
         raise ValueError(f"vehicle: must be a VehicleParams, got {type(vehicle).__name__}")
     if not isinstance(soil, SoilParams):
         raise ValueError(f"soil: must be a SoilParams, got {type(soil).__name__}")
-    _check_finite(slope=slope, heading=heading, speed=speed, curvature=curvature)
-    if speed <= 0:
-        raise ValueError(f"speed: must be > 0 m/s (forward driving), got {speed}")
-    limit = min(MAX_SLOPE, soil.max_slope)
-    if not 0 <= slope <= limit:
+    one_of("friction", friction, FRICTION_LAWS)
+
+
+def max_slope(soil: SoilParams) -> float:
+    """Steepest slope (rad) the solver takes: 45° or what the soil's peak friction E1 holds."""
+    return min(MAX_SLOPE, soil.max_slope)
+
+
+def _validate(vehicle, soil, slope, heading, speed, curvature, friction) -> None:
+    check_model(vehicle, soil, friction)
+    finite("heading", heading)
+    in_range("speed", speed, 0.0, low_open=True, unit="m/s (forward driving)")
+    limit = max_slope(soil)
+    if not 0 <= finite("slope", slope) <= limit:
         raise ValueError(
             f"slope: must be within [0, {math.degrees(limit):.1f}°] (45° or the steepest slope "
             f"the soil's peak friction E1 = {soil.E1} can hold), got {math.degrees(slope):.2f}°"
         )
     max_curvature = 2.0 / vehicle.track_gauge
-    if abs(curvature) >= max_curvature:
+    if abs(finite("curvature", curvature)) >= max_curvature:
         raise ValueError(
             f"curvature: |curvature| must be < 2/track_gauge = {max_curvature:.4f} 1/m (a radius "
             f"outside the vehicle's half-gauge), got {curvature}"
         )
-    if friction not in FRICTION_LAWS:
-        raise ValueError(f"friction: must be one of {FRICTION_LAWS}, got {friction!r}")
 
 
 # Fused multiply-adds and reciprocals (not the NaN/inf shortcuts of full fastmath): ~20 % faster,
@@ -592,9 +596,24 @@ def solve_steady_turn(
     Returns ``converged=False`` with the reason when no physical steady state is found.
     """
     _validate(vehicle, soil, slope, heading, speed, curvature, friction)
-    p = _problem(
-        vehicle, soil, float(slope), float(heading), float(speed), float(curvature), friction
-    )
+    state = (float(slope), float(heading), float(speed), float(curvature))
+    return solve_checked(vehicle, soil, *state, initial, friction)
+
+
+def solve_checked(
+    vehicle: VehicleParams,
+    soil: SoilParams,
+    slope: float,
+    heading: float,
+    speed: float,
+    curvature: float,
+    initial: SteadyTurn | tuple[float, float, float] | None = None,
+    friction: str = "element",
+) -> SteadyTurn:
+    """``solve_steady_turn`` without its input checks, for a caller that made them once (the
+    upper layer: ``check_model`` at construction, the terrain and the state every step). Floats
+    only; inputs outside ``solve_steady_turn``'s ranges give garbage or no convergence."""
+    p = _problem(vehicle, soil, slope, heading, speed, curvature, friction)
     if initial is not None:
         start = np.array(initial.unknowns if isinstance(initial, SteadyTurn) else initial, float)
         if start.shape != (3,) or not math.isfinite(_max_abs(start)):

@@ -6,12 +6,11 @@ numba (``cache=True``: compiled once per machine, then loaded from ``__pycache__
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from numba import njit
 
 from core.params import SoilParams
+from core.validation import in_range
 
 ArrayLike = float | np.ndarray
 
@@ -24,13 +23,10 @@ def compaction_resistance(
     Wong's form R_c = (W/l)^((n+1)/n) / ((n+1)(k_c + b·k_phi)^(1/n)) for a uniformly
     loaded track of length l and width b (the print divides W by b·l, which is not a force).
     """
-    for name, value in (("contact_length", contact_length), ("track_width", track_width)):
-        if not math.isfinite(value) or value <= 0:
-            raise ValueError(f"{name}: must be a finite number > 0, got {value!r}")
-    if not math.isfinite(normal_load) or normal_load < 0:
-        raise ValueError(f"normal_load: must be a finite number >= 0, got {normal_load!r}")
-    values = (normal_load, contact_length, track_width, soil.k_c, soil.k_phi, soil.n)
-    return compaction_resistance_at(*(float(x) for x in values))
+    load = in_range("normal_load", normal_load, 0.0)
+    length = in_range("contact_length", contact_length, 0.0, low_open=True)
+    width = in_range("track_width", track_width, 0.0, low_open=True)
+    return compaction_resistance_at(load, length, width, soil.k_c, soil.k_phi, soil.n)
 
 
 @njit(cache=True)

@@ -21,8 +21,9 @@ from core.inertia import InertiaSplit, split_inertia
 from core.inertia import _split as _split_inertia  # no input checks: see UpperLayer._split
 from core.pair import Pair
 from core.params import G, SoilParams, VehicleParams
-from core.road_load import SteadyTurn, solve_steady_turn
+from core.road_load import SteadyTurn, check_model, max_slope, solve_checked
 from core.steering_input import DEFAULT_STEERING_MAP, SteeringMap, curvature
+from core.validation import check_flag, in_range
 
 # Below this speed the steady-turn model (a slip model, singular at standstill) is evaluated at
 # this speed instead: road load varies little with speed at crawling pace.
@@ -57,11 +58,12 @@ class UpperConfig:
     load_distribution: bool = True  # False: half the vehicle per side, no slip (§5.2 "without")
 
     def __post_init__(self) -> None:
-        if not math.isfinite(self.dt) or self.dt <= 0:
-            raise ValueError(f"dt: must be a finite number > 0 s, got {self.dt!r}")
+        # everything the steps rely on, checked once here (the solver's own checks are skipped)
+        check_model(self.vehicle, self.soil)
+        in_range("dt", self.dt, 0.0, low_open=True, unit="s")
         for side, value in zip(("left", "right"), self.bench_inertia, strict=True):
-            if not math.isfinite(value) or value < 0:
-                raise ValueError(f"bench_inertia.{side}: must be finite and >= 0, got {value!r}")
+            in_range(f"bench_inertia.{side}", value, 0.0)
+        check_flag("load_distribution", self.load_distribution)
 
 
 @dataclass(frozen=True)
@@ -104,11 +106,15 @@ class UpperLayer:
         self._heading_turned = 0.0  # how far the heading has followed the yaw
         self._turn: SteadyTurn | None = None
         self._last: UpperOutput | None = None
+        self._max_slope = max_slope(config.soil)
+        self._max_curvature = 0.95 * 2 / config.vehicle.track_gauge  # inside the half-gauge
 
     def step(self, sample: BenchSample, terrain: Terrain) -> UpperOutput:
         """Next target speeds from a bench sample. Never raises inside the loop; flags instead."""
         problem = _sample_problem(sample, self.config.steering)
-        if problem:
+        # the solver's range checks on the terrain, inline (NaN fails both comparisons)
+        if problem or not (0.0 <= terrain.slope <= self._max_slope and -math.inf < terrain.heading
+                           < math.inf):  # fmt: skip
             return self._hold(sample.time, FLAG_BAD_SAMPLE)
         try:
             return self._advance(sample, terrain)
@@ -145,18 +151,15 @@ class UpperLayer:
         )
         yaw_rate = cfg.steering.yaw_rate(sample.steering_angle)  # Eq. 49
         kappa = curvature(speed, yaw_rate)  # Eq. 50
-        kappa = max(min(kappa, 0.95 * 2 / vehicle.track_gauge), -0.95 * 2 / vehicle.track_gauge)
+        kappa = max(min(kappa, self._max_curvature), -self._max_curvature)
         heading = terrain.heading + (self._heading_turned if terrain.follow_yaw else 0.0)
+        if not -math.inf < speed + kappa + heading < math.inf:
+            return self._hold(sample.time, FLAG_BAD_SAMPLE)
 
         flags: tuple[str, ...] = ()
-        turn = solve_steady_turn(
-            vehicle,
-            cfg.soil,
-            slope=terrain.slope,
-            heading=heading,
-            speed=max(speed, MIN_MODEL_SPEED),
-            curvature=kappa,
-            initial=self._turn,
+        model_speed = max(speed, MIN_MODEL_SPEED)
+        turn = solve_checked(
+            vehicle, cfg.soil, float(terrain.slope), heading, model_speed, kappa, self._turn
         )
         if turn.converged:
             self._turn = turn

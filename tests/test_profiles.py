@@ -352,10 +352,10 @@ def test_speed_target_must_be_given_and_stay_non_negative() -> None:
 
 
 def test_vehicle_params_errors_surface_at_the_field_path() -> None:
-    vehicle = VEHICLE_30T.model_dump() | {"track_width": 3.5}
+    vehicle = VEHICLE_30T.model_dump() | {"track_gauge": 1.5, "track_width": 1.8}
     errors = errors_of(base(vehicle=vehicle))
     assert list(errors) == ["vehicle.track_width"]
-    assert "track_gauge (3.2 m)" in errors["vehicle.track_width"]
+    assert "track_gauge (1.5 m)" in errors["vehicle.track_width"]
 
 
 def test_three_independent_mistakes_report_three_errors() -> None:
