@@ -103,12 +103,12 @@ def test_the_same_seed_gives_the_same_trace_and_another_seed_another() -> None:
 
 
 def saturating_pulse() -> TestProfile:
-    """A pulse that pushes the shaft forward harder than the load motor can hold."""
+    """A pulse that pushes the shaft forward harder than the controller's 4 kN·m clip (below)
+    can hold; a profile's pulse stays within its own control.max_torque."""
     return PULSE.replace(
         duration=12.0,
         segments=[{"start": 0.0, "end": 12.0, "speed": 5.0}],
         initial_speed=5.0,
-        control=PULSE.control.replace(max_torque=4_000.0),
         disturbances=[{"type": "torque-pulse", "side": "left", "amplitude": -6_000.0,
                        "start": 8.0, "duration": 1.0}],
     )
@@ -117,8 +117,10 @@ def saturating_pulse() -> TestProfile:
 def test_anti_windup_holds_under_torque_saturation() -> None:
     profile = saturating_pulse()
     config = lower_layer_config(profile)
-    wound = replace(config, tracking=replace(config.tracking, anti_windup=False))
-    results = {"held": run(profile).trace, "wound": run(profile, lower_config=wound).trace}
+    held = replace(config, bench=replace(config.bench, max_torque=4_000.0))
+    wound = replace(held, tracking=replace(config.tracking, anti_windup=False))
+    results = {"held": run(profile, lower_config=held).trace,
+               "wound": run(profile, lower_config=wound).trace}
     after = window(results["held"], 9.5, 10.5)  # from 0.5 s after the pulse
     undershoot = {}
     for name, trace in results.items():

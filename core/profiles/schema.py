@@ -35,7 +35,18 @@ from pydantic import (
 from pydantic_core import PydanticCustomError
 
 from core.pair import Pair
-from core.params import PAPER_SOIL, PAPER_VEHICLE, SoilParams, VehicleParams
+from core.params import (
+    MAX_NAME_LENGTH,
+    PAPER_SOIL,
+    PAPER_VEHICLE,
+    SOIL_POSITIVE,
+    SOIL_RANGES,
+    VEHICLE_RANGES,
+    Bounds,
+    G,
+    SoilParams,
+    VehicleParams,
+)
 from core.profiles.schedule import (
     DisturbanceState,
     HeadingMode,
@@ -50,6 +61,18 @@ MAX_DELAY_SAMPLES = 1000  # length of the lower layer's command delay buffer, in
 MAX_SLOPE_DEG = 45.0
 MAX_ADHESION = 1.5  # same ceiling as SoilParams.E1: higher is a typo, not a ground
 DEFAULT_ADHESION = 0.8  # firm dry ground (on the paper's soil, E1 = 0.44 binds first)
+# The plausibility envelope of a profile (the reasons: docs/test-runs.md, "Plausible ranges")
+MAX_SPEED = 25.0  # m/s (90 km/h): beyond any tracked vehicle
+MAX_ACCELERATION = MAX_ADHESION * G  # m/s²: more than the best grip can give
+MAX_DURATION = 86_400.0  # s: one day
+UPPER_RATE_HZ: Bounds = (10.0, 1000.0)
+LOWER_RATE_HZ: Bounds = (100.0, 10_000.0)
+MAX_MOTOR_TORQUE = 100_000.0  # N·m at the sprocket: the largest load motor of a bench
+MAX_HEADING_DEG = 360.0
+MAX_STEERING_WHEEL_DEG = 1080.0  # three turns each way
+MAX_YAW_RATE = 5.0  # rad/s: a pivot turn of a small vehicle
+MAX_DESCRIPTION_LENGTH = 10_000  # characters
+MAX_CURVATURE = 2.0 / VEHICLE_RANGES["track_gauge"][0]  # 1/m: 2/B of the narrowest vehicle
 
 Side = Literal["left", "right"]
 LineError = dict[str, Any]
@@ -95,6 +118,32 @@ class _Frozen(BaseModel):
 Positive = Annotated[float, Field(gt=0)]
 NonNegative = Annotated[float, Field(ge=0)]
 AdhesionValue = Annotated[float, Field(ge=0, le=MAX_ADHESION)]
+Time = Annotated[float, Field(ge=0, le=MAX_DURATION)]  # s, a point in the test
+Span = Annotated[float, Field(gt=0, le=MAX_DURATION)]  # s, a duration or an end
+Speed = Annotated[float, Field(ge=0, le=MAX_SPEED)]  # m/s
+Name = Annotated[str, Field(min_length=1, max_length=MAX_NAME_LENGTH)]
+
+
+def _within(bounds: Bounds, *, positive: bool = False) -> Any:
+    """A pydantic Field for (low, high), low excluded when ``positive`` (low is then 0)."""
+    low, high = bounds
+    return Field(gt=low, le=high) if positive else Field(ge=low, le=high)
+
+
+def _vehicle(name: str) -> Any:
+    return _within(VEHICLE_RANGES[name])
+
+
+def _soil(name: str) -> Any:
+    return _within(SOIL_RANGES[name], positive=name in SOIL_POSITIVE)
+
+
+def _up_to(high: float, *, positive: bool = False) -> Any:
+    return _within((0.0, high), positive=positive)
+
+
+def _symmetric(limit: float) -> Any:
+    return Field(ge=-limit, le=limit)
 
 # ---------------------------------------------------------------------------------------------
 # vehicle, soil, steering map
@@ -107,18 +156,19 @@ class VehicleSpec(_Frozen):
     user's vehicle with the paper's would make a plausible-looking but wrong test.
     """
 
-    mass: Positive
-    track_gauge: Positive
-    sprocket_radius: Positive
-    cg_height: Positive
-    contact_length: Positive
-    track_width: Positive
-    yaw_inertia: Positive | None = None  # None → m(L² + B²)/12
-    drag_coefficient: NonNegative = 1.0
-    frontal_area: Positive = 8.0
-    air_density: Positive = 1.225
-    track_mass: NonNegative = 2000.0
-    rotating_inertia: NonNegative = 60.0
+    mass: Annotated[float, _vehicle("mass")]
+    track_gauge: Annotated[float, _vehicle("track_gauge")]
+    sprocket_radius: Annotated[float, _vehicle("sprocket_radius")]
+    cg_height: Annotated[float, _vehicle("cg_height")]
+    contact_length: Annotated[float, _vehicle("contact_length")]
+    track_width: Annotated[float, _vehicle("track_width")]
+    # None → m(L² + B²)/12; else within YAW_INERTIA_FACTOR of that (VehicleParams checks)
+    yaw_inertia: Positive | None = None
+    drag_coefficient: Annotated[float, _vehicle("drag_coefficient")] = 1.0
+    frontal_area: Annotated[float, _vehicle("frontal_area")] = 8.0
+    air_density: Annotated[float, _vehicle("air_density")] = 1.225
+    track_mass: Annotated[float, _vehicle("track_mass")] = 2000.0
+    rotating_inertia: Annotated[float, _vehicle("rotating_inertia")] = 60.0
 
     _params: VehicleParams = PrivateAttr()
 
@@ -150,12 +200,12 @@ def _paper_vehicle() -> VehicleSpec:
 class SoilSpec(_Frozen):
     """Bekker parameters (k_c N/m^(n+1), k_phi N/m^(n+2), n) and Eq. 28's E1, E2."""
 
-    k_c: Positive
-    k_phi: Positive
-    n: Positive
-    E1: Annotated[float, Field(gt=0, le=1.5)]
-    E2: Positive
-    name: str = ""
+    k_c: Annotated[float, _soil("k_c")]
+    k_phi: Annotated[float, _soil("k_phi")]
+    n: Annotated[float, _soil("n")]
+    E1: Annotated[float, _soil("E1")]
+    E2: Annotated[float, _soil("E2")]
+    name: Annotated[str, Field(max_length=MAX_NAME_LENGTH)] = ""
 
     _params: SoilParams = PrivateAttr()
 
@@ -176,8 +226,8 @@ class SteeringConfig(_Frozen):
     3° free play, ±120° end stop, 0.5 rad/s at full lock (as ``core.steering_input``)."""
 
     free_travel_deg: NonNegative = 3.0
-    max_angle_deg: Annotated[float, Field(gt=0, le=1080)] = 120.0
-    max_yaw_rate: Positive = 0.5  # rad/s
+    max_angle_deg: Annotated[float, _up_to(MAX_STEERING_WHEEL_DEG, positive=True)] = 120.0
+    max_yaw_rate: Annotated[float, _up_to(MAX_YAW_RATE, positive=True)] = 0.5  # rad/s
 
     @model_validator(mode="after")
     def _check_order(self) -> Self:
@@ -210,17 +260,17 @@ class ControlConfig(_Frozen):
     motor's limit per side at the sprocket (N·m)."""
 
     cross_coupling: bool = True
-    ccc_kp: NonNegative = 2.2  # Eq. 51: C_cross(s) = (2.2 s + 15)/s
-    ccc_ki: NonNegative = 15.0  # Eq. 51
+    ccc_kp: Annotated[float, _up_to(100.0)] = 2.2  # Eq. 51: C_cross(s) = (2.2 s + 15)/s
+    ccc_ki: Annotated[float, _up_to(1000.0)] = 15.0  # Eq. 51, 1/s
     mode: Literal["speed", "torque"] = "speed"
-    upper_rate_hz: Positive = 100.0
-    lower_rate_hz: Positive = 1000.0
-    tracking_reach_time: Positive = 0.025
-    tracking_kp: NonNegative = 0.0
-    tracking_ki: NonNegative = 500.0
-    dob_cutoff_hz: Positive = 1.0
-    bench_inertia: Positive = 40.0
-    max_torque: Positive = 30000.0
+    upper_rate_hz: Annotated[float, _within(UPPER_RATE_HZ)] = 100.0
+    lower_rate_hz: Annotated[float, _within(LOWER_RATE_HZ)] = 1000.0
+    tracking_reach_time: Annotated[float, _within((0.001, 10.0))] = 0.025
+    tracking_kp: Annotated[float, _up_to(1e6)] = 0.0
+    tracking_ki: Annotated[float, _up_to(1e7)] = 500.0
+    dob_cutoff_hz: Annotated[float, _up_to(1000.0, positive=True)] = 1.0
+    bench_inertia: Annotated[float, _within((0.1, 10_000.0))] = 40.0
+    max_torque: Annotated[float, _up_to(MAX_MOTOR_TORQUE, positive=True)] = 30000.0
 
     @model_validator(mode="after")
     def _check_rates(self) -> Self:
@@ -258,7 +308,9 @@ class ControlConfig(_Frozen):
         return MAX_DELAY_SAMPLES / self.lower_rate_hz
 
 
-PositiveOrOff = Positive | None
+SyncErrorLimit = Annotated[float, _up_to(100.0, positive=True)] | None  # rad/s
+PercentLimit = Annotated[float, _up_to(100.0, positive=True)] | None
+TimeLimitMs = Annotated[float, _up_to(60_000.0, positive=True)] | None
 
 
 class Limits(_Frozen):
@@ -266,15 +318,15 @@ class Limits(_Frozen):
     Figure 14C (max response 68 ms → 100 ms allowed), and 0.5 rad/s sync error (Figure 10B
     peaks at 0.24 rad/s with cross-coupling and at 1.20 rad/s without)."""
 
-    max_sync_error: PositiveOrOff = 0.5  # rad/s, max |(ω_l − ω_l*) − (ω_r − ω_r*)|
-    max_speed_error_pct: PositiveOrOff = 2.5  # per side, over the stable phase
-    max_torque_error_pct: PositiveOrOff = 2.5  # per side, over the stable phase
-    max_response_time_ms: PositiveOrOff = 100.0
+    max_sync_error: SyncErrorLimit = 0.5  # rad/s, max |(ω_l − ω_l*) − (ω_r − ω_r*)|
+    max_speed_error_pct: PercentLimit = 2.5  # per side, over the stable phase
+    max_torque_error_pct: PercentLimit = 2.5  # per side, over the stable phase
+    max_response_time_ms: TimeLimitMs = 100.0
 
 
 class TimeWindow(_Frozen):
-    start: NonNegative
-    end: Positive
+    start: Time
+    end: Span
 
     @model_validator(mode="after")
     def _check_order(self) -> Self:
@@ -313,15 +365,16 @@ class Segment(_Frozen):
     then continues the same turn.
     """
 
-    start: NonNegative
-    end: Positive
-    speed: NonNegative | None = None
-    acceleration: float | None = None
-    steering_wheel_angle_deg: float | None = None
-    curvature: float | None = None
+    start: Time
+    end: Span
+    speed: Speed | None = None
+    acceleration: Annotated[float, _symmetric(MAX_ACCELERATION)] | None = None
+    steering_wheel_angle_deg: Annotated[float, _symmetric(MAX_STEERING_WHEEL_DEG)] | None = None
+    # below 2/B of the profile's vehicle too (TestProfile checks)
+    curvature: Annotated[float, _symmetric(MAX_CURVATURE)] | None = None
     slope_deg: Annotated[float, Field(ge=0, le=MAX_SLOPE_DEG)] = 0.0
     heading_mode: HeadingMode = "fixed"
-    heading_deg: float | None = None
+    heading_deg: Annotated[float, _symmetric(MAX_HEADING_DEG)] | None = None
     adhesion: Adhesion = Field(default_factory=Adhesion)
 
     @model_validator(mode="after")
@@ -372,9 +425,9 @@ class TorquePulse(_Frozen):
 
     type: Literal["torque-pulse"] = "torque-pulse"
     side: Side
-    amplitude: float
-    start: NonNegative
-    duration: Positive
+    amplitude: Annotated[float, _symmetric(MAX_MOTOR_TORQUE)]  # and within control.max_torque
+    start: Time
+    duration: Span
 
     @property
     def end(self) -> float:
@@ -387,8 +440,8 @@ class CommandDelay(_Frozen):
 
     type: Literal["delay"] = "delay"
     side: Side
-    delay: NonNegative
-    start: NonNegative
+    delay: Annotated[float, _up_to(MAX_DELAY_SAMPLES / LOWER_RATE_HZ[0])]  # and control.max_delay
+    start: Time
 
 
 class SensorBias(_Frozen):
@@ -398,8 +451,9 @@ class SensorBias(_Frozen):
     type: Literal["sensor-bias"] = "sensor-bias"
     side: Side
     channel: Literal["speed", "torque"]
-    value: float
-    start: NonNegative
+    # and within the fastest sprocket speed (speed) or control.max_torque (torque)
+    value: Annotated[float, _symmetric(MAX_MOTOR_TORQUE)]
+    start: Time
 
 
 class AdhesionChange(_Frozen):
@@ -409,7 +463,7 @@ class AdhesionChange(_Frozen):
     type: Literal["adhesion-change"] = "adhesion-change"
     side: Side
     value: AdhesionValue
-    start: NonNegative
+    start: Time
 
 
 Disturbance = Annotated[
@@ -429,19 +483,19 @@ class TestProfile(_Frozen):
 
     __test__: ClassVar[bool] = False  # not a pytest test class
 
-    name: Annotated[str, Field(min_length=1)]
-    description: str = ""
-    duration: Positive  # s
+    name: Name
+    description: Annotated[str, Field(max_length=MAX_DESCRIPTION_LENGTH)] = ""
+    duration: Span  # s
     vehicle: VehicleSpec = Field(default_factory=_paper_vehicle)
     soil: SoilSpec = Field(default_factory=lambda: SoilSpec(**vars(PAPER_SOIL)))
     steering: SteeringConfig = Field(default_factory=SteeringConfig)
     control: ControlConfig = Field(default_factory=ControlConfig)
-    initial_speed: NonNegative = 0.0  # m/s at t = 0
+    initial_speed: Speed = 0.0  # m/s at t = 0
     segments: Annotated[tuple[Segment, ...], Field(min_length=1)]
     disturbances: tuple[Disturbance, ...] = ()
     limits: Limits = Field(default_factory=Limits)
     stable_phase: TimeWindow | None = None  # None → the last segment
-    seed: Annotated[int, Field(ge=0)] = 0  # sensor noise
+    seed: Annotated[int, Field(ge=0, le=2**63 - 1)] = 0  # sensor noise (fits a 64-bit integer)
 
     # -- validation ---------------------------------------------------------------------------
 
@@ -462,6 +516,7 @@ class TestProfile(_Frozen):
         errors += _ground_and_steering_errors(
             valid, info.data.get("soil"), info.data.get("steering")
         )
+        errors += _curvature_errors(valid, info.data.get("vehicle"))
         errors += _heading_errors(valid)
         if errors:
             _raise(errors)
@@ -478,6 +533,7 @@ class TestProfile(_Frozen):
             errors += _relayed(exc)
             valid = _valid_items(_DISTURBANCE, value)
         errors += _disturbance_errors(valid, info.data.get("duration"), info.data.get("control"))
+        errors += _magnitude_errors(valid, info.data.get("vehicle"), info.data.get("control"))
         if errors:
             _raise(errors)
         return disturbances
@@ -568,8 +624,8 @@ def _timing_errors(valid: Indexed, count: int, duration: float | None) -> list[L
 
 
 def _speed_errors(valid: Indexed, initial_speed: float | None) -> list[LineError]:
-    """An acceleration must not drive the target speed below 0 (checked while the chain of
-    speeds from t = 0 is known, i.e. up to the first invalid segment)."""
+    """An acceleration must not drive the target speed below 0 or above MAX_SPEED (checked
+    while the chain of speeds from t = 0 is known, i.e. up to the first invalid segment)."""
     if initial_speed is None:
         return []
     errors = []
@@ -578,11 +634,30 @@ def _speed_errors(valid: Indexed, initial_speed: float | None) -> list[LineError
         if index != expected:
             break
         speed = segment.end_speed(speed)
-        if speed < 0:
-            message = f"takes the target speed to {speed:g} m/s at {segment.end} s; must be >= 0"
+        if not 0 <= speed <= MAX_SPEED:
+            message = (
+                f"takes the target speed to {speed:g} m/s at {segment.end} s; must be within "
+                f"[0, {MAX_SPEED:g}] m/s"
+            )
             errors.append(_line_error((index, "acceleration"), message, segment.acceleration))
-            speed = 0.0
+            speed = min(max(speed, 0.0), MAX_SPEED)
     return errors
+
+
+def _curvature_errors(valid: Indexed, vehicle: VehicleSpec | None) -> list[LineError]:
+    """|curvature| < 2/B: a turn radius inside the half-gauge has no steady state (Eq. 17)."""
+    if vehicle is None:
+        return []
+    limit = 2.0 / vehicle.track_gauge
+    message = (
+        f"|curvature| must be < 2/track_gauge = {limit:.4g} 1/m (a turn radius outside the "
+        f"vehicle's half-gauge, {vehicle.track_gauge / 2:g} m)"
+    )
+    return [
+        _line_error((index, "curvature"), message, segment.curvature)
+        for index, segment in valid
+        if segment.curvature is not None and abs(segment.curvature) >= limit
+    ]
 
 
 def _ground_and_steering_errors(
@@ -637,4 +712,30 @@ def _disturbance_errors(
                     f"{MAX_DELAY_SAMPLES} samples at {control.lower_rate_hz:g} Hz"
                 )
                 errors.append(_line_error((index, "delay"), message, event.delay))
+    return errors
+
+
+def _magnitude_errors(
+    valid: Indexed, vehicle: VehicleSpec | None, control: ControlConfig | None
+) -> list[LineError]:
+    """Torques within the load motor's rating (control.max_torque); a speed-sensor bias within
+    the fastest sprocket speed a profile can ask for (MAX_SPEED / sprocket_radius)."""
+    errors = []
+    for index, event in valid:
+        if isinstance(event, TorquePulse) or getattr(event, "channel", None) == "torque":
+            if control is None:
+                continue
+            field = "amplitude" if isinstance(event, TorquePulse) else "value"
+            value = getattr(event, field)
+            if abs(value) > control.max_torque:
+                message = f"must be within ±control.max_torque = ±{control.max_torque:g} N·m"
+                errors.append(_line_error((index, field), message, value))
+        elif isinstance(event, SensorBias) and vehicle is not None:
+            limit = MAX_SPEED / vehicle.sprocket_radius
+            if abs(event.value) > limit:
+                message = (
+                    f"must be within ±{limit:.4g} rad/s (MAX_SPEED {MAX_SPEED:g} m/s at the "
+                    f"sprocket radius {vehicle.sprocket_radius:g} m)"
+                )
+                errors.append(_line_error((index, "value"), message, event.value))
     return errors
