@@ -380,7 +380,7 @@ def test_vehicle_and_soil_library(api: Api) -> None:
     made = api.ok("POST", "/api/vehicles", "operator",
                   json={"name": "38 t", "params": vehicle})
     assert made["params"] == vehicle
-    api.refused("POST", "/api/vehicles", 422, "greater than 0",
+    api.refused("POST", "/api/vehicles", 422, "greater than or equal to 100",
                 loc=("body", "params", "mass"), role="operator",
                 json={"name": "bad", "params": {**vehicle, "mass": -5}})
     api.refused("POST", "/api/vehicles", 422, "already exists", role="operator",
@@ -528,7 +528,7 @@ def test_point_profiles_are_validated() -> None:
                                       "segments.1.speed": 3.0}])
     assert profiles[0].control.cross_coupling is False
     assert profiles[0].segments[1].speed == 3.0
-    with pytest.raises(SweepError, match=r"point 1 \(vehicle.mass=-1\).*greater than 0"):
+    with pytest.raises(SweepError, match=r"point 1 \(vehicle.mass=-1\).*greater than or equal"):
         point_profiles(base, [{"vehicle.mass": 30000.0}, {"vehicle.mass": -1}])
 
 
