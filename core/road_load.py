@@ -263,6 +263,13 @@ def check_model(vehicle: VehicleParams, soil: SoilParams, friction: str = "eleme
     one_of("friction", friction, FRICTION_LAWS)
 
 
+def max_model_curvature(vehicle: VehicleParams) -> float:
+    """Largest |curvature| (1/m) a driven model asks the solver for: 95 % of the 2/B it accepts
+    (a turn radius inside the half-gauge has no steady state), so a steering demand beyond it
+    (full lock at a crawl) drives the tightest turn instead of failing."""
+    return 0.95 * 2.0 / vehicle.track_gauge
+
+
 def max_slope(soil: SoilParams) -> float:
     """Steepest slope (rad) the solver takes: 45° or what the soil's peak friction E1 holds."""
     return min(MAX_SLOPE, soil.max_slope)

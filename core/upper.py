@@ -21,7 +21,13 @@ from core.inertia import InertiaSplit, split_inertia
 from core.inertia import _split as _split_inertia  # no input checks: see UpperLayer._split
 from core.pair import Pair
 from core.params import G, SoilParams, VehicleParams
-from core.road_load import SteadyTurn, check_model, max_slope, solve_checked
+from core.road_load import (
+    SteadyTurn,
+    check_model,
+    max_model_curvature,
+    max_slope,
+    solve_checked,
+)
 from core.steering_input import DEFAULT_STEERING_MAP, SteeringMap, curvature
 from core.validation import check_flag, in_range
 
@@ -107,7 +113,7 @@ class UpperLayer:
         self._turn: SteadyTurn | None = None
         self._last: UpperOutput | None = None
         self._max_slope = max_slope(config.soil)
-        self._max_curvature = 0.95 * 2 / config.vehicle.track_gauge  # inside the half-gauge
+        self._max_curvature = max_model_curvature(config.vehicle)
 
     def step(self, sample: BenchSample, terrain: Terrain) -> UpperOutput:
         """Next target speeds from a bench sample. Never raises inside the loop; flags instead."""

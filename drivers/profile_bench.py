@@ -13,7 +13,7 @@ from dataclasses import replace
 from core.bench_interface import Clock
 from core.pair import Pair
 from core.profiles import ProfileState, SensorBias, TestProfile, TorquePulse
-from core.road_load import SteadyTurn, solve_steady_turn
+from core.road_load import SteadyTurn, max_model_curvature, solve_steady_turn
 from core.upper import MIN_MODEL_SPEED
 from drivers import emulated
 from drivers.emulated import EmulatedBench, EmulatorParams
@@ -80,6 +80,8 @@ class ProfileDriver:
             curvature = state.curvature
         else:
             curvature = self._steering.yaw_rate(state.steering_wheel_angle or 0.0) / speed
+            limit = max_model_curvature(self._vehicle)  # full lock at a crawl: the tightest turn
+            curvature = max(min(curvature, limit), -limit)
         self._yaw += curvature * state.speed * (t - self._last_t)
         self._last_t = t
         heading = state.heading
