@@ -30,7 +30,7 @@ class Hello:
     """The worker's first message: the bench it drives and what it records."""
 
     bench: str
-    channels: tuple[str, ...]  # the trace's columns in order (core.loop.CHANNEL_NAMES)
+    channels: tuple[str, ...]  # the trace's columns in order (core.loop.TRACE_COLUMNS)
     pid: int = 0
     host: str = ""
     kind: str = "emulated"  # the kind it was started with (the server's welcome may override)
@@ -56,7 +56,7 @@ class Started:
 
 @dataclass(frozen=True)
 class Frames:
-    """Recorded rows (one per lower period, in ``core.loop.CHANNEL_NAMES`` order)."""
+    """Recorded rows (one per lower period, in ``core.loop.TRACE_COLUMNS`` order)."""
 
     run_id: int
     rows: list
@@ -64,7 +64,7 @@ class Frames:
 
 @dataclass(frozen=True)
 class RunEvent:
-    """A loop event (``core.loop.Event``) of a run: start notes, trips, faults, stops."""
+    """A loop event (``core.loop.LoopEvent``) of a run: start notes, trips, faults, stops."""
 
     run_id: int
     time: float  # s, on the loop's clock

@@ -63,7 +63,7 @@ from app.protocol import (
 )
 from app.settings import Settings, load_settings
 from core.bench_interface import Bench, Clock, VirtualClock
-from core.loop import CHANNEL_NAMES, Event, run_loop
+from core.loop import TRACE_COLUMNS, LoopEvent, run_loop
 from core.profiles import TestProfile, preset, profile_from_dict
 from core.realtime_clock import RealTimeClock
 from drivers.can import CanBench, CanBenchConfig
@@ -316,7 +316,7 @@ def run_test(
     for note in notes:
         send(("event", 0.0, "start", note))
 
-    def event(e: Event) -> None:
+    def event(e: LoopEvent) -> None:
         send(("event", e.time, e.kind, e.message))
 
     metrics: dict[str, Any] = {}
@@ -412,7 +412,7 @@ def main(
         logger.error("server at %s:%d refused the connection: %s", *address, exc)
         return 2
     with conn:
-        protocol.send(conn, Hello(bench_name, tuple(CHANNEL_NAMES), os.getpid(),
+        protocol.send(conn, Hello(bench_name, tuple(TRACE_COLUMNS), os.getpid(),
                                   os.uname().nodename, (bench or BenchSpec()).kind))
         reply = _answer_to_hello(conn)
         if not isinstance(reply, Welcome):

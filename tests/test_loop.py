@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from core.bench_interface import VirtualClock
-from core.loop import CHANNEL_NAMES, LoopResult, lower_layer_config, run_loop
+from core.loop import TRACE_COLUMNS, LoopResult, lower_layer_config, run_loop
 from core.metrics import run_metrics
 from core.profiles import TestProfile, preset
 from core.safety import SafetyLimits
@@ -50,7 +50,7 @@ def delay_runs() -> dict[bool, LoopResult]:
 
 def test_the_trace_records_every_channel_at_the_lower_rate(pulse_runs) -> None:
     trace = pulse_runs[True].trace
-    assert set(trace) == set(CHANNEL_NAMES)
+    assert set(trace) == set(TRACE_COLUMNS)
     assert trace["time"].size == 16_000
     np.testing.assert_allclose(np.diff(trace["time"]), 0.001, atol=1e-9)
     # the upper layer's channels are held between its 10 ms steps
@@ -99,18 +99,18 @@ def test_the_same_seed_gives_the_same_trace_and_another_seed_another() -> None:
                           disturbances=[])
     first, again = run(short).trace, run(short).trace
     other = run(short.replace(seed=1)).trace
-    for name in CHANNEL_NAMES:
+    for name in TRACE_COLUMNS:
         np.testing.assert_array_equal(first[name], again[name])
     assert np.mean(first["speed_l"] != other["speed_l"]) > 0.9
 
 
 def saturating_pulse() -> TestProfile:
-    """A pulse that pushes the shaft forward harder than the load motor can hold."""
+    """A pulse that pushes the shaft forward harder than the controller's 4 kN·m clip (below)
+    can hold; a profile's pulse stays within its own control.max_torque."""
     return PULSE.replace(
         duration=12.0,
         segments=[{"start": 0.0, "end": 12.0, "speed": 5.0}],
         initial_speed=5.0,
-        control=PULSE.control.replace(max_torque=4_000.0),
         disturbances=[{"type": "torque-pulse", "side": "left", "amplitude": -6_000.0,
                        "start": 8.0, "duration": 1.0}],
     )
@@ -119,8 +119,10 @@ def saturating_pulse() -> TestProfile:
 def test_anti_windup_holds_under_torque_saturation() -> None:
     profile = saturating_pulse()
     config = lower_layer_config(profile)
-    wound = replace(config, tracking=replace(config.tracking, anti_windup=False))
-    results = {"held": run(profile).trace, "wound": run(profile, lower_config=wound).trace}
+    held = replace(config, bench=replace(config.bench, max_torque=4_000.0))
+    wound = replace(held, tracking=replace(config.tracking, anti_windup=False))
+    results = {"held": run(profile, lower_config=held).trace,
+               "wound": run(profile, lower_config=wound).trace}
     after = window(results["held"], 9.5, 10.5)  # from 0.5 s after the pulse
     undershoot = {}
     for name, trace in results.items():

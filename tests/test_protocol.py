@@ -26,14 +26,14 @@ from app.protocol import (
     Started,
     Welcome,
 )
-from core.loop import CHANNEL_NAMES
+from core.loop import TRACE_COLUMNS
 
 WORKER_SAMPLES = [
-    Hello("rig", CHANNEL_NAMES, pid=42, host="bench-pc", kind="can"),
+    Hello("rig", TRACE_COLUMNS, pid=42, host="bench-pc", kind="can"),
     Heartbeat(),
     Started(7, 1.7e9),
     Started(7, None),
-    Frames(7, [(t, *[1.5] * (len(CHANNEL_NAMES) - 1)) for t in (0.0, 0.001)]),
+    Frames(7, [(t, *[1.5] * (len(TRACE_COLUMNS) - 1)) for t in (0.0, 0.001)]),
     RunEvent(7, 0.25, "limit_trip", "speed_l above 30 rad/s"),
     Done(7, "completed", {"lateness_p99": 1e-4, "can_bus_load": 0.35}),
     Done(7, "failed"),

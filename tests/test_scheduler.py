@@ -43,7 +43,7 @@ from app.storage import (
 )
 from app.storage.engine import REPO_ROOT
 from app.worker import main as worker_main
-from core.loop import CHANNEL_NAMES
+from core.loop import TRACE_COLUMNS
 from core.profiles import TestProfile, preset
 from tests.helpers import eventually
 
@@ -422,7 +422,7 @@ def test_a_malformed_hello_is_rejected_and_a_bad_message_does_not_end_the_reader
     with session_scope(make_sessionmaker(engine)) as session:
         session.add(BenchRow(name="remote", kind="can", config={}))
     conn = Client(ready.address, authkey=ready.authkey)
-    protocol.send(conn, Hello("remote", CHANNEL_NAMES))
+    protocol.send(conn, Hello("remote", TRACE_COLUMNS))
     assert isinstance(protocol.receive(conn, (Welcome, Reject)), Welcome)
     with caplog.at_level(logging.WARNING, logger="app.scheduler"):
         conn.send_bytes(b"not a pickle")

@@ -30,13 +30,13 @@ from app.storage import (
     trace_info,
     transition,
 )
-from core.loop import CHANNEL_NAMES
+from core.loop import TRACE_COLUMNS
 from core.metrics import json_safe, run_metrics
 from core.profiles import TestProfile
 
 logger = logging.getLogger(__name__)
 
-TRACE_CHANNELS = CHANNEL_NAMES[1:]  # "time" is the trace's own column
+TRACE_CHANNELS = TRACE_COLUMNS[1:]  # "time" is the trace's own column
 FLUSH_PERIOD = 1.0  # s of wall time: the longest a received frame waits to be stored
 
 # The loop's event kinds as stored event kinds.
@@ -51,7 +51,7 @@ QUIET_KINDS = ("start", "end", "upper_flag")  # events that do not say why a run
 
 def frames_table(rows: list) -> np.ndarray:
     """A Frames message's rows as one (n, channels) array, time first."""
-    return np.asarray(rows, dtype=float).reshape(-1, len(CHANNEL_NAMES))
+    return np.asarray(rows, dtype=float).reshape(-1, len(TRACE_COLUMNS))
 
 
 def publish_frames(hub: LiveHub, run_id: int, table: np.ndarray, t0: float | None) -> None:

@@ -69,7 +69,7 @@ from app.storage import (
     utcnow,
 )
 from app.worker import FRAME_INTERVAL
-from core.loop import CHANNEL_NAMES
+from core.loop import TRACE_COLUMNS
 from core.profiles import profile_from_dict
 
 logger = logging.getLogger(__name__)
@@ -448,7 +448,7 @@ class Scheduler:
             slot = self._slot(hello.bench)
         except KeyError:
             return Reject(f"unknown bench {hello.bench!r}")
-        if hello.channels != CHANNEL_NAMES:
+        if hello.channels != TRACE_COLUMNS:
             # rows carry no names: a worker of another version would store speed_l as torque_l
             return Reject("the worker records other channels than this server stores (another "
                           "trackbench version?): update both to the same version")

@@ -16,9 +16,7 @@ from __future__ import annotations
 
 import json
 import math
-from bisect import bisect_right
-from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from collections.abc import Sequence
 from functools import cached_property
 from typing import Annotated, Any, ClassVar, Literal, NoReturn, Self
 
@@ -37,7 +35,25 @@ from pydantic import (
 from pydantic_core import PydanticCustomError
 
 from core.pair import Pair
-from core.params import PAPER_SOIL, PAPER_VEHICLE, SoilParams, VehicleParams
+from core.params import (
+    MAX_NAME_LENGTH,
+    PAPER_SOIL,
+    PAPER_VEHICLE,
+    SOIL_POSITIVE,
+    SOIL_RANGES,
+    VEHICLE_RANGES,
+    Bounds,
+    G,
+    SoilParams,
+    VehicleParams,
+)
+from core.profiles.schedule import (
+    DisturbanceState,
+    HeadingMode,
+    ProfileState,
+    Schedule,
+    compile_schedule,
+)
 from core.steering_input import SteeringMap
 
 TIME_TOLERANCE = 1e-9  # s; segment boundaries closer than this count as equal
@@ -45,9 +61,20 @@ MAX_DELAY_SAMPLES = 1000  # length of the lower layer's command delay buffer, in
 MAX_SLOPE_DEG = 45.0
 MAX_ADHESION = 1.5  # same ceiling as SoilParams.E1: higher is a typo, not a ground
 DEFAULT_ADHESION = 0.8  # firm dry ground (on the paper's soil, E1 = 0.44 binds first)
+# The plausibility envelope of a profile (the reasons: docs/test-runs.md, "Plausible ranges")
+MAX_SPEED = 25.0  # m/s (90 km/h): beyond any tracked vehicle
+MAX_ACCELERATION = MAX_ADHESION * G  # m/s²: more than the best grip can give
+MAX_DURATION = 86_400.0  # s: one day
+UPPER_RATE_HZ: Bounds = (10.0, 1000.0)
+LOWER_RATE_HZ: Bounds = (100.0, 10_000.0)
+MAX_MOTOR_TORQUE = 100_000.0  # N·m at the sprocket: the largest load motor of a bench
+MAX_HEADING_DEG = 360.0
+MAX_STEERING_WHEEL_DEG = 1080.0  # three turns each way
+MAX_YAW_RATE = 5.0  # rad/s: a pivot turn of a small vehicle
+MAX_DESCRIPTION_LENGTH = 10_000  # characters
+MAX_CURVATURE = 2.0 / VEHICLE_RANGES["track_gauge"][0]  # 1/m: 2/B of the narrowest vehicle
 
 Side = Literal["left", "right"]
-HeadingMode = Literal["fixed", "follow-yaw"]
 LineError = dict[str, Any]
 
 # ---------------------------------------------------------------------------------------------
@@ -91,6 +118,32 @@ class _Frozen(BaseModel):
 Positive = Annotated[float, Field(gt=0)]
 NonNegative = Annotated[float, Field(ge=0)]
 AdhesionValue = Annotated[float, Field(ge=0, le=MAX_ADHESION)]
+Time = Annotated[float, Field(ge=0, le=MAX_DURATION)]  # s, a point in the test
+Span = Annotated[float, Field(gt=0, le=MAX_DURATION)]  # s, a duration or an end
+Speed = Annotated[float, Field(ge=0, le=MAX_SPEED)]  # m/s
+Name = Annotated[str, Field(min_length=1, max_length=MAX_NAME_LENGTH)]
+
+
+def _within(bounds: Bounds, *, positive: bool = False) -> Any:
+    """A pydantic Field for (low, high), low excluded when ``positive`` (low is then 0)."""
+    low, high = bounds
+    return Field(gt=low, le=high) if positive else Field(ge=low, le=high)
+
+
+def _vehicle(name: str) -> Any:
+    return _within(VEHICLE_RANGES[name])
+
+
+def _soil(name: str) -> Any:
+    return _within(SOIL_RANGES[name], positive=name in SOIL_POSITIVE)
+
+
+def _up_to(high: float, *, positive: bool = False) -> Any:
+    return _within((0.0, high), positive=positive)
+
+
+def _symmetric(limit: float) -> Any:
+    return Field(ge=-limit, le=limit)
 
 # ---------------------------------------------------------------------------------------------
 # vehicle, soil, steering map
@@ -103,18 +156,19 @@ class VehicleSpec(_Frozen):
     user's vehicle with the paper's would make a plausible-looking but wrong test.
     """
 
-    mass: Positive
-    track_gauge: Positive
-    sprocket_radius: Positive
-    cg_height: Positive
-    contact_length: Positive
-    track_width: Positive
-    yaw_inertia: Positive | None = None  # None → m(L² + B²)/12
-    drag_coefficient: NonNegative = 1.0
-    frontal_area: Positive = 8.0
-    air_density: Positive = 1.225
-    track_mass: NonNegative = 2000.0
-    rotating_inertia: NonNegative = 60.0
+    mass: Annotated[float, _vehicle("mass")]
+    track_gauge: Annotated[float, _vehicle("track_gauge")]
+    sprocket_radius: Annotated[float, _vehicle("sprocket_radius")]
+    cg_height: Annotated[float, _vehicle("cg_height")]
+    contact_length: Annotated[float, _vehicle("contact_length")]
+    track_width: Annotated[float, _vehicle("track_width")]
+    # None → m(L² + B²)/12; else within YAW_INERTIA_FACTOR of that (VehicleParams checks)
+    yaw_inertia: Positive | None = None
+    drag_coefficient: Annotated[float, _vehicle("drag_coefficient")] = 1.0
+    frontal_area: Annotated[float, _vehicle("frontal_area")] = 8.0
+    air_density: Annotated[float, _vehicle("air_density")] = 1.225
+    track_mass: Annotated[float, _vehicle("track_mass")] = 2000.0
+    rotating_inertia: Annotated[float, _vehicle("rotating_inertia")] = 60.0
 
     _params: VehicleParams = PrivateAttr()
 
@@ -146,12 +200,12 @@ def _paper_vehicle() -> VehicleSpec:
 class SoilSpec(_Frozen):
     """Bekker parameters (k_c N/m^(n+1), k_phi N/m^(n+2), n) and Eq. 28's E1, E2."""
 
-    k_c: Positive
-    k_phi: Positive
-    n: Positive
-    E1: Annotated[float, Field(gt=0, le=1.5)]
-    E2: Positive
-    name: str = ""
+    k_c: Annotated[float, _soil("k_c")]
+    k_phi: Annotated[float, _soil("k_phi")]
+    n: Annotated[float, _soil("n")]
+    E1: Annotated[float, _soil("E1")]
+    E2: Annotated[float, _soil("E2")]
+    name: Annotated[str, Field(max_length=MAX_NAME_LENGTH)] = ""
 
     _params: SoilParams = PrivateAttr()
 
@@ -172,8 +226,8 @@ class SteeringConfig(_Frozen):
     3° free play, ±120° end stop, 0.5 rad/s at full lock (as ``core.steering_input``)."""
 
     free_travel_deg: NonNegative = 3.0
-    max_angle_deg: Annotated[float, Field(gt=0, le=1080)] = 120.0
-    max_yaw_rate: Positive = 0.5  # rad/s
+    max_angle_deg: Annotated[float, _up_to(MAX_STEERING_WHEEL_DEG, positive=True)] = 120.0
+    max_yaw_rate: Annotated[float, _up_to(MAX_YAW_RATE, positive=True)] = 0.5  # rad/s
 
     @model_validator(mode="after")
     def _check_order(self) -> Self:
@@ -206,17 +260,17 @@ class ControlConfig(_Frozen):
     motor's limit per side at the sprocket (N·m)."""
 
     cross_coupling: bool = True
-    ccc_kp: NonNegative = 2.2  # Eq. 51: C_cross(s) = (2.2 s + 15)/s
-    ccc_ki: NonNegative = 15.0  # Eq. 51
+    ccc_kp: Annotated[float, _up_to(100.0)] = 2.2  # Eq. 51: C_cross(s) = (2.2 s + 15)/s
+    ccc_ki: Annotated[float, _up_to(1000.0)] = 15.0  # Eq. 51, 1/s
     mode: Literal["speed", "torque"] = "speed"
-    upper_rate_hz: Positive = 100.0
-    lower_rate_hz: Positive = 1000.0
-    tracking_reach_time: Positive = 0.025
-    tracking_kp: NonNegative = 0.0
-    tracking_ki: NonNegative = 500.0
-    dob_cutoff_hz: Positive = 1.0
-    bench_inertia: Positive = 40.0
-    max_torque: Positive = 30000.0
+    upper_rate_hz: Annotated[float, _within(UPPER_RATE_HZ)] = 100.0
+    lower_rate_hz: Annotated[float, _within(LOWER_RATE_HZ)] = 1000.0
+    tracking_reach_time: Annotated[float, _within((0.001, 10.0))] = 0.025
+    tracking_kp: Annotated[float, _up_to(1e6)] = 0.0
+    tracking_ki: Annotated[float, _up_to(1e7)] = 500.0
+    dob_cutoff_hz: Annotated[float, _up_to(1000.0, positive=True)] = 1.0
+    bench_inertia: Annotated[float, _within((0.1, 10_000.0))] = 40.0
+    max_torque: Annotated[float, _up_to(MAX_MOTOR_TORQUE, positive=True)] = 30000.0
 
     @model_validator(mode="after")
     def _check_rates(self) -> Self:
@@ -254,7 +308,9 @@ class ControlConfig(_Frozen):
         return MAX_DELAY_SAMPLES / self.lower_rate_hz
 
 
-PositiveOrOff = Positive | None
+SyncErrorLimit = Annotated[float, _up_to(100.0, positive=True)] | None  # rad/s
+PercentLimit = Annotated[float, _up_to(100.0, positive=True)] | None
+TimeLimitMs = Annotated[float, _up_to(60_000.0, positive=True)] | None
 
 
 class Limits(_Frozen):
@@ -262,15 +318,15 @@ class Limits(_Frozen):
     Figure 14C (max response 68 ms → 100 ms allowed), and 0.5 rad/s sync error (Figure 10B
     peaks at 0.24 rad/s with cross-coupling and at 1.20 rad/s without)."""
 
-    max_sync_error: PositiveOrOff = 0.5  # rad/s, max |(ω_l − ω_l*) − (ω_r − ω_r*)|
-    max_speed_error_pct: PositiveOrOff = 2.5  # per side, over the stable phase
-    max_torque_error_pct: PositiveOrOff = 2.5  # per side, over the stable phase
-    max_response_time_ms: PositiveOrOff = 100.0
+    max_sync_error: SyncErrorLimit = 0.5  # rad/s, max |(ω_l − ω_l*) − (ω_r − ω_r*)|
+    max_speed_error_pct: PercentLimit = 2.5  # per side, over the stable phase
+    max_torque_error_pct: PercentLimit = 2.5  # per side, over the stable phase
+    max_response_time_ms: TimeLimitMs = 100.0
 
 
 class TimeWindow(_Frozen):
-    start: NonNegative
-    end: Positive
+    start: Time
+    end: Span
 
     @model_validator(mode="after")
     def _check_order(self) -> Self:
@@ -309,15 +365,16 @@ class Segment(_Frozen):
     then continues the same turn.
     """
 
-    start: NonNegative
-    end: Positive
-    speed: NonNegative | None = None
-    acceleration: float | None = None
-    steering_wheel_angle_deg: float | None = None
-    curvature: float | None = None
+    start: Time
+    end: Span
+    speed: Speed | None = None
+    acceleration: Annotated[float, _symmetric(MAX_ACCELERATION)] | None = None
+    steering_wheel_angle_deg: Annotated[float, _symmetric(MAX_STEERING_WHEEL_DEG)] | None = None
+    # below 2/B of the profile's vehicle too (TestProfile checks)
+    curvature: Annotated[float, _symmetric(MAX_CURVATURE)] | None = None
     slope_deg: Annotated[float, Field(ge=0, le=MAX_SLOPE_DEG)] = 0.0
     heading_mode: HeadingMode = "fixed"
-    heading_deg: float | None = None
+    heading_deg: Annotated[float, _symmetric(MAX_HEADING_DEG)] | None = None
     adhesion: Adhesion = Field(default_factory=Adhesion)
 
     @model_validator(mode="after")
@@ -368,9 +425,9 @@ class TorquePulse(_Frozen):
 
     type: Literal["torque-pulse"] = "torque-pulse"
     side: Side
-    amplitude: float
-    start: NonNegative
-    duration: Positive
+    amplitude: Annotated[float, _symmetric(MAX_MOTOR_TORQUE)]  # and within control.max_torque
+    start: Time
+    duration: Span
 
     @property
     def end(self) -> float:
@@ -383,8 +440,8 @@ class CommandDelay(_Frozen):
 
     type: Literal["delay"] = "delay"
     side: Side
-    delay: NonNegative
-    start: NonNegative
+    delay: Annotated[float, _up_to(MAX_DELAY_SAMPLES / LOWER_RATE_HZ[0])]  # and control.max_delay
+    start: Time
 
 
 class SensorBias(_Frozen):
@@ -394,8 +451,9 @@ class SensorBias(_Frozen):
     type: Literal["sensor-bias"] = "sensor-bias"
     side: Side
     channel: Literal["speed", "torque"]
-    value: float
-    start: NonNegative
+    # and within the fastest sprocket speed (speed) or control.max_torque (torque)
+    value: Annotated[float, _symmetric(MAX_MOTOR_TORQUE)]
+    start: Time
 
 
 class AdhesionChange(_Frozen):
@@ -405,91 +463,15 @@ class AdhesionChange(_Frozen):
     type: Literal["adhesion-change"] = "adhesion-change"
     side: Side
     value: AdhesionValue
-    start: NonNegative
+    start: Time
 
 
 Disturbance = Annotated[
     TorquePulse | CommandDelay | SensorBias | AdhesionChange, Field(discriminator="type")
 ]
 DISTURBANCE_TYPES = ("torque-pulse", "delay", "sensor-bias", "adhesion-change")
-_SIDE_INDEX = {"left": 0, "right": 1}
 _SEGMENT = TypeAdapter(Segment)
 _DISTURBANCE: TypeAdapter[Any] = TypeAdapter(Disturbance)
-
-# ---------------------------------------------------------------------------------------------
-# what the loop reads at run time
-
-
-@dataclass(frozen=True, slots=True)
-class ProfileState:
-    """The profile's demands at one instant, SI.
-
-    Follow-yaw heading: θ(t) = ``heading`` + ψ(t) − ψ(``heading_since``), ψ the vehicle's yaw
-    as the loop integrates it; fixed heading: θ(t) = ``heading``. Exactly one of
-    ``steering_wheel_angle`` (rad) and ``curvature`` (1/m) is not None.
-    """
-
-    segment_index: int
-    speed: float  # target vehicle speed, m/s
-    acceleration: float  # target vehicle acceleration, m/s²
-    steering_wheel_angle: float | None
-    curvature: float | None
-    slope: float  # rad
-    heading_mode: HeadingMode
-    heading: float  # rad
-    heading_since: float  # s
-    adhesion: Pair
-
-
-@dataclass(frozen=True, slots=True)
-class DisturbanceState:
-    """Disturbances active at one instant, per side, SI, for the bench emulator to inject."""
-
-    torque: Pair  # N·m, sum of the active torque pulses
-    delay: Pair  # s, command-path delay
-    speed_bias: Pair  # rad/s
-    torque_bias: Pair  # N·m
-
-
-@dataclass(frozen=True, slots=True)
-class _SegmentRow:
-    start: float
-    start_speed: float
-    acceleration: float
-    steering_wheel_angle: float | None
-    curvature: float | None
-    slope: float
-    heading_mode: HeadingMode
-    heading: float
-    heading_since: float
-
-
-@dataclass(frozen=True, slots=True)
-class _Piecewise:
-    """A piecewise-constant signal: values[k] on [times[k], times[k + 1]); times[0] = 0."""
-
-    times: tuple[float, ...]
-    values: tuple[Any, ...]
-
-    def at(self, t: float) -> Any:
-        return self.values[max(bisect_right(self.times, t) - 1, 0)]
-
-
-def _piecewise(breakpoints: Iterable[float], value_at: Any) -> _Piecewise:
-    times = tuple(sorted({0.0, *breakpoints}))
-    return _Piecewise(times, tuple(value_at(t) for t in times))
-
-
-@dataclass(frozen=True, slots=True)
-class _Schedule:
-    """Everything ``state_at``/``disturbances_at`` need, precomputed once (no pydantic)."""
-
-    duration: float
-    segment_starts: tuple[float, ...]
-    rows: tuple[_SegmentRow, ...]
-    adhesion: _Piecewise
-    disturbances: _Piecewise
-
 
 # ---------------------------------------------------------------------------------------------
 # the profile
@@ -501,19 +483,19 @@ class TestProfile(_Frozen):
 
     __test__: ClassVar[bool] = False  # not a pytest test class
 
-    name: Annotated[str, Field(min_length=1)]
-    description: str = ""
-    duration: Positive  # s
+    name: Name
+    description: Annotated[str, Field(max_length=MAX_DESCRIPTION_LENGTH)] = ""
+    duration: Span  # s
     vehicle: VehicleSpec = Field(default_factory=_paper_vehicle)
     soil: SoilSpec = Field(default_factory=lambda: SoilSpec(**vars(PAPER_SOIL)))
     steering: SteeringConfig = Field(default_factory=SteeringConfig)
     control: ControlConfig = Field(default_factory=ControlConfig)
-    initial_speed: NonNegative = 0.0  # m/s at t = 0
+    initial_speed: Speed = 0.0  # m/s at t = 0
     segments: Annotated[tuple[Segment, ...], Field(min_length=1)]
     disturbances: tuple[Disturbance, ...] = ()
     limits: Limits = Field(default_factory=Limits)
     stable_phase: TimeWindow | None = None  # None → the last segment
-    seed: Annotated[int, Field(ge=0)] = 0  # sensor noise
+    seed: Annotated[int, Field(ge=0, le=2**63 - 1)] = 0  # sensor noise (fits a 64-bit integer)
 
     # -- validation ---------------------------------------------------------------------------
 
@@ -534,6 +516,7 @@ class TestProfile(_Frozen):
         errors += _ground_and_steering_errors(
             valid, info.data.get("soil"), info.data.get("steering")
         )
+        errors += _curvature_errors(valid, info.data.get("vehicle"))
         errors += _heading_errors(valid)
         if errors:
             _raise(errors)
@@ -550,6 +533,7 @@ class TestProfile(_Frozen):
             errors += _relayed(exc)
             valid = _valid_items(_DISTURBANCE, value)
         errors += _disturbance_errors(valid, info.data.get("duration"), info.data.get("control"))
+        errors += _magnitude_errors(valid, info.data.get("vehicle"), info.data.get("control"))
         if errors:
             _raise(errors)
         return disturbances
@@ -567,8 +551,8 @@ class TestProfile(_Frozen):
         _ = self._schedule  # compile now: the first run-time call stays as cheap as the rest
 
     @cached_property
-    def _schedule(self) -> _Schedule:
-        return _compile(self)
+    def _schedule(self) -> Schedule:
+        return compile_schedule(self)
 
     # -- run time -----------------------------------------------------------------------------
 
@@ -578,24 +562,11 @@ class TestProfile(_Frozen):
         schedule = self._schedule
         if not -TIME_TOLERANCE <= t <= schedule.duration + TIME_TOLERANCE:
             raise ValueError(f"t: must be within [0, {schedule.duration}] s, got {t!r}")
-        index = max(bisect_right(schedule.segment_starts, t) - 1, 0)
-        row = schedule.rows[index]
-        return ProfileState(
-            segment_index=index,
-            speed=row.start_speed + row.acceleration * (t - row.start),
-            acceleration=row.acceleration,
-            steering_wheel_angle=row.steering_wheel_angle,
-            curvature=row.curvature,
-            slope=row.slope,
-            heading_mode=row.heading_mode,
-            heading=row.heading,
-            heading_since=row.heading_since,
-            adhesion=schedule.adhesion.at(t),
-        )
+        return schedule.state_at(t)
 
     def disturbances_at(self, t: float) -> DisturbanceState:
         """Disturbances active at time t: summed torque pulses, latest delay and biases."""
-        return self._schedule.disturbances.at(t)
+        return self._schedule.disturbances_at(t)
 
     @property
     def stable_window(self) -> tuple[float, float]:
@@ -653,8 +624,8 @@ def _timing_errors(valid: Indexed, count: int, duration: float | None) -> list[L
 
 
 def _speed_errors(valid: Indexed, initial_speed: float | None) -> list[LineError]:
-    """An acceleration must not drive the target speed below 0 (checked while the chain of
-    speeds from t = 0 is known, i.e. up to the first invalid segment)."""
+    """An acceleration must not drive the target speed below 0 or above MAX_SPEED (checked
+    while the chain of speeds from t = 0 is known, i.e. up to the first invalid segment)."""
     if initial_speed is None:
         return []
     errors = []
@@ -663,11 +634,30 @@ def _speed_errors(valid: Indexed, initial_speed: float | None) -> list[LineError
         if index != expected:
             break
         speed = segment.end_speed(speed)
-        if speed < 0:
-            message = f"takes the target speed to {speed:g} m/s at {segment.end} s; must be >= 0"
+        if not 0 <= speed <= MAX_SPEED:
+            message = (
+                f"takes the target speed to {speed:g} m/s at {segment.end} s; must be within "
+                f"[0, {MAX_SPEED:g}] m/s"
+            )
             errors.append(_line_error((index, "acceleration"), message, segment.acceleration))
-            speed = 0.0
+            speed = min(max(speed, 0.0), MAX_SPEED)
     return errors
+
+
+def _curvature_errors(valid: Indexed, vehicle: VehicleSpec | None) -> list[LineError]:
+    """|curvature| < 2/B: a turn radius inside the half-gauge has no steady state (Eq. 17)."""
+    if vehicle is None:
+        return []
+    limit = 2.0 / vehicle.track_gauge
+    message = (
+        f"|curvature| must be < 2/track_gauge = {limit:.4g} 1/m (a turn radius outside the "
+        f"vehicle's half-gauge, {vehicle.track_gauge / 2:g} m)"
+    )
+    return [
+        _line_error((index, "curvature"), message, segment.curvature)
+        for index, segment in valid
+        if segment.curvature is not None and abs(segment.curvature) >= limit
+    ]
 
 
 def _ground_and_steering_errors(
@@ -725,98 +715,27 @@ def _disturbance_errors(
     return errors
 
 
-# ---------------------------------------------------------------------------------------------
-# precomputation for state_at and disturbances_at
-
-
-def _compile(profile: TestProfile) -> _Schedule:
-    rows = _segment_rows(profile.segments, profile.initial_speed)
-    events = profile.disturbances
-    pulse_ends = [d.end for d in events if isinstance(d, TorquePulse)]
-    return _Schedule(
-        duration=profile.duration,
-        segment_starts=tuple(row.start for row in rows),
-        rows=rows,
-        adhesion=_piecewise(
-            [segment.start for segment in profile.segments]
-            + [d.start for d in events if isinstance(d, AdhesionChange)],
-            lambda t: _adhesion_at(profile, t),
-        ),
-        disturbances=_piecewise(
-            [d.start for d in events] + pulse_ends, lambda t: _disturbances_at(events, t)
-        ),
-    )
-
-
-def _adhesion_at(profile: TestProfile, t: float) -> Pair:
-    """Segment adhesion, overridden per side by the latest adhesion change started by t."""
-    starts = [segment.start for segment in profile.segments]
-    adhesion = profile.segments[max(bisect_right(starts, t) - 1, 0)].adhesion.as_pair()
-    values = list(adhesion)
-    changes = sorted(  # stable: list order breaks ties, the later event wins
-        (d for d in profile.disturbances if isinstance(d, AdhesionChange) and d.start <= t),
-        key=lambda d: d.start,
-    )
-    for change in changes:
-        values[_SIDE_INDEX[change.side]] = change.value
-    return Pair(*values)
-
-
-def _disturbances_at(events: Sequence[Any], t: float) -> DisturbanceState:
-    torque = [0.0, 0.0]
-    delay = [0.0, 0.0]
-    bias = {"speed": [0.0, 0.0], "torque": [0.0, 0.0]}
-    for event in sorted(events, key=lambda d: d.start):
-        if event.start > t:
-            break
-        side = _SIDE_INDEX[event.side]
-        if isinstance(event, TorquePulse) and t < event.end:
-            torque[side] += event.amplitude
-        elif isinstance(event, CommandDelay):
-            delay[side] = event.delay
-        elif isinstance(event, SensorBias):
-            bias[event.channel][side] = event.value
-    return DisturbanceState(
-        torque=Pair(*torque),
-        delay=Pair(*delay),
-        speed_bias=Pair(*bias["speed"]),
-        torque_bias=Pair(*bias["torque"]),
-    )
-
-
-def _segment_rows(segments: Sequence[Segment], initial_speed: float) -> tuple[_SegmentRow, ...]:
-    rows = []
-    speed = initial_speed
-    previous: _SegmentRow | None = None
-    for segment in segments:
-        end_speed = segment.end_speed(speed)
-        heading, since = _resolve_heading(segment, previous)
-        curvature = segment.curvature
-        if curvature is None and segment.steering_wheel_angle_deg is None:
-            curvature = 0.0  # neither given: straight
-        row = _SegmentRow(
-            start=segment.start,
-            start_speed=speed,
-            acceleration=(end_speed - speed) / (segment.end - segment.start),
-            steering_wheel_angle=segment.steering_wheel_angle,
-            curvature=curvature,
-            slope=segment.slope,
-            heading_mode=segment.heading_mode,
-            heading=heading,
-            heading_since=since,
-        )
-        rows.append(row)
-        previous, speed = row, end_speed
-    return tuple(rows)
-
-
-def _resolve_heading(segment: Segment, previous: _SegmentRow | None) -> tuple[float, float]:
-    """(heading in rad, time it was set) of a segment; see ``Segment`` for the rules."""
-    if segment.heading_deg is not None:
-        return math.radians(segment.heading_deg), segment.start
-    if previous is None:
-        return 0.0, segment.start
-    continues_turn = segment.heading_mode == "follow-yaw" == previous.heading_mode
-    if continues_turn:
-        return previous.heading, previous.heading_since
-    return previous.heading, segment.start
+def _magnitude_errors(
+    valid: Indexed, vehicle: VehicleSpec | None, control: ControlConfig | None
+) -> list[LineError]:
+    """Torques within the load motor's rating (control.max_torque); a speed-sensor bias within
+    the fastest sprocket speed a profile can ask for (MAX_SPEED / sprocket_radius)."""
+    errors = []
+    for index, event in valid:
+        if isinstance(event, TorquePulse) or getattr(event, "channel", None) == "torque":
+            if control is None:
+                continue
+            field = "amplitude" if isinstance(event, TorquePulse) else "value"
+            value = getattr(event, field)
+            if abs(value) > control.max_torque:
+                message = f"must be within ±control.max_torque = ±{control.max_torque:g} N·m"
+                errors.append(_line_error((index, field), message, value))
+        elif isinstance(event, SensorBias) and vehicle is not None:
+            limit = MAX_SPEED / vehicle.sprocket_radius
+            if abs(event.value) > limit:
+                message = (
+                    f"must be within ±{limit:.4g} rad/s (MAX_SPEED {MAX_SPEED:g} m/s at the "
+                    f"sprocket radius {vehicle.sprocket_radius:g} m)"
+                )
+                errors.append(_line_error((index, "value"), message, event.value))
+    return errors
