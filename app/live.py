@@ -39,9 +39,15 @@ import numpy as np
 from core.metrics import json_safe
 
 HISTORY_SECONDS = 10.0
+# Whatever the sample rate or the times a publisher sends: 10 s at 10 kHz, ~1.3 MB per run
+# (8 channels of float64), the bound on what a run keeps besides its events.
+MAX_HISTORY_SAMPLES = 100_000
 HISTORY_CHUNK_SAMPLES = 1000  # samples per history message: keeps messages well under 1 MiB
 MAX_EVENTS_KEPT = 200
 ENDED_RUNS_KEPT = 8  # ended runs whose history a late joiner can still get
+# Runs that published but never ended (a worker lost before its end message): the oldest
+# without subscribers is forgotten beyond this many.
+OPEN_RUNS_KEPT = 64
 
 
 class Message(dict):
@@ -224,6 +230,7 @@ class _Topic:
 
     subscribers: list[Subscription] = field(default_factory=list)
     history: deque[_Frame] = field(default_factory=deque)
+    history_samples: int = 0
     n_samples: int = 0
     sample_rate: float | None = None
     events: deque[dict[str, Any]] = field(default_factory=lambda: deque(maxlen=MAX_EVENTS_KEPT))
@@ -235,10 +242,14 @@ class _Topic:
 class LiveHub:
     """Thread-safe fan-out of run messages to subscriptions (see the module docstring)."""
 
-    def __init__(self, history_seconds: float = HISTORY_SECONDS) -> None:
+    def __init__(self, history_seconds: float = HISTORY_SECONDS,
+                 max_history_samples: int = MAX_HISTORY_SAMPLES) -> None:
         if not (math.isfinite(history_seconds) and history_seconds >= 0):
             raise ValueError(f"history_seconds: must be a number >= 0, got {history_seconds!r}")
+        if max_history_samples < 1:
+            raise ValueError(f"max_history_samples: must be >= 1, got {max_history_samples!r}")
         self.history_seconds = history_seconds
+        self.max_history_samples = max_history_samples
         self._lock = threading.Lock()
         self._topics: dict[int, _Topic] = {}
         self._ended: OrderedDict[int, None] = OrderedDict()
@@ -262,7 +273,7 @@ class LiveHub:
             raise ValueError(f"max_queue: must be an integer >= 1, got {max_queue!r}")
         sub = Subscription(self, run_id, rate_hz, max_queue, channels)
         with self._lock:
-            topic = self._topics.setdefault(run_id, _Topic())
+            topic = self._topic(run_id)
             for message in self._backlog(run_id, topic, sub):
                 sub._put(message)
             if topic.end is not None:
@@ -277,7 +288,7 @@ class LiveHub:
         if kind != "frame":
             message = Message(message)  # a copy: the publisher may reuse its dict
         with self._lock:
-            topic = self._topics.setdefault(run_id, _Topic())
+            topic = self._topic(run_id)
             if topic.end is not None:
                 return  # the run is over; nothing more goes out
             if kind == "frame":
@@ -301,6 +312,21 @@ class LiveHub:
 
     # internals
 
+    def _topic(self, run_id: int) -> _Topic:
+        """The run's topic, made if new; a new one may retire the oldest open run nobody
+        watches (OPEN_RUNS_KEPT)."""
+        topic = self._topics.get(run_id)
+        if topic is not None:
+            return topic
+        topic = self._topics[run_id] = _Topic()
+        open_runs = [r for r, t in self._topics.items() if t.end is None]
+        if len(open_runs) > OPEN_RUNS_KEPT:
+            for old in open_runs:
+                if not self._topics[old].subscribers and old != run_id:
+                    del self._topics[old]
+                    break
+        return topic
+
     def _publish_frame(self, run_id: int, topic: _Topic, message: dict[str, Any]) -> None:
         frame = _Frame(
             topic.n_samples,
@@ -314,9 +340,18 @@ class LiveHub:
                        if k not in ("type", "run_id", "time", "channels", "sample_rate")}
         topic.sample_rate = message.get("sample_rate") or topic.sample_rate or _rate(frame.time)
         topic.history.append(frame)
-        while (len(topic.history) > 1
-               and frame.time[-1] - topic.history[0].time[-1] > self.history_seconds):
-            topic.history.popleft()
+        topic.history_samples += len(frame.time)
+        while len(topic.history) > 1 and (
+                frame.time[-1] - topic.history[0].time[-1] > self.history_seconds
+                or topic.history_samples - len(topic.history[0].time)
+                >= self.max_history_samples):
+            topic.history_samples -= len(topic.history.popleft().time)
+        if len(topic.history) == 1 and topic.history_samples > self.max_history_samples:
+            keep = self.max_history_samples
+            only = topic.history[0]
+            topic.history[0] = _Frame(only.index + len(only.time) - keep, only.time[-keep:],
+                                      {n: v[-keep:] for n, v in only.channels.items()})
+            topic.history_samples = keep
         cache: dict[tuple, dict[str, Any] | None] = {}  # one conversion per (step, channels)
         for sub in topic.subscribers:
             key = (sub.step(topic.sample_rate), sub.channels)

@@ -10,6 +10,7 @@ benchmarks, notebooks).
 
 from __future__ import annotations
 
+import os
 import secrets
 import socket
 import sys
@@ -28,7 +29,15 @@ from sqlalchemy import Engine, func, select
 from app import __version__
 from app.api import API_PREFIX, build_router
 from app.api.errors import install_error_handlers, not_found
-from app.console import WEB, mount_console
+from app.api.security import (
+    DEFAULT_MAX_BODY_BYTES,
+    RequestGuard,
+    content_security_policy,
+    install_log_redaction,
+    script_hashes,
+)
+from app.api.throttle import LoginThrottle
+from app.console import PUBLIC, WEB, mount_console
 from app.storage import (
     Role,
     User,
@@ -45,13 +54,15 @@ DOCS_PATH = "/docs"
 SWAGGER_DIST = WEB / "node_modules" / "swagger-ui-dist"
 # The only files of swagger-ui-dist that /docs loads, served under /docs/assets/.
 DOCS_ASSETS = ("swagger-ui-bundle.js", "swagger-ui.css", "favicon-32x32.png")
+ENV_MAX_BODY = "TRACKBENCH_MAX_BODY_BYTES"
 
 DESCRIPTION = """Test management for a dual-side load-simulation bench for tracked vehicles.
 
 Log in with `POST /api/auth/token` (OAuth2 password form); send the token as
 `Authorization: Bearer <token>`. Roles: **viewer** reads, **operator** also runs tests, aborts,
 e-stops and keeps profiles, vehicles and soils, **admin** also keeps benches and users.
-Live frames: WebSocket `/api/runs/{id}/live?token=...&rate=HZ` (see docs/server.md).
+Live frames: WebSocket `/api/runs/{id}/live?rate=HZ`, the token in the subprotocol
+`bearer.<token>` beside `trackbench`, or in a first message (see docs/server.md).
 """
 
 
@@ -83,17 +94,22 @@ def create_app(
     spawn_local_workers: bool = True,
     login_url: str | None = None,
     migrate: bool = True,
+    max_body_bytes: int | None = None,
 ) -> FastAPI:
     """The app on ``database_url`` (default: $TRACKBENCH_DATABASE, else var/trackbench.db).
 
     ``scheduler``: a ready-made scheduler (started and stopped with the app); by default an
     ``app.scheduler.Scheduler`` on the app's engine with ``worker_address``, ``authkey`` and
     ``spawn_local_workers``. ``login_url`` is printed with the first admin's password.
+    ``max_body_bytes``: larger request bodies are refused with 413 (default:
+    $TRACKBENCH_MAX_BODY_BYTES, else 1 MiB).
     """
     url = resolve_url(database_url)
+    body_limit = max_body_bytes or _env_body_limit()
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        install_log_redaction()  # after uvicorn configured its loggers
         if migrate:
             upgrade(url)
         engine = make_engine(url)
@@ -114,11 +130,28 @@ def create_app(
         openapi_url=f"{API_PREFIX}/openapi.json", docs_url=None, redoc_url=None,
     )
     app.state.database_url = url
+    app.state.login_throttle = LoginThrottle()
+    app.add_middleware(RequestGuard, max_body_bytes=body_limit, csp=console_csp())
     app.include_router(build_router())
     install_error_handlers(app)
     mount_console(app)
     mount_docs(app)
     return app
+
+
+def _env_body_limit() -> int:
+    text = os.environ.get(ENV_MAX_BODY, "").strip()
+    if not text:
+        return DEFAULT_MAX_BODY_BYTES
+    if not text.isdigit() or int(text) < 1:
+        raise ValueError(f"${ENV_MAX_BODY}: must be a positive number of bytes, got {text!r}")
+    return int(text)
+
+
+def console_csp(index: Path = PUBLIC / "index.html") -> str:
+    """The CSP of every answer: self only, plus the console page's inline import map."""
+    html = index.read_text(encoding="utf-8") if index.is_file() else ""
+    return content_security_policy(script_hashes(html))
 
 
 def mount_docs(app: FastAPI, dist: Path = SWAGGER_DIST) -> None:
@@ -136,13 +169,14 @@ def mount_docs(app: FastAPI, dist: Path = SWAGGER_DIST) -> None:
         asset_file("swagger-ui-bundle.js")  # 503 rather than a page that cannot work
         root = request.scope.get("root_path", "").rstrip("/")
         assets = f"{root}{DOCS_PATH}/assets"
-        return get_swagger_ui_html(
+        page = get_swagger_ui_html(
             openapi_url=f"{root}{app.openapi_url}", title=f"{app.title} API",
             swagger_js_url=f"{assets}/swagger-ui-bundle.js",
             swagger_css_url=f"{assets}/swagger-ui.css",
             swagger_favicon_url=f"{assets}/favicon-32x32.png",
             oauth2_redirect_url=f"{root}{app.swagger_ui_oauth2_redirect_url}",
             init_oauth=app.swagger_ui_init_oauth, swagger_ui_parameters=app.swagger_ui_parameters)
+        return with_inline_scripts_allowed(page)
 
     def asset(name: str) -> FileResponse:
         if name not in DOCS_ASSETS:  # only these, not the whole of node_modules
@@ -152,8 +186,18 @@ def mount_docs(app: FastAPI, dist: Path = SWAGGER_DIST) -> None:
     app.add_api_route(DOCS_PATH, docs, methods=["GET"], include_in_schema=False)
     app.add_api_route(f"{DOCS_PATH}/assets/{{name}}", asset, methods=["GET"],
                       include_in_schema=False)
-    app.add_api_route(str(app.swagger_ui_oauth2_redirect_url), get_swagger_ui_oauth2_redirect_html,
+    def oauth2_redirect() -> HTMLResponse:
+        return with_inline_scripts_allowed(get_swagger_ui_oauth2_redirect_html())
+
+    app.add_api_route(str(app.swagger_ui_oauth2_redirect_url), oauth2_redirect,
                       methods=["GET"], include_in_schema=False)
+
+
+def with_inline_scripts_allowed(page: HTMLResponse) -> HTMLResponse:
+    """``page`` with a CSP that lets its own inline scripts (by hash) and no others run."""
+    html = bytes(page.body).decode("utf-8")
+    page.headers["Content-Security-Policy"] = content_security_policy(script_hashes(html))
+    return page
 
 
 def _default_scheduler(engine: Engine, address: tuple[str, int], authkey: bytes | None,
@@ -183,13 +227,13 @@ class ServerThread:
     """
 
     def __init__(self, app: FastAPI, host: str = "127.0.0.1", port: int = 0,
-                 startup_timeout: float = 60.0) -> None:
+                 startup_timeout: float = 60.0, log_level: str = "warning") -> None:
         self._socket = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         self._socket.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         self._socket.bind((host, port))
         self.host, self.port = self._socket.getsockname()[:2]
         self.url = f"http://{self.host}:{self.port}"
-        config = uvicorn.Config(app, log_level="warning", ws="websockets-sansio",
+        config = uvicorn.Config(app, log_level=log_level, ws="websockets-sansio",
                                 lifespan="on")
         self.server = uvicorn.Server(config)
         self._thread = threading.Thread(target=self._run, name="uvicorn", daemon=True)

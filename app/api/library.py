@@ -18,6 +18,7 @@ from app.api.errors import (
     invalid,
     invalid_many,
     not_found,
+    unique_name,
 )
 from app.api.schemas import (
     BenchIn,
@@ -52,8 +53,7 @@ def _check_unique(
 ) -> None:
     existing = session.scalar(select(model.id).where(model.name == name))
     if existing is not None and existing != own_id:
-        invalid(("body", "name"), f"a {model.__tablename__[:-1]} named {name!r} already exists",
-                name)
+        conflict(f"a {model.__tablename__[:-1]} named {name!r} already exists")
 
 
 def _get(session: Session, model: Item, item_id: int) -> Any:
@@ -74,13 +74,15 @@ def _library_routes(model: Item, body_model: type[VehicleIn] | type[SoilIn],
         return list(session.scalars(select(model).order_by(model.id)))
 
     @router.post(f"/{path}", response_model=LibraryOut, status_code=status.HTTP_201_CREATED,
-                 tags=tag, summary=f"Add a {noun}", responses=AUTHED, name=f"add_{noun}")
+                 tags=tag, summary=f"Add a {noun}", responses=AUTHED | CONFLICT,
+                 name=f"add_{noun}")
     def add_item(body: body_model, user: Operator, session: SessionDep) -> Any:  # type: ignore[valid-type]
         params = _validated_params(spec, body.params)
         _check_unique(session, model, body.name, None)
         item = model(name=body.name, description=body.description, params=params)
-        session.add(item)
-        session.commit()
+        with unique_name(session, noun, body.name):
+            session.add(item)
+            session.commit()
         return item
 
     @router.get(f"/{path}/{{item_id}}", response_model=LibraryOut, tags=tag,
@@ -89,13 +91,15 @@ def _library_routes(model: Item, body_model: type[VehicleIn] | type[SoilIn],
         return _get(session, model, item_id)
 
     @router.put(f"/{path}/{{item_id}}", response_model=LibraryOut, tags=tag,
-                summary=f"Replace a {noun}", responses=AUTHED | NOT_FOUND, name=f"put_{noun}")
+                summary=f"Replace a {noun}", responses=AUTHED | NOT_FOUND | CONFLICT,
+                name=f"put_{noun}")
     def put_item(item_id: Id, body: body_model, user: Operator, session: SessionDep) -> Any:  # type: ignore[valid-type]
         item = _get(session, model, item_id)
         params = _validated_params(spec, body.params)
         _check_unique(session, model, body.name, item.id)
         item.name, item.description, item.params = body.name, body.description, params
-        session.commit()
+        with unique_name(session, noun, body.name):
+            session.commit()
         return item
 
     @router.delete(f"/{path}/{{item_id}}", status_code=status.HTTP_204_NO_CONTENT, tags=tag,
@@ -155,13 +159,14 @@ def list_benches(user: Viewer, session: SessionDep, scheduler: SchedulerDep) -> 
 
 @router.post("/benches", response_model=BenchOut, status_code=status.HTTP_201_CREATED,
              tags=bench_tag, summary="Add a bench (the scheduler takes it up within seconds)",
-             responses=AUTHED)
+             responses=AUTHED | CONFLICT)
 def add_bench(body: BenchIn, user: Admin, session: SessionDep, scheduler: SchedulerDep) -> BenchOut:
     _check_unique(session, Bench, body.name, None)
     _check_bench_config(body.kind, body.config)
     bench = Bench(**body.model_dump())
-    session.add(bench)
-    session.commit()
+    with unique_name(session, "bench", body.name):
+        session.add(bench)
+        session.commit()
     return bench_out(scheduler, bench)
 
 

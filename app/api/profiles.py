@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from typing import Any
 
 import numpy as np
@@ -10,8 +11,20 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.api.deps import Operator, SessionDep, Viewer
-from app.api.errors import AUTHED, NOT_FOUND, invalid, invalid_many, not_found, profile_errors
+from app.api.errors import (
+    AUTHED,
+    CONFLICT,
+    NOT_FOUND,
+    conflict,
+    invalid,
+    invalid_many,
+    not_found,
+    profile_errors,
+    unique_name,
+)
 from app.api.schemas import (
+    DESCRIPTION_LENGTH,
+    LABEL_PATTERN,
     Id,
     PresetOut,
     PreviewIn,
@@ -28,6 +41,7 @@ from app.storage import (
     latest_version,
     profile_version,
 )
+from app.storage.models import NAME_LENGTH
 from core.profiles import ProfileError, TestProfile, preset, preset_names, profile_from_dict
 from core.steering_input import curvature as curvature_from_yaw
 
@@ -133,21 +147,30 @@ def list_profiles(
 
 
 @router.post("/profiles", response_model=ProfileOut, status_code=status.HTTP_201_CREATED,
-             summary="Create a profile (version 1) from a spec or a preset", responses=AUTHED)
+             summary="Create a profile (version 1) from a spec or a preset",
+             responses=AUTHED | CONFLICT)
 def add_profile(body: ProfileCreate, user: Operator, session: SessionDep) -> ProfileOut:
     if body.spec is not None:
         spec = validated_spec(body.spec)
     else:
         spec = preset_profile(body.preset or "")
     name = (body.name or spec.name).strip()
+    loc = ("body", "name") if body.name else ("body", "spec", "name")
     if name.startswith(PRESET_PREFIX):
-        invalid(("body", "name"), f"names starting with {PRESET_PREFIX!r} are kept for presets",
-                name)
-    try:
-        version = create_profile(session, name, spec, body.description or spec.description, user)
-    except ValueError as exc:
-        invalid(("body", "name"), str(exc).removeprefix("name: "), name)
-    session.commit()
+        invalid(loc, f"names starting with {PRESET_PREFIX!r} are kept for presets", name)
+    if not re.match(LABEL_PATTERN, name) or len(name) > NAME_LENGTH:
+        invalid(loc, f"a profile name is 1 to {NAME_LENGTH} characters on one line, without "
+                     "'/' or '\\'", name)
+    description = body.description or spec.description
+    if len(description) > DESCRIPTION_LENGTH:
+        invalid(("body", "spec", "description"),
+                f"at most {DESCRIPTION_LENGTH} characters", len(description))
+    with unique_name(session, "profile", name):
+        try:
+            version = create_profile(session, name, spec, description, user)
+        except ValueError:  # the name was checked above: what is left is that it is taken
+            conflict(f"a profile named {name!r} already exists")
+        session.commit()
     return profile_out(session, version.profile)
 
 

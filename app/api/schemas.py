@@ -10,11 +10,35 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    SecretStr,
+    WithJsonSchema,
+    field_serializer,
+    model_validator,
+)
 
+from app.storage.auth import PASSWORD_MAX, PASSWORD_MIN
 from app.storage.models import NAME_LENGTH, EventKind, Role, RunState
 
+# A name that refers to something stored: anything a stored name may be (names stored before
+# the stricter rules below must stay reachable).
 Name = Annotated[str, Field(min_length=1, max_length=NAME_LENGTH, pattern=r"\S")]
+# A new bench or user name: it goes into URL paths and logs, so a safe set of characters only.
+SAFE_NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$"
+SafeName = Annotated[str, Field(min_length=1, max_length=64, pattern=SAFE_NAME_PATTERN,
+                                description="letters, digits, '.', '_', '-'; 64 at most, "
+                                            "starting with a letter or digit")]
+# A new profile, vehicle, soil or campaign name: free text, but one line without slashes.
+_LABEL_CHAR = r"[^\x00-\x1f\x7f/\\]"
+LABEL_PATTERN = rf"^{_LABEL_CHAR}*[^\s\x00-\x1f\x7f/\\]{_LABEL_CHAR}*$"
+Label = Annotated[str, Field(min_length=1, max_length=NAME_LENGTH, pattern=LABEL_PATTERN,
+                             description="one line, no '/' or '\\', not only spaces")]
+DESCRIPTION_LENGTH = 10_000
+Description = Annotated[str, Field(max_length=DESCRIPTION_LENGTH)]
+Password = Annotated[SecretStr, Field(min_length=PASSWORD_MIN, max_length=PASSWORD_MAX)]
 Id = Annotated[int, Field(ge=1, le=2**31 - 1)]
 Json = dict[str, Any]
 
@@ -47,9 +71,14 @@ class HealthOut(BaseModel):
 
 
 class TokenOut(BaseModel):
-    access_token: str
+    # A secret inside the server (never in a repr or log); revealed only in the JSON answer.
+    access_token: Annotated[SecretStr, WithJsonSchema({"type": "string"})]
     token_type: Literal["bearer"] = "bearer"
     expires_at: datetime
+
+    @field_serializer("access_token", when_used="json")
+    def _reveal(self, token: SecretStr) -> str:
+        return token.get_secret_value()
 
 
 class UserOut(_Out):
@@ -61,29 +90,29 @@ class UserOut(_Out):
 
 
 class UserCreate(_In):
-    name: Name
+    name: SafeName
     role: Role
-    password: Annotated[str, Field(min_length=8, max_length=1000)]
+    password: Password
 
 
 class UserUpdate(_In):
     role: Role | None = None
     active: bool | None = None
-    password: Annotated[str, Field(min_length=8, max_length=1000)] | None = None
+    password: Password | None = None
 
 
 # --- library: vehicles, soils, benches -----------------------------------------------------
 
 
 class VehicleIn(_In):
-    name: Name
-    description: str = ""
+    name: Label
+    description: Description = ""
     params: Json = Field(description="the profile schema's `vehicle` object (SI units)")
 
 
 class SoilIn(_In):
-    name: Name
-    description: str = ""
+    name: Label
+    description: Description = ""
     params: Json = Field(description="the profile schema's `soil` object (Bekker-Wong)")
 
 
@@ -105,16 +134,16 @@ class BenchStatusOut(BaseModel):
 
 
 class BenchIn(_In):
-    name: Name
+    name: SafeName
     kind: Literal["emulated", "emulated-can", "can"] = "emulated"
     config: Json = Field(default_factory=dict)
-    description: str = ""
+    description: Description = ""
     enabled: bool = True
 
 
 class BenchUpdate(_In):
     config: Json | None = None
-    description: str | None = None
+    description: Description | None = None
     enabled: bool | None = None
 
 
@@ -142,10 +171,10 @@ class PresetOut(BaseModel):
 class ProfileCreate(_In):
     """A new profile from a full spec or a copy of a preset; its name defaults to the spec's."""
 
-    name: Name | None = None
-    description: str = ""
+    name: Label | None = None
+    description: Description = ""
     spec: Json | None = None
-    preset: str | None = None
+    preset: Annotated[str, Field(max_length=NAME_LENGTH)] | None = None
 
     @model_validator(mode="after")
     def _check_source(self) -> Any:
@@ -178,7 +207,7 @@ class PreviewIn(_In):
     """What to preview: an unsaved spec, a preset or a stored profile (version)."""
 
     spec: Json | None = None
-    preset: str | None = None
+    preset: Annotated[str, Field(max_length=NAME_LENGTH)] | None = None
     profile_id: Id | None = None
     version: Annotated[int, Field(ge=1)] | None = None
     points: Annotated[int, Field(ge=2, le=20000)] = 500
@@ -206,7 +235,7 @@ class PreviewOut(BaseModel):
 class RunCreate(_In):
     """A run of a preset or of a stored profile (its latest version unless ``version``)."""
 
-    preset: str | None = None
+    preset: Annotated[str, Field(max_length=NAME_LENGTH)] | None = None
     profile_id: Id | None = None
     version: Annotated[int, Field(ge=1)] | None = None
     bench: Name | None = Field(None, description="bench name (default: the only/first bench)")
@@ -267,9 +296,9 @@ class EventOut(BaseModel):
 class CampaignCreate(_In):
     """A campaign: a base profile and a parameter sweep, one run per point of the product."""
 
-    name: Name
-    description: str = ""
-    preset: str | None = None
+    name: Label
+    description: Description = ""
+    preset: Annotated[str, Field(max_length=NAME_LENGTH)] | None = None
     profile_id: Id | None = None
     version: Annotated[int, Field(ge=1)] | None = None
     sweep: dict[str, list[Any]] = Field(

@@ -19,7 +19,7 @@ from app.api.errors import AUTHED, CONFLICT, NOT_FOUND, conflict, invalid
 from app.api.exports import MEDIA_TYPES, WRITERS, data_channels, unit
 from app.api.runs import get_run
 from app.api.schemas import ExportFormat, Id, TraceOut
-from app.storage import TraceInfo, read_trace, trace_info
+from app.storage import TraceData, TraceInfo, read_trace, trace_info
 
 router = APIRouter(tags=["traces"])
 Time = Annotated[float | None, Query(allow_inf_nan=False, description="s since the run start")]
@@ -55,7 +55,7 @@ def check_window(info: TraceInfo, start: float | None, end: float | None) -> Non
     if start is None and end is None:
         return
     if info.n_samples == 0 or info.t_first is None or info.t_last is None:
-        conflict(f"run {info.run_id} has no samples yet: no time window to cut")
+        return  # nothing to cut: any window of an empty trace is empty
     span = f"run {info.run_id} has samples from {info.t_first} s to {info.t_last} s"
     if start is not None and start > info.t_last:
         invalid(("query", "start"), f"start ({start} s) is after the end of the trace: {span}",
@@ -83,10 +83,13 @@ def trace(
     info = stored_trace(session, run_id)
     names = parse_channels(channels, info)
     check_window(info, start, end)
-    try:
-        data = read_trace(session, run_id, names, start, end, points)
-    except ValueError as exc:  # anything the checks above did not foresee is still bad input
-        invalid(("query",), str(exc))
+    if info.n_samples == 0:  # any window of an empty trace is empty: 200, as export answers
+        data = TraceData(np.empty(0), {name: np.empty(0) for name in names}, False)
+    else:
+        try:
+            data = read_trace(session, run_id, names, start, end, points)
+        except ValueError as exc:  # anything the checks above did not foresee is bad input
+            invalid(("query",), str(exc))
     body = {
         "run_id": run_id,
         "time": _json_values(data.time),
@@ -113,10 +116,10 @@ def export(
     run_id: Id, request: Request, user: Viewer, session: SessionDep,
     format: Annotated[ExportFormat, Query(description="csv, parquet, mat or mf4")],
 ) -> FileResponse:
+    """A trace without samples (a run stopped before its first one) is a file with the
+    channels and no rows, as ``/trace`` answers it with empty arrays: both 200."""
     run = get_run(session, run_id)
     info = stored_trace(session, run_id)
-    if info.n_samples == 0:
-        conflict(f"run {run_id} has no samples yet")
     version = run.profile_version
     meta = {"run_id": run.id, "state": run.state.value, "bench": run.bench.name,
             "profile": version.profile.name, "profile_version": version.version,

@@ -20,6 +20,8 @@ from sqlalchemy.orm import Session
 from app.storage.models import NAME_LENGTH, ApiToken, Role, User, utcnow
 
 DEFAULT_TOKEN_LIFETIME = timedelta(hours=12)
+# The one password rule, for the API and `trackbench users add` alike.
+PASSWORD_MIN, PASSWORD_MAX = 8, 1024
 _HASHER = PasswordHasher()  # argon2-cffi's defaults (RFC 9106 low-memory profile)
 
 
@@ -34,6 +36,14 @@ def hash_password(password: str) -> str:
     if not password:
         raise ValueError("password: must not be empty")
     return _HASHER.hash(password)
+
+
+def check_password(password: str) -> str:
+    """``password`` if it follows the password rule; ValueError naming the rule otherwise."""
+    if not PASSWORD_MIN <= len(password) <= PASSWORD_MAX:
+        raise ValueError(f"password: must be {PASSWORD_MIN} to {PASSWORD_MAX} characters "
+                         f"(got {len(password)})")
+    return password
 
 
 def verify_password(password_hash: str, password: str) -> bool:
@@ -108,6 +118,17 @@ def user_for_token(session: Session, token: str, now: datetime | None = None) ->
     if row is None or row.revoked or row.expires_at <= (now or utcnow()):
         return None
     return row.user if row.user.active else None
+
+
+def revoke_user_tokens(session: Session, user: User, keep: str | None = None) -> int:
+    """Revoke every token of ``user`` but ``keep`` (not committed); how many were revoked."""
+    kept = hash_token(keep) if keep else None
+    count = 0
+    for row in user.tokens:
+        if not row.revoked and row.token_hash != kept:
+            row.revoked = True
+            count += 1
+    return count
 
 
 def revoke_token(session: Session, token: str) -> bool:

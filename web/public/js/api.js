@@ -138,10 +138,14 @@ export async function download(path, query) {
 }
 
 /** ws:// URL of a run's live stream. */
+// The token goes in the subprotocols, never in the URL (URLs end up in logs).
+export function liveProtocols() {
+  return ["trackbench", `bearer.${session.token || ""}`];
+}
+
 export function liveUrl(runId, params) {
   const url = new URL(`${API}/runs/${runId}/live`, location.origin);
   url.protocol = location.protocol === "https:" ? "wss:" : "ws:";
-  url.searchParams.set("token", session.token || "");
   for (const [key, value] of Object.entries(params || {})) {
     if (value !== null && value !== undefined) url.searchParams.set(key, value);
   }

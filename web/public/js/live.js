@@ -1,7 +1,7 @@
 // A run's live stream: the WebSocket (reconnected when it drops) and the sample buffer the
 // live charts draw from.
 
-import {api, connectionFailed, liveUrl, onConnection} from "./api.js";
+import {api, connectionFailed, liveProtocols, liveUrl, onConnection} from "./api.js";
 import {lowerBound} from "./dom.js";
 
 const RECONNECT_S = [0.5, 1, 2, 3, 5];
@@ -144,7 +144,7 @@ export class LiveStream {
   open() {
     clearTimeout(this.timer);
     if (this.closed || this.ended) return;
-    const socket = new WebSocket(liveUrl(this.runId, this.params));
+    const socket = new WebSocket(liveUrl(this.runId, this.params), liveProtocols());
     this.socket = socket;
     socket.onopen = () => {
       this.attempt = 0;
