@@ -116,10 +116,16 @@ def _read_password(from_stdin: bool) -> str:
 
 def cmd_users_add(args: argparse.Namespace) -> int:
     """Add a user to the database (migrated first if needed)."""
-    from app.storage import database_url, make_engine, make_sessionmaker, session_scope, upgrade
-    from app.storage.auth import create_user
+    import re
 
-    password = _read_password(args.password_stdin)
+    from app.api.schemas import SAFE_NAME_PATTERN
+    from app.storage import database_url, make_engine, make_sessionmaker, session_scope, upgrade
+    from app.storage.auth import check_password, create_user
+
+    if not re.match(SAFE_NAME_PATTERN, args.name):  # the API's rules for names and passwords
+        raise ValueError(f"name: {args.name!r} is not a valid user name (letters, digits, '.', "
+                         "'_', '-'; at most 64, starting with a letter or digit)")
+    password = check_password(_read_password(args.password_stdin))
     url = database_url(args.database)
     upgrade(url)
     engine = make_engine(url)
@@ -258,7 +264,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("name", help="the user name")
     q.add_argument("--role", required=True, choices=("viewer", "operator", "admin"))
     q.add_argument("--password-stdin", action="store_true",
-                   help="read the password from the first line of standard input")
+                   help="read the password (8 to 1024 characters) from the first line of "
+                        "standard input")
     q.add_argument("--database", metavar="URL", help=DATABASE_HELP)
     q.set_defaults(handler=cmd_users_add)
 

@@ -259,7 +259,7 @@ def test_login_logout_and_deactivated_users(api: Api) -> None:
 
 
 def test_user_admin_refusals(api: Api) -> None:
-    api.refused("POST", "/api/users", 422, "already exists", loc=("body", "name"),
+    api.refused("POST", "/api/users", 409, "a user named 'viewer' already exists",
                 json={"name": "viewer", "role": "viewer", "password": PASSWORD})
     api.refused("POST", "/api/users", 422, "at least 8 characters", loc=("body", "password"),
                 json={"name": "x", "role": "viewer", "password": "short"})
@@ -336,7 +336,7 @@ def test_profile_refusals(api: Api) -> None:
     api.refused("POST", "/api/profiles", 422, "kept for presets", role="operator",
                 json={"preset": "straight", "name": "preset:straight"})
     api.ok("POST", "/api/profiles", "operator", json={"spec": short_spec("taken")})
-    api.refused("POST", "/api/profiles", 422, "already exists", loc=("body", "name"),
+    api.refused("POST", "/api/profiles", 409, "a profile named 'taken' already exists",
                 role="operator", json={"spec": short_spec("taken")})
     api.refused("POST", "/api/profiles", 422, "unknown preset 'nope'", role="operator",
                 loc=("body", "preset"), json={"preset": "nope"})
@@ -383,8 +383,8 @@ def test_vehicle_and_soil_library(api: Api) -> None:
     api.refused("POST", "/api/vehicles", 422, "greater than 0",
                 loc=("body", "params", "mass"), role="operator",
                 json={"name": "bad", "params": {**vehicle, "mass": -5}})
-    api.refused("POST", "/api/vehicles", 422, "already exists", role="operator",
-                json={"name": "38 t", "params": vehicle})
+    api.refused("POST", "/api/vehicles", 409, "a vehicle named '38 t' already exists",
+                role="operator", json={"name": "38 t", "params": vehicle})
     changed = api.ok("PUT", f"/api/vehicles/{made['id']}", "operator",
                      json={"name": "38 t", "description": "paper", "params": vehicle})
     assert changed["description"] == "paper"
@@ -399,7 +399,8 @@ def test_vehicle_and_soil_library(api: Api) -> None:
 def test_benches(api: Api) -> None:
     made = api.ok("POST", "/api/benches", json={"name": "spare", "enabled": False})
     assert made["status"]["state"] in ("offline", "idle")
-    api.refused("POST", "/api/benches", 422, "already exists", json={"name": "spare"})
+    api.refused("POST", "/api/benches", 409, "a bench named 'spare' already exists",
+                json={"name": "spare"})
     api.refused("POST", "/api/benches", 422, "Input should be 'emulated', 'emulated-can' or 'can'",
                 loc=("body", "kind"), json={"name": "x", "kind": "steam"})
     api.refused("POST", "/api/benches", 422, "interface of an emulated-can bench must be",

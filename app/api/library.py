@@ -48,12 +48,16 @@ def _validated_params(spec: type[BaseModel], params: dict[str, Any]) -> dict[str
                       for e in exc.errors()])
 
 
+NOUNS = {"vehicles": "vehicle", "soils": "soil", "benches": "bench"}
+
+
 def _check_unique(
     session: Session, model: Item | type[Bench], name: str, own_id: int | None
 ) -> None:
+    """409 if another row has this name (the database has the last word: ``unique_name``)."""
     existing = session.scalar(select(model.id).where(model.name == name))
     if existing is not None and existing != own_id:
-        conflict(f"a {model.__tablename__[:-1]} named {name!r} already exists")
+        conflict(f"a {NOUNS[model.__tablename__]} named {name!r} already exists")
 
 
 def _get(session: Session, model: Item, item_id: int) -> Any:

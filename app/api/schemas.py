@@ -11,6 +11,7 @@ from datetime import datetime
 from typing import Annotated, Any, Literal
 
 from pydantic import (
+    AfterValidator,
     BaseModel,
     ConfigDict,
     Field,
@@ -20,7 +21,7 @@ from pydantic import (
     model_validator,
 )
 
-from app.storage.auth import PASSWORD_MAX, PASSWORD_MIN
+from app.storage.auth import PASSWORD_MAX, PASSWORD_MIN, check_password
 from app.storage.models import NAME_LENGTH, EventKind, Role, RunState
 
 # A name that refers to something stored: anything a stored name may be (names stored before
@@ -38,7 +39,16 @@ Label = Annotated[str, Field(min_length=1, max_length=NAME_LENGTH, pattern=LABEL
                              description="one line, no '/' or '\\', not only spaces")]
 DESCRIPTION_LENGTH = 10_000
 Description = Annotated[str, Field(max_length=DESCRIPTION_LENGTH)]
-Password = Annotated[SecretStr, Field(min_length=PASSWORD_MIN, max_length=PASSWORD_MAX)]
+
+
+def _password_rule(password: SecretStr) -> SecretStr:
+    check_password(password.get_secret_value())  # the CLI's rule too; says how long it was
+    return password
+
+
+Password = Annotated[SecretStr, AfterValidator(_password_rule), WithJsonSchema(
+    {"type": "string", "format": "password", "writeOnly": True,
+     "minLength": PASSWORD_MIN, "maxLength": PASSWORD_MAX})]
 Id = Annotated[int, Field(ge=1, le=2**31 - 1)]
 Json = dict[str, Any]
 

@@ -41,8 +41,8 @@ def hash_password(password: str) -> str:
 def check_password(password: str) -> str:
     """``password`` if it follows the password rule; ValueError naming the rule otherwise."""
     if not PASSWORD_MIN <= len(password) <= PASSWORD_MAX:
-        raise ValueError(f"password: must be {PASSWORD_MIN} to {PASSWORD_MAX} characters "
-                         f"(got {len(password)})")
+        raise ValueError(f"password: must have at least {PASSWORD_MIN} characters and at most "
+                         f"{PASSWORD_MAX} (got {len(password)})")
     return password
 
 
