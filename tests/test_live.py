@@ -179,3 +179,49 @@ def test_messages_carry_their_json_text_encoded_once_and_strict() -> None:
 def test_bad_subscription_arguments_name_the_field(options: dict, field: str) -> None:
     with pytest.raises(ValueError, match=field):
         LiveHub().subscribe(RUN, **options)
+
+
+def history_samples(hub: LiveHub, run_id: int = RUN) -> list[float]:
+    """The "x" values a late joiner gets as history."""
+    sub = hub.subscribe(run_id)
+    values: list[float] = []
+    while (message := sub.get_nowait()) is not None:
+        if message["type"] == "frame":
+            values += message["channels"]["x"]
+    sub.close()
+    return values
+
+
+def test_history_is_bounded_in_samples_whatever_the_times() -> None:
+    hub = LiveHub(history_seconds=10.0, max_history_samples=1000)
+    index = np.arange(5000)
+    for k in range(0, 5000, 100):  # a publisher whose clock stands still: time never grows
+        hub.publish(RUN, {"type": "frame", "run_id": RUN, "time": np.zeros(100),
+                          "channels": {"x": index[k:k + 100].astype(float)}})
+    kept = history_samples(hub)
+    assert 1000 <= len(kept) <= 1100 and kept[-1] == 4999  # the newest, about the cap
+    hub.publish(RUN, {"type": "frame", "run_id": RUN, "time": np.arange(3000) / RATE,
+                      "channels": {"x": np.arange(3000.0) + 10_000}})  # one frame over the cap
+    kept = history_samples(hub)
+    assert len(kept) == 1000 and kept[0] == 12_000 and kept[-1] == 12_999
+
+
+def test_runs_that_never_end_are_forgotten_beyond_a_bound() -> None:
+    from app.live import OPEN_RUNS_KEPT
+
+    hub = LiveHub()
+    watched = hub.subscribe(1)  # watched runs are kept, however old
+    for run_id in range(1, OPEN_RUNS_KEPT + 50):
+        hub.publish(run_id, {"type": "state", "state": "running"})
+    assert len(hub._topics) == OPEN_RUNS_KEPT  # the memory bound itself
+
+    def backlog(run_id: int) -> list[dict]:
+        sub = hub.subscribe(run_id)
+        messages = [sub.get_nowait()]
+        sub.close()
+        return [m for m in messages if m is not None]
+
+    assert backlog(2) == []  # among the oldest, nobody watching: forgotten
+    assert backlog(OPEN_RUNS_KEPT + 49)[0]["state"] == "running"
+    assert hub.subscriber_count(1) == 1 and watched.get_nowait()["state"] == "running"
+    watched.close()
