@@ -74,8 +74,10 @@ def browser() -> Iterator[Any]:
 
 @pytest.fixture
 def page(browser: Any) -> Iterator[Any]:
+    # bypass_csp: the tests' own wait_for_function strings are eval'd in the page, which the
+    # console's CSP forbids; tests/test_security.py checks the console under its CSP.
     context = browser.new_context(viewport={"width": 1400, "height": 1000},
-                                  accept_downloads=True)
+                                  accept_downloads=True, bypass_csp=True)
     context.set_default_timeout(TIMEOUT_MS)
     page = context.new_page()
     errors: list[str] = []

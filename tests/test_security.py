@@ -467,6 +467,7 @@ def test_console_and_docs_run_under_their_csp(lab: Lab) -> None:
 
     from tests.test_console import CHROMIUM
 
+    run_id = held_run(lab)
     with sync_playwright() as playwright:
         browser = playwright.chromium.launch(executable_path=str(CHROMIUM), headless=True)
         page = browser.new_page()
@@ -476,8 +477,17 @@ def test_console_and_docs_run_under_their_csp(lab: Lab) -> None:
         page.goto(f"{lab.url}/docs")
         page.wait_for_selector(".opblock")
         page.goto(f"{lab.url}/console/")
-        page.wait_for_selector("#username")
+        page.fill("#username", "viewer")
+        page.fill("#password", PASSWORD)
+        page.click("button[type=submit]")
+        page.wait_for_selector("#benches .bench")  # modules, styles and the API: all 'self'
+        hello = page.evaluate("""([url, token]) => new Promise((resolve) => {
+            const ws = new WebSocket(url, ["trackbench", "bearer." + token]);
+            ws.onmessage = (event) => resolve(JSON.parse(event.data).type);
+            ws.onerror = () => resolve("refused");
+        })""", [lab.ws_url(run_id), lab.tokens["viewer"]])
         browser.close()
+    assert hello == "hello"  # the same-origin WebSocket is 'self' for connect-src
     assert not violations, violations
 
 
