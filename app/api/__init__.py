@@ -3,7 +3,9 @@
 Modules: ``deps`` (session, user, roles), ``errors`` (error answers), ``schemas`` (bodies),
 ``auth`` (log-in, users), ``library`` (vehicles, soils, benches), ``profiles`` (presets,
 versioned profiles, preview), ``runs`` (runs, events, bench e-stop), ``campaigns`` (sweeps),
-``traces`` and ``exports`` (trace queries, file exports), ``live_ws`` (the live WebSocket).
+``traces`` and ``exports`` (trace queries, file exports), ``live_ws`` (the live WebSocket),
+``security`` (body limit, strict JSON, security headers, token redaction in logs) and
+``throttle`` (log-in backoff).
 """
 
 from __future__ import annotations
