@@ -7,6 +7,7 @@ import asyncio
 import io
 import json
 import logging
+import re
 import sys
 import time
 from collections.abc import Iterator
@@ -155,6 +156,26 @@ def test_non_finite_json_numbers_are_422_naming_the_field(lab: Lab, path: str, b
     assert error["loc"] == loc and "finite number" in error["msg"]
     assert lab.rows() == before
     assert PASSWORD not in answer.text
+
+
+def json_operations() -> list[tuple[str, str]]:
+    """Every (method, path) of the API that takes a JSON body, path parameters set to 1."""
+    schema = create_app("sqlite://").openapi()
+    return [(method.upper(), re.sub(r"\{[^}]+\}", "1", path))
+            for path, item in schema["paths"].items() for method, op in item.items()
+            if "application/json" in op.get("requestBody", {}).get("content", {})]
+
+
+@pytest.mark.parametrize(("method", "path"), json_operations())
+def test_every_json_body_refuses_non_finite_numbers(lab: Lab, method: str, path: str) -> None:
+    before = lab.rows()
+    for literal in (b"NaN", b"Infinity", b"-Infinity", b"1e400"):
+        body = b'{"ok": 1, "field": {"deep": [0.5, %s]}}' % literal
+        answer = lab.http.request(method, path, content=body, headers={
+            **lab.auth(), "Content-Type": "application/json"})
+        assert answer.status_code == 422, (literal, answer.text)
+        assert answer.json()["detail"][0]["loc"] == ["body", "field", "deep", 1]
+    assert lab.rows() == before
 
 
 def test_non_finite_path_finds_the_first_one() -> None:
