@@ -275,6 +275,20 @@ def test_parallel_creates_of_one_name_give_one_201_and_409s(lab: Lab, path: str,
             assert f"named {body['name']!r} already exists" in answer.json()["detail"]
 
 
+def test_parallel_first_runs_of_a_preset_all_queue(lab: Lab) -> None:
+    """They race to store the preset's copy (a unique name): none may fail for it."""
+
+    def create(_: int) -> httpx.Response:
+        with httpx.Client(base_url=lab.url, timeout=30) as http:
+            return http.post("/api/runs", json={"preset": "ramp-steering", "hold": True},
+                             headers=lab.auth("operator"))
+
+    with ThreadPoolExecutor(8) as pool:
+        answers = list(pool.map(create, range(8)))
+    assert [a.status_code for a in answers] == [201] * 8, [a.text for a in answers]
+    assert len({a.json()["profile_id"] for a in answers}) == 1
+
+
 # --- errors and logs leak no secrets -----------------------------------------------------------
 
 

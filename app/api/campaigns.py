@@ -19,7 +19,7 @@ from sqlalchemy.orm import Session
 
 from app.api.deps import Operator, SchedulerDep, SessionDep, Viewer
 from app.api.errors import AUTHED, CONFLICT, NOT_FOUND, error_item, invalid_many, not_found
-from app.api.profiles import resolve_version
+from app.api.profiles import resolve_version, with_retry
 from app.api.runs import choose_bench, new_run, run_out
 from app.api.schemas import CampaignCreate, CampaignOut, Id
 from app.storage import FINAL_STATES, Campaign, profile_version
@@ -111,11 +111,8 @@ def campaign_out(session: Session, campaign: Campaign) -> CampaignOut:
     )
 
 
-@router.post("/campaigns", response_model=CampaignOut, status_code=status.HTTP_201_CREATED,
-             summary="Create a campaign: one queued run per point of a parameter sweep",
-             responses=AUTHED | NOT_FOUND | CONFLICT)
-def create_campaign(body: CampaignCreate, user: Operator, session: SessionDep,
-                    scheduler: SchedulerDep) -> CampaignOut:
+def _store_campaign(session: Session, body: CampaignCreate, user: Any) -> Campaign:
+    """The campaign and its runs, committed (not yet queued)."""
     bench = choose_bench(session, body.bench)
     base_version = resolve_version(session, body.preset, body.profile_id, body.version)
     try:
@@ -134,6 +131,15 @@ def create_campaign(body: CampaignCreate, user: Operator, session: SessionDep,
                       parameters=point)
         campaign.runs.append(run)
     session.commit()
+    return campaign
+
+
+@router.post("/campaigns", response_model=CampaignOut, status_code=status.HTTP_201_CREATED,
+             summary="Create a campaign: one queued run per point of a parameter sweep",
+             responses=AUTHED | NOT_FOUND | CONFLICT)
+def create_campaign(body: CampaignCreate, user: Operator, session: SessionDep,
+                    scheduler: SchedulerDep) -> CampaignOut:
+    campaign = with_retry(session, lambda: _store_campaign(session, body, user))
     for run in campaign.runs:
         scheduler.queue(run.id)
     session.commit()

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import re
-from typing import Any
+from collections.abc import Callable
+from typing import Any, TypeVar
 
 import numpy as np
 from fastapi import APIRouter, Query, status
 from sqlalchemy import select
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from app.api.deps import Operator, SessionDep, Viewer
@@ -47,7 +49,8 @@ from core.steering_input import curvature as curvature_from_yaw
 
 router = APIRouter(tags=["profiles"])
 
-PRESET_PREFIX = "preset:"  # stored profiles that hold the presets a run used
+PRESET_PREFIX = "preset:"
+T = TypeVar("T")  # stored profiles that hold the presets a run used
 
 
 def validated_spec(spec: Any, loc: tuple[str, ...] = ("body", "spec")) -> TestProfile:
@@ -100,6 +103,19 @@ def resolve_version(
         return profile_version(session, profile, spec)
     assert profile_id is not None  # the request model asks for exactly one
     return get_version(session, get_profile(session, profile_id), version)
+
+
+def with_retry(session: Session, store: Callable[[], T], attempts: int = 3) -> T:
+    """``store()`` (which commits), run again after a rollback when a parallel request stored
+    the same preset copy or profile version first (IntegrityError): the next try finds it."""
+    for attempt in range(attempts):
+        try:
+            return store()
+        except IntegrityError:
+            session.rollback()
+            if attempt == attempts - 1:
+                raise
+    raise AssertionError("unreachable")
 
 
 def version_out(version: ProfileVersion) -> VersionOut:

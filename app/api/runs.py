@@ -11,7 +11,7 @@ from sqlalchemy.orm import Session
 from app.api.deps import Operator, SchedulerDep, SessionDep, Viewer
 from app.api.errors import AUTHED, CONFLICT, NOT_FOUND, conflict, not_found
 from app.api.library import bench_out, get_bench
-from app.api.profiles import resolve_version
+from app.api.profiles import resolve_version, with_retry
 from app.api.schemas import BenchOut, EventOut, Id, Name, RunCreate, RunOut, RunPage
 from app.api.schemas import TraceSummaryOut as TraceSummary
 from app.storage import (
@@ -99,11 +99,15 @@ def create_run(body: RunCreate, user: Operator, session: SessionDep,
                scheduler: SchedulerDep) -> RunOut:
     """The run keeps the exact profile version. It starts when its bench is free, in queue
     order, unless ``hold`` (then ``POST /api/runs/{id}/start`` starts it)."""
-    bench = choose_bench(session, body.bench)
-    version = resolve_version(session, body.preset, body.profile_id, body.version)
-    run = new_run(version, bench, user, realtime=body.realtime, hold=body.hold)
-    session.add(run)
-    session.commit()
+    def store() -> Run:
+        bench = choose_bench(session, body.bench)
+        version = resolve_version(session, body.preset, body.profile_id, body.version)
+        run = new_run(version, bench, user, realtime=body.realtime, hold=body.hold)
+        session.add(run)
+        session.commit()
+        return run
+
+    run = with_retry(session, store)
     scheduler.queue(run.id)
     return run_out(session, refreshed(session, run))
 
