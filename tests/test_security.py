@@ -21,7 +21,7 @@ from sqlalchemy import func, select
 from websockets.asyncio.client import connect
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 
-from app.api.security import RedactTokens, non_finite_path, redact_url
+from app.api.security import RedactTokens, json_depth, non_finite_path, redact_url
 from app.api.throttle import USER_FREE_FAILURES, LoginThrottle
 from app.scheduler import TRACE_CHANNELS
 from app.server import ServerThread, create_app
@@ -176,6 +176,18 @@ def test_every_json_body_refuses_non_finite_numbers(lab: Lab, method: str, path:
         assert answer.status_code == 422, (literal, answer.text)
         assert answer.json()["detail"][0]["loc"] == ["body", "field", "deep", 1]
     assert lab.rows() == before
+
+
+@pytest.mark.parametrize("depth", [40, 900, 100_000])  # parsed, and past the parser's stack
+def test_deeply_nested_json_is_422_not_500(lab: Lab, depth: int) -> None:
+    body = b'{"name": "v", "params": {"a": ' + b"[" * depth + b"]" * depth + b"}}"
+    answer = lab.http.post("/api/vehicles", content=body, headers={
+        **lab.auth("operator"), "Content-Type": "application/json"})
+    assert answer.status_code == 422 and "nested too deeply" in answer.text
+
+
+def test_json_depth_counts_lists_and_objects() -> None:
+    assert json_depth(1) == 0 and json_depth([]) == 1 and json_depth({"a": [{"b": 2}]}) == 3
 
 
 def test_non_finite_path_finds_the_first_one() -> None:

@@ -3,7 +3,8 @@ and the log filter that keeps tokens out of the access log.
 
 - ``RequestGuard`` (ASGI middleware): a body larger than ``max_body_bytes`` is a 413 before any
   route reads it; a JSON body with ``NaN``, ``Infinity`` or ``-Infinity`` (Python's json accepts
-  them; JSON does not) or a number too large for a float is a 422 naming the field. Every
+  them; JSON does not) or a number too large for a float is a 422 naming the field; so is a
+  body nested deeper than ``MAX_JSON_DEPTH`` (never a RecursionError's 500). Every
   response gets the security headers (CSP, no framing, nosniff, no referrer); a route may set
   its own ``Content-Security-Policy`` (the docs page does, for its inline script).
 - ``RedactTokens``: a logging filter for uvicorn's loggers that replaces ``token=...`` in
@@ -24,6 +25,7 @@ from typing import Any
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 DEFAULT_MAX_BODY_BYTES = 1024 * 1024
+MAX_JSON_DEPTH = 32  # a profile is ~4 levels deep; far deeper only serves to exhaust the stack
 REDACTED = "[redacted]"
 _TOKEN_IN_URL = re.compile(r"((?:^|[?&])(?:token|access_token)=)[^&\s\"']*")
 
@@ -52,6 +54,20 @@ def security_headers(csp: str) -> list[tuple[bytes, bytes]]:
         (b"x-content-type-options", b"nosniff"),
         (b"referrer-policy", b"no-referrer"),
     ]
+
+
+def json_depth(value: Any) -> int:
+    """How deeply lists and objects nest in a parsed JSON value (iterative: any depth)."""
+    deepest, stack = 0, [(value, 1)]
+    while stack:
+        item, depth = stack.pop()
+        children = item.values() if isinstance(item, dict) else item \
+            if isinstance(item, list) else None
+        if children is None:
+            continue
+        deepest = max(deepest, depth)
+        stack.extend((child, depth + 1) for child in children)
+    return deepest
 
 
 def non_finite_path(value: Any, path: tuple[str | int, ...] = ()) -> tuple[str | int, ...] | None:
@@ -147,10 +163,17 @@ class RequestGuard:
 
     @staticmethod
     def _non_finite(body: bytes) -> dict[str, Any] | None:
+        """The 422 error item for a non-finite number or a body nested too deeply."""
+        too_deep = {"type": "json_invalid", "loc": ["body"], "input": None,
+                    "msg": f"the JSON is nested too deeply (at most {MAX_JSON_DEPTH} levels)"}
         try:
             data = json.loads(body)
+        except RecursionError:
+            return too_deep
         except (ValueError, UnicodeDecodeError):
             return None  # not JSON at all: the route's own parsing says so
+        if json_depth(data) > MAX_JSON_DEPTH:
+            return too_deep
         path = non_finite_path(data)
         if path is None:
             return None
