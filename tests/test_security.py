@@ -564,3 +564,13 @@ def test_a_run_without_samples_answers_trace_and_export_alike(lab: Lab) -> None:
     csv = lab.http.get(f"/api/runs/{run_id}/export", params={"format": "csv"},
                        headers=lab.auth("viewer")).text
     assert csv.splitlines()[0].startswith("time [s],") and len(csv.splitlines()) == 1
+
+
+def test_env_files_are_ignored_by_git() -> None:
+    import subprocess
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    for name in (".env", ".env.local"):
+        ignored = subprocess.run(["git", "check-ignore", "-q", name], cwd=repo, check=False)
+        assert ignored.returncode == 0, f"{name} is not ignored"
