@@ -4,7 +4,10 @@ The scheduler publishes from its threads; WebSocket handlers consume in an async
 ``publish`` never blocks on a subscriber: each subscription has a bounded queue, and when it is
 full the oldest frame is dropped and the subscriber is told (``{"type": "dropped", "count": n}``
 comes before the next message it gets). A late joiner first gets the run's last state, its
-events so far and the last ``history_seconds`` of frames, then everything new.
+events so far and the last ``history_seconds`` of frames (at most ``max_history_samples``
+samples), then everything new. What the hub keeps is bounded: history per run, events per run
+(``MAX_EVENTS_KEPT``), ended runs (``ENDED_RUNS_KEPT``), runs that never ended
+(``OPEN_RUNS_KEPT``) and each subscriber's queue.
 
 Messages are dicts:
 
@@ -39,9 +42,9 @@ import numpy as np
 from core.metrics import json_safe
 
 HISTORY_SECONDS = 10.0
-# Whatever the sample rate or the times a publisher sends: 10 s at 10 kHz, ~1.3 MB per run
-# (8 channels of float64), the bound on what a run keeps besides its events.
-MAX_HISTORY_SAMPLES = 100_000
+# The history's bound whatever the sample rate or the times a publisher sends: twice 10 s at
+# the loop's 1 kHz, ~5 MB per run with 33 channels of float64.
+MAX_HISTORY_SAMPLES = 20_000
 HISTORY_CHUNK_SAMPLES = 1000  # samples per history message: keeps messages well under 1 MiB
 MAX_EVENTS_KEPT = 200
 ENDED_RUNS_KEPT = 8  # ended runs whose history a late joiner can still get
