@@ -256,10 +256,10 @@ def test_unsafe_names_are_refused(lab: Lab, path: str, body: dict, loc: list) ->
 
 
 def test_names_stored_before_the_rule_stay_reachable(lab: Lab) -> None:
-    from app.storage import Bench
+    from app.storage import BenchRow
 
     with session_scope(make_sessionmaker(lab.engine)) as session:
-        session.add(Bench(name="old bench", kind="emulated", config={}, enabled=False))
+        session.add(BenchRow(name="old bench", kind="emulated", config={}, enabled=False))
     answer = lab.http.get("/api/benches/old bench", headers=lab.auth("viewer"))
     assert answer.status_code == 200 and answer.json()["name"] == "old bench"
     assert lab.http.delete("/api/benches/old bench", headers=lab.auth()).status_code == 204
