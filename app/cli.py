@@ -40,7 +40,8 @@ def cmd_figures(args: argparse.Namespace) -> int:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    """Run a test headless against the emulated bench; exit 0 if it passed, 1 if not."""
+    """Run a test headless against the emulated bench; exit 0 if its verdict is pass (and it
+    completed), 1 for fail or not judged."""
     from app.simulate import simulate
     from core.metrics import json_safe
 
@@ -52,7 +53,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     else:
         for path in paths:
             print(path)
-        verdict = "passed" if run.metrics["passed"] else "FAILED"
+        verdict = run.metrics["verdict"].upper()
         print(f"{run.profile.name}: {verdict}", *run.metrics["failures"], sep="\n  ",
               file=sys.stderr)
     return 0 if run.metrics["passed"] else 1

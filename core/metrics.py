@@ -1,17 +1,28 @@
-"""Metrics of a finished run, from its trace, and pass/fail against the profile's limits.
+"""Metrics of a run, from its trace, as measurements judged against the profile's limits.
 
-- Sync deviation: |sync error| (core.control.sync_error), its maximum over the run and its mean
-  over the last second.
-- Speed and torque errors, per side over the stable phase, as in Table 1: the relative difference
-  of the mean measured value from the mean theoretical one, |mean(x) − mean(x*)| / |mean(x*)|.
-  Theoretical speed is the upper layer's target ω*, measured speed the speed sensor; theoretical
-  torque is the road load T_l the model asks for, measured torque the torque flange's T_e.
+- Sync deviation: |sync error| (core.control.sync_error), its maximum over the run (judged
+  against ``limits.max_sync_error``) and its mean over the last second.
+- Accuracy, per side over the stable phase: the mean measured value minus the mean theoretical
+  one, |mean(x) − mean(x*)|, in % of full scale (the load motor's rated speed and torque at
+  the sprocket, ``limits.full_scale_speed`` and ``full_scale_torque``), as bench makers quote
+  accuracy. Theoretical speed is the upper layer's target ω*, measured speed the speed sensor;
+  theoretical torque is the road load T_l the model asks for, measured torque the torque
+  flange's T_e.
+- Table 1 error: the same difference relative to the theoretical mean,
+  |mean(x) − mean(x*)| / |mean(x*)|, judged only where |mean(x*)| is at least
+  ``limits.table1_min_share_pct`` % of full scale (near zero it divides by almost nothing).
 - Response time (Figure 14C): how late the measured speed follows the target. Over windows of
   ``RESPONSE_WINDOW`` the lag τ that best fits ω(t) ≈ ω*(t − τ) (least squares over a 1 ms grid
   up to ``MAX_RESPONSE_LAG``); a first-order follower with time constant T gives τ = T at the
-  start of a ramp (the tracker's integrator then slowly takes the lag out). Only windows whose
-  target swings by ``MIN_TARGET_SWING`` (40× the speed sensor's noise) count: on a flat target
-  any offset would read as a lag.
+  start of a ramp (the tracker's integrator then slowly takes the lag out). A window contains a
+  response, and counts, only when it lies (with the ``MAX_RESPONSE_LAG`` before it) inside a
+  segment where the profile commands a speed ramp, and its target swings by
+  ``MIN_TARGET_SWING`` (40× the speed sensor's noise): on a flat target any offset would read
+  as a lag, and where the target moves only because the model settles after a ramp there is
+  no command to respond to. The measurement is the largest τ of those windows, both sides.
+
+A run that stopped early is judged on what it reached: the stable-phase measurements are not
+judged unless the trace covers the whole stable phase; a NaN is never a fail.
 """
 
 from __future__ import annotations
@@ -21,6 +32,15 @@ from typing import Any
 
 import numpy as np
 
+from core.measurements import (
+    NO_DATA,
+    NOT_REACHED,
+    TOO_SMALL,
+    Measurement,
+    failures,
+    judged,
+    verdict,
+)
 from core.profiles import TestProfile
 
 RESPONSE_WINDOW = 0.5  # s
@@ -66,14 +86,20 @@ def tracking_errors(trace: dict[str, np.ndarray], window: tuple[float, float]) -
     return out
 
 
-def response_lags(trace: dict[str, np.ndarray], dt: float) -> np.ndarray:
-    """Best-fit lag (s) of measured speed behind target in each window that moves, both sides."""
+def response_lags(
+    trace: dict[str, np.ndarray], dt: float, commanded: np.ndarray | None = None
+) -> np.ndarray:
+    """Best-fit lag (s) of measured speed behind target in each window that contains a
+    response, both sides. ``commanded``: per sample, whether the profile commands a speed ramp
+    there (None: everywhere); a window counts only if it and the lag span before it are."""
     lags = []
     window = max(int(round(RESPONSE_WINDOW / dt)), 2)
     max_shift = int(round(MAX_RESPONSE_LAG / dt))
     for suffix in ("_l", "_r"):
         target, speed = trace["target_speed" + suffix], trace["speed" + suffix]
         for start in range(max_shift, target.size - window + 1, window):
+            if commanded is not None and not commanded[start - max_shift:start + window].all():
+                continue
             piece = target[start - max_shift:start + window]
             if np.ptp(piece) < MIN_TARGET_SWING:
                 continue
@@ -84,6 +110,15 @@ def response_lags(trace: dict[str, np.ndarray], dt: float) -> np.ndarray:
             ]
             lags.append(int(np.argmin(errors)) * dt)
     return np.array(lags)
+
+
+def commanded_ramps(time: np.ndarray, profile: TestProfile) -> np.ndarray:
+    """Per sample of ``time``: True inside a segment whose commanded speed ramps."""
+    out = np.zeros(time.shape, dtype=bool)
+    for segment in profile.segments:
+        if profile.state_at(segment.start).acceleration != 0:
+            out |= (time >= segment.start) & (time < segment.end)
+    return out
 
 
 def step_response_times(
@@ -107,49 +142,113 @@ def step_response_times(
 def run_metrics(
     trace: dict[str, np.ndarray], profile: TestProfile, status: str = "completed"
 ) -> dict[str, Any]:
-    """All metrics of a run, and ``passed`` against the profile's limits."""
+    """All metrics of a run, its ``measurements`` (dicts), ``verdict``, ``failures`` in words
+    and ``passed`` (a completed run whose verdict is pass). ``status`` is the run's end state,
+    kept beside the verdict: an aborted run has a verdict on what it reached, yet never passed."""
+    t = trace["time"]
+    dt = profile.control.lower_period
     sync_max, sync_final = sync_deviation(trace)
     errors = tracking_errors(trace, profile.stable_window)
-    lags = response_lags(trace, profile.control.lower_period) * 1000
+    errors.update(full_scale_errors(trace, profile))
+    lags = response_lags(trace, dt, commanded_ramps(t, profile)) * 1000
     response = {
         "mean": float(lags.mean()) if lags.size else math.nan,
         "max": float(lags.max()) if lags.size else math.nan,
         "windows": int(lags.size),
     }
-    t = trace["time"]
     metrics: dict[str, Any] = {
         "sync_deviation_max": sync_max,
         "sync_deviation_final": sync_final,
         **errors,
         "response_time_ms": response,
-        "simulated_time_s": float(t[-1] + profile.control.lower_period) if t.size else 0.0,
+        "simulated_time_s": float(t[-1] + dt) if t.size else 0.0,
         "status": status,
     }
-    metrics["failures"] = limit_failures(metrics, profile)
-    metrics["passed"] = status == "completed" and not metrics["failures"]
+    measurements = judge(metrics, trace, profile)
+    metrics["measurements"] = [m.to_dict() for m in measurements]
+    metrics["verdict"] = verdict(measurements)
+    metrics["failures"] = failures(measurements)
+    metrics["passed"] = status == "completed" and metrics["verdict"] == "pass"
     return metrics
 
 
-def limit_failures(metrics: dict[str, Any], profile: TestProfile) -> list[str]:
-    """Each broken pass/fail limit, in words (a NaN metric fails its limit: it was not met)."""
+def full_scale(profile: TestProfile) -> tuple[float, float]:
+    """(speed rad/s, torque N·m) full scale at the sprocket."""
     limits = profile.limits
-    checks = [("sync_deviation_max", metrics["sync_deviation_max"], limits.max_sync_error,
-               "rad/s")]
+    torque = limits.full_scale_torque
+    return limits.full_scale_speed, torque if torque is not None else profile.control.max_torque
+
+
+def full_scale_errors(trace: dict[str, np.ndarray], profile: TestProfile) -> dict[str, Any]:
+    """|mean(x) − mean(x*)| over the stable phase in % of full scale, per side."""
+    inside = _window(trace, *profile.stable_window)
+    speed_fs, torque_fs = full_scale(profile)
+    out: dict[str, Any] = {"speed_error_fs_pct": {}, "torque_error_fs_pct": {}}
+    for side, suffix in (("left", "_l"), ("right", "_r")):
+        for key, measured, theory, scale in (
+            ("speed_error_fs_pct", "speed", "target_speed", speed_fs),
+            ("torque_error_fs_pct", "torque", "road_load", torque_fs),
+        ):
+            x, x_star = trace[measured + suffix][inside], trace[theory + suffix][inside]
+            out[key][side] = (abs(float(x.mean() - x_star.mean())) / scale * 100
+                              if x.size else math.nan)
+    return out
+
+
+def reached_stable_phase(trace: dict[str, np.ndarray], profile: TestProfile) -> bool:
+    t = trace["time"]
+    end = profile.stable_window[1]
+    return bool(t.size) and t[-1] + profile.control.lower_period >= end - 1e-6
+
+
+def judge(
+    metrics: dict[str, Any], trace: dict[str, np.ndarray], profile: TestProfile
+) -> list[Measurement]:
+    """The run's measurements against the profile's limits (see the module docstring)."""
+    limits = profile.limits
+    reached = None if reached_stable_phase(trace, profile) else NOT_REACHED
+    if not trace["time"].size:
+        reached = NO_DATA
+    out = [judged("sync_deviation_max", metrics["sync_deviation_max"], "rad/s",
+                  high=limits.max_sync_error)]
     for side in ("left", "right"):
-        checks.append((f"speed_error_pct.{side}", metrics["speed_error_pct"][side],
-                       limits.max_speed_error_pct, "%"))
-        checks.append((f"torque_error_pct.{side}", metrics["torque_error_pct"][side],
-                       limits.max_torque_error_pct, "%"))
-    if metrics["response_time_ms"]["windows"]:  # no window moved: nothing to judge
-        checks.append(("response_time_ms.max", metrics["response_time_ms"]["max"],
-                       limits.max_response_time_ms, "ms"))
-    failures = []
-    for name, value, limit, unit in checks:
-        if limit is None:
-            continue
-        if not value <= limit:  # also catches NaN
-            failures.append(f"{name} = {value:.4g} {unit} exceeds the limit {limit:g} {unit}")
-    return failures
+        out.append(judged(f"speed_accuracy_fs.{side}", metrics["speed_error_fs_pct"][side],
+                          "% FS", high=limits.max_speed_error_fs_pct, reason=reached))
+        out.append(judged(f"torque_accuracy_fs.{side}", metrics["torque_error_fs_pct"][side],
+                          "% FS", high=limits.max_torque_error_fs_pct, reason=reached))
+    out += _table1_measurements(metrics, trace, profile, reached)
+    windows = metrics["response_time_ms"]["windows"]
+    out.append(judged("response_time_max", metrics["response_time_ms"]["max"], "ms",
+                      high=limits.max_response_time_ms,
+                      reason=None if windows else "no window contains a response"))
+    return out
+
+
+def _table1_measurements(
+    metrics: dict[str, Any], trace: dict[str, np.ndarray], profile: TestProfile,
+    reached: str | None,
+) -> list[Measurement]:
+    """Table 1 errors, judged only where the theoretical mean is a fair share of full scale."""
+    limits = profile.limits
+    inside = _window(trace, *profile.stable_window)
+    speed_fs, torque_fs = full_scale(profile)
+    out = []
+    for quantity, theory, scale, unit, limit in (
+        ("speed", "target_speed", speed_fs, "rad/s", limits.max_speed_error_pct),
+        ("torque", "road_load", torque_fs, "N·m", limits.max_torque_error_pct),
+    ):
+        for side, suffix in (("left", "_l"), ("right", "_r")):
+            reason = reached
+            x_star = trace[theory + suffix][inside]
+            mean = abs(float(x_star.mean())) if x_star.size else math.nan
+            floor = limits.table1_min_share_pct / 100 * scale
+            if reason is None and mean < floor:
+                reason = (f"{TOO_SMALL}: |mean| {mean:.4g} {unit} < "
+                          f"{limits.table1_min_share_pct:g} % of full scale ({floor:.4g} {unit})")
+            out.append(judged(f"{quantity}_error_table1.{side}",
+                              metrics[f"{quantity}_error_pct"][side], "%", high=limit,
+                              reason=reason))
+    return out
 
 
 def json_safe(value: Any) -> Any:

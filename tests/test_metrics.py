@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
+from core.measurements import Measurement, judged, verdict
 from core.metrics import (
-    limit_failures,
     relative_error_pct,
     response_lags,
     run_metrics,
@@ -62,17 +62,89 @@ def test_step_response_time_of_a_first_order_lag_is_its_time_constant() -> None:
     np.testing.assert_allclose(times, 0.030, atol=0.0015)
 
 
+def outcomes(metrics: dict) -> dict[str, tuple[str, str | None]]:
+    return {m["name"]: (m["outcome"], m["reason"]) for m in metrics["measurements"]}
+
+
 def test_metrics_judge_the_profiles_limits() -> None:
-    profile = preset("straight").replace(stable_phase={"start": 2.0, "end": 6.0},
-                                         limits={"max_torque_error_pct": 0.5})
+    profile = preset("straight").replace(
+        stable_phase={"start": 2.0, "end": 6.0},
+        limits={"max_torque_error_pct": 0.5, "max_torque_error_fs_pct": 0.03,
+                "max_speed_error_fs_pct": 0.5,  # the 25 ms lag on a ramp: 0.21 % FS
+                "full_scale_torque": 1000.0 / 0.2},  # road load 1000 N·m = 20 % of full scale
+    )
     metrics = run_metrics(synthetic_trace(), profile)
     assert metrics["torque_error_pct"]["left"] == pytest.approx(1.0)
+    assert metrics["torque_error_fs_pct"]["left"] == pytest.approx(10 / 5000 * 100)  # 0.2 % FS
     assert metrics["speed_error_pct"]["right"] > 0
-    assert not metrics["passed"]
+    assert metrics["verdict"] == "fail" and not metrics["passed"]
     assert metrics["failures"] == [
-        "torque_error_pct.left = 1 % exceeds the limit 0.5 %",
-        "torque_error_pct.right = 1 % exceeds the limit 0.5 %",
-    ]  # speed (0.6 %) within 2.5 %, sync 0.2 within 0.5, response 25 ms within 100
-    relaxed = profile.replace(limits={"max_torque_error_pct": None, "max_speed_error_pct": None,
-                                      "max_sync_error": None, "max_response_time_ms": None})
-    assert limit_failures(metrics, relaxed) == []
+        "torque_accuracy_fs.left = 0.2 % FS > 0.03 % FS",
+        "torque_accuracy_fs.right = 0.22 % FS > 0.03 % FS",
+        "torque_error_table1.left = 1 % > 0.5 %",
+        "torque_error_table1.right = 1 % > 0.5 %",
+    ]  # speed within its limits, sync 0.2 within 0.5, response 25 ms within 100
+    for m in metrics["measurements"]:
+        assert set(m) == {"name", "value", "unit", "low", "high", "outcome", "reason"}
+    off = {key: None for key in ("max_torque_error_pct", "max_speed_error_pct",
+                                 "max_speed_error_fs_pct", "max_torque_error_fs_pct",
+                                 "max_sync_error", "max_response_time_ms")}
+    relaxed = run_metrics(synthetic_trace(), profile.replace(limits=off))
+    assert relaxed["verdict"] == "not judged" and relaxed["failures"] == []
+    assert {reason for _, reason in outcomes(relaxed).values()} == {"switched off"}
+
+
+def test_table_1_error_is_not_judged_on_a_signal_near_zero() -> None:
+    profile = preset("straight").replace(stable_phase={"start": 2.0, "end": 6.0},
+                                         limits={"max_torque_error_pct": 0.5,
+                                                 "max_speed_error_fs_pct": 0.5})
+    metrics = run_metrics(synthetic_trace(), profile)  # 1000 N·m of a 30 kN·m full scale
+    outcome, reason = outcomes(metrics)["torque_error_table1.left"]
+    assert outcome == "not judged" and reason.startswith("signal too small to judge")
+    assert outcomes(metrics)["torque_accuracy_fs.left"][0] == "pass"  # 10 N·m = 0.03 % FS
+    assert metrics["verdict"] == "pass"
+
+
+def test_an_aborted_run_is_judged_on_what_it_reached() -> None:
+    trace = {name: values[:3000] for name, values in synthetic_trace().items()}  # 3 s of 6
+    trace["speed_l"] = trace["speed_l"].copy()
+    trace["speed_l"][-100:] = math.nan  # the sensor died before the abort
+    profile = preset("straight").replace(stable_phase={"start": 2.0, "end": 6.0})
+    metrics = run_metrics(trace, profile, "aborted")
+    got = outcomes(metrics)
+    for name in ("speed_accuracy_fs.left", "torque_error_table1.right", "speed_error_table1.left"):
+        assert got[name] == ("not judged", "phase not reached")
+    assert got["sync_deviation_max"][0] == "pass"
+    assert metrics["status"] == "aborted"
+    assert metrics["verdict"] == "pass" and metrics["failures"] == []  # no fail from NaN
+    assert metrics["passed"] is False  # the verdict is on what it reached; it never completed
+
+
+def test_an_empty_run_is_not_judged() -> None:
+    empty = {name: values[:0] for name, values in synthetic_trace().items()}
+    metrics = run_metrics(empty, preset("straight"), "failed")
+    assert metrics["verdict"] == "not judged"
+    assert all(m["outcome"] == "not judged" for m in metrics["measurements"])
+
+
+def test_response_time_counts_only_windows_inside_a_commanded_ramp() -> None:
+    trace = synthetic_trace(lag=0.025)
+    commanded = trace["time"] < 3.0
+    lags = response_lags(trace, DT, commanded)
+    assert 0 < lags.size < response_lags(trace, DT).size
+    assert response_lags(trace, DT, np.zeros_like(commanded)).size == 0
+
+
+def test_verdict_rule() -> None:
+    ok, bad = judged("a", 1.0, "m", high=2.0), judged("b", 3.0, "m", high=2.0)
+    missing = judged("c", math.nan, "m", high=2.0)
+    assert (ok.outcome, bad.outcome, missing.outcome) == ("pass", "fail", "not judged")
+    assert missing.reason == "no data"
+    assert verdict([ok, missing]) == "pass"
+    assert verdict([ok, bad, missing]) == "fail"
+    assert verdict([missing]) == verdict([]) == "not judged"
+    assert judged("d", 1.0, "m", low=2.0).outcome == "fail"
+    assert bad.failure_text() == "b = 3 m > 2 m"
+    assert Measurement("e", math.nan, "m").to_dict()["value"] is None
+    with pytest.raises(ValueError, match="f.low"):
+        judged("f", 1.0, "m", low=3.0, high=2.0)

@@ -151,3 +151,30 @@ def test_the_user_document_lists_every_channel_and_its_example_is_a_valid_profil
     example = re.search(r"```yaml\n(.*?)```", text, re.S).group(1)
     profile = profile_from_dict(yaml.safe_load(example))
     assert profile.name == "climb-and-turn" and len(profile.disturbances) == 2
+
+
+# every preset's verdict, with and without cross-coupling (virtual time, headless): the pulse and
+# delay presets carry the paper's sync-deviation claim, so without CCC they fail on it alone
+PRESET_VERDICTS = {
+    "straight": ("pass", "pass", set()),
+    "pulse-disturbance": ("pass", "fail", {"sync_deviation_max"}),
+    "delay-disturbance": ("pass", "fail", {"sync_deviation_max", "response_time_max"}),
+    "ramp-steering": ("pass", "fail", {"sync_deviation_max"}),
+    "load-steering-test": ("pass", "pass", set()),
+}
+MARGIN = 0.15  # every judged measurement of a passing preset stays 15 % inside its limit
+
+
+@pytest.mark.parametrize("name", sorted(PRESET_VERDICTS))
+def test_every_preset_passes_its_limits_with_ccc_and_the_disturbed_ones_fail_without(
+    name, tmp_path, capsys
+) -> None:
+    with_ccc, without_ccc, failing = PRESET_VERDICTS[name]
+    code, on = simulate(capsys, name, "--out", str(tmp_path / "on"))
+    assert (on["verdict"], code) == (with_ccc, 0)
+    for m in on["measurements"]:
+        if m["outcome"] == "pass":
+            assert m["value"] <= (1 - MARGIN) * m["high"], m
+    code, off = simulate(capsys, name, "--no-ccc", "--out", str(tmp_path / "off"))
+    assert (off["verdict"], code) == (without_ccc, 0 if without_ccc == "pass" else 1)
+    assert {m["name"] for m in off["measurements"] if m["outcome"] == "fail"} == failing

@@ -67,6 +67,9 @@ def _pulse_disturbance() -> dict[str, Any]:
             {"type": "torque-pulse", "side": "left", "amplitude": 500.0, "start": 13.75,
              "duration": 0.5},
         ],
+        # the paper's claim (Figure 10A): without cross-coupling the sides part by ~0.3 rad/s
+        # at the pulse, with it by 0.04 rad/s; a bench that holds 0.15 rad/s shows the CCC works
+        "limits": {"max_sync_error": 0.15},
     }
 
 
@@ -85,6 +88,9 @@ def _delay_disturbance() -> dict[str, Any]:
             _segment(16.0, 20.0, speed=8.0),
         ],
         "disturbances": [{"type": "delay", "side": "left", "delay": 0.1, "start": 10.0}],
+        # the paper's claim (Figure 10B): the largest deviation drops from 1.20 rad/s without
+        # cross-coupling to 0.24 rad/s with it
+        "limits": {"max_sync_error": 0.24},
     }
 
 

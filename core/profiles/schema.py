@@ -258,13 +258,25 @@ PositiveOrOff = Positive | None
 
 
 class Limits(_Frozen):
-    """Pass/fail limits; None switches a check off. Defaults: Table 1 (errors under 2.5 %),
-    Figure 14C (max response 68 ms → 100 ms allowed), and 0.5 rad/s sync error (Figure 10B
-    peaks at 0.24 rad/s with cross-coupling and at 1.20 rad/s without)."""
+    """Pass/fail limits (core.metrics judges them); None switches a check off.
+
+    Accuracy is judged against full scale, as bench makers quote it: |mean error| over the
+    stable phase in % of the load motor's rated speed (``full_scale_speed``, rad/s at the
+    sprocket) and torque (``full_scale_torque``, N·m at the sprocket; None: control.max_torque).
+    The paper's Table 1 error, relative to the theoretical mean (errors under 2.5 %), is judged
+    only where that mean is at least ``table1_min_share_pct`` % of full scale: near zero it
+    divides by almost nothing. Response time: Figure 14C (max 68 ms → 100 ms allowed). Sync
+    error 0.5 rad/s (Figure 10B peaks at 0.24 rad/s with cross-coupling, 1.20 rad/s without).
+    """
 
     max_sync_error: PositiveOrOff = 0.5  # rad/s, max |(ω_l − ω_l*) − (ω_r − ω_r*)|
-    max_speed_error_pct: PositiveOrOff = 2.5  # per side, over the stable phase
-    max_torque_error_pct: PositiveOrOff = 2.5  # per side, over the stable phase
+    max_speed_error_fs_pct: PositiveOrOff = 0.2  # % of full_scale_speed, per side
+    max_torque_error_fs_pct: PositiveOrOff = 0.5  # % of full_scale_torque, per side
+    full_scale_speed: Positive = 60.0  # rad/s at the sprocket (≈ 62 km/h on r = 0.286 m)
+    full_scale_torque: PositiveOrOff = None  # N·m at the sprocket; None → control.max_torque
+    max_speed_error_pct: PositiveOrOff = 2.5  # Table 1, per side, over the stable phase
+    max_torque_error_pct: PositiveOrOff = 2.5  # Table 1, per side, over the stable phase
+    table1_min_share_pct: Annotated[float, Field(ge=0, le=100)] = 10.0  # % of full scale
     max_response_time_ms: PositiveOrOff = 100.0
 
 
