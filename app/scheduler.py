@@ -39,6 +39,7 @@ import numpy as np
 from sqlalchemy import Engine, select, update
 from sqlalchemy.orm import Session
 
+from app import run_record
 from app.live import LiveHub
 from app.storage import (
     FINAL_STATES,
@@ -503,6 +504,7 @@ class Scheduler:
             event = transition(run, RunState.RUNNING,
                                user=session.get(User, user_id) if user_id else None)
             event.message = f"queued → running ({how})"
+            run.record = run_record.at_start(run, slot.link.info if slot.link else None)
         try:
             profile = profile_from_dict(spec)
         except ValueError as exc:
@@ -558,6 +560,7 @@ class Scheduler:
                 run = session.get(Run, active.run_id)
                 run.metrics = metrics
                 run.passed = bool(metrics.get("passed"))
+                run.verdict = metrics.get("verdict")
                 user = session.get(User, active.stop_user_id) if active.stop_user_id else None
                 transition(run, status, message=message,
                            user=user if status == RunState.ABORTED else None)

@@ -8,9 +8,11 @@ Every refused request is checked to leave every table's row count unchanged.
 from __future__ import annotations
 
 import io
+import json
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
+from datetime import datetime
 from typing import Any
 
 import httpx
@@ -20,6 +22,7 @@ import pytest
 import scipy.io
 from sqlalchemy import Engine, func, select
 
+from app import run_record
 from app.api.campaigns import MAX_RUNS, SweepError, point_profiles, set_path, sweep_points
 from app.scheduler import TRACE_CHANNELS
 from app.server import ServerThread, create_app
@@ -124,6 +127,7 @@ def finished_run_with_trace(api: Api, seconds: float = 5.0, spike: float = 1e4) 
     with session_scope(sessions) as session:
         run = session.get(Run, version_id)
         transition(run, "running")
+        run.record = run_record.at_start(run, {"host": "rig-pc", "pid": 4242})
     with TraceWriter(api.engine, version_id, TRACE_CHANNELS) as writer:
         for i in range(0, n, 100):
             writer.append(t[i:i + 100], {k: v[i:i + 100] for k, v in values.items()})
@@ -131,6 +135,7 @@ def finished_run_with_trace(api: Api, seconds: float = 5.0, spike: float = 1e4) 
         run = session.get(Run, version_id)
         run.metrics = {"passed": True, "sync_deviation_max": 0.1}
         run.passed = True
+        run.verdict = "pass"
         transition(run, "completed")
     return version_id
 
@@ -637,8 +642,17 @@ def test_exports_read_back(api: Api, tmp_path: Any) -> None:
         files[fmt] = tmp_path / f"run.{fmt}"
         files[fmt].write_bytes(answer.content)
 
-    csv = np.loadtxt(io.StringIO(files["csv"].read_text()), delimiter=",", skiprows=1)
-    header = files["csv"].read_text().splitlines()[0].split(",")
+    detail = api.ok("GET", f"/api/runs/{run_id}", "viewer")
+    record = detail["record"]
+    assert record["worker"] == {"host": "rig-pc", "pid": 4242}
+    assert record["started_at"] == detail["started_at"].replace("Z", "+00:00")
+    lines = files["csv"].read_text().splitlines()
+    comments = [line for line in lines if line.startswith("# ")]
+    assert "# record.worker.host: rig-pc" in comments
+    assert f"# record.profile.spec_sha256: {record['profile']['spec_sha256']}" in comments
+    csv = np.loadtxt(io.StringIO(files["csv"].read_text()), delimiter=",",
+                     skiprows=len(comments) + 1)
+    header = lines[len(comments)].split(",")
     assert header[0] == "time [s]" and "target_speed_l [rad/s]" in header and len(csv) == 2000
     assert len(header) == 1 + len(TRACE_CHANNELS)
     np.testing.assert_allclose(csv[:, header.index("speed_l [rad/s]")],
@@ -653,9 +667,15 @@ def test_exports_read_back(api: Api, tmp_path: Any) -> None:
     np.testing.assert_array_equal(mat["time"], stored.time)
     np.testing.assert_array_equal(mat["speed_r"], stored.channels["speed_r"])
     assert str(mat["units"]["speed_r"]) == "rad/s"
+    assert json.loads(str(mat["run"]["record"]))["seed"] == record["seed"]
+    parquet_meta = json.loads(table.schema.metadata[b"trackbench"])
+    assert parquet_meta["record"] == record
 
     with MDF(files["mf4"]) as mdf:
         signal = mdf.get("sync_error")
         np.testing.assert_array_equal(signal.samples, stored.channels["sync_error"])
         np.testing.assert_allclose(signal.timestamps, stored.time)
         assert signal.unit == "rad/s"
+        assert json.loads(mdf.header.description)["record"] == record
+        started = datetime.fromisoformat(record["started_at"])
+        assert mdf.header.start_time.timestamp() == pytest.approx(started.timestamp(), abs=1e-6)

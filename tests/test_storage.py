@@ -144,6 +144,32 @@ def test_migration_0002_adds_the_estop_latch_and_its_downgrade_keeps_the_benches
         engine.dispose()
 
 
+def test_migration_0003_adds_verdict_record_and_notes_and_its_downgrade_keeps_the_runs(
+    tmp_path: Path,
+) -> None:
+    url = sqlite_url(tmp_path / "record.db")
+    upgrade(url)
+    added = {"verdict", "record", "notes"}
+    assert added <= columns(url, "runs")
+    engine = make_engine(url)
+    try:
+        with make_sessionmaker(engine)() as session, session.begin():
+            session.add(Run(bench=Bench(name="rig"), verdict="pass", record={"seed": 3},
+                            notes=[{"user": "alice", "text": "ok"}],
+                            profile_version=create_profile(session, "straight",
+                                                           preset("straight"))))
+        downgrade(url, "0002")
+        assert not added & columns(url, "runs")
+        with engine.connect() as connection:
+            assert connection.execute(text("SELECT count(*) FROM runs")).scalar() == 1
+        upgrade(url)
+        with make_sessionmaker(engine)() as session:
+            run = session.scalar(select(Run))
+            assert run.verdict is run.record is run.notes is None
+    finally:
+        engine.dispose()
+
+
 def test_migrated_schema_matches_the_models(engine: Engine) -> None:
     with engine.connect() as connection:
         differences = compare_metadata(MigrationContext.configure(connection), Base.metadata)

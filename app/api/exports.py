@@ -2,15 +2,19 @@
 
 Every format carries the time (s, float64), every channel in the trace's dtype, and the units
 (CSV: in the header as ``name [unit]``; Parquet: field metadata; .mat: a ``units`` struct;
-MDF4: the channel unit). CSV, Parquet and MDF4 are written batch by batch (``iter_trace``), so
-a long run does not have to fit in memory; .mat is written in one go (scipy's ``savemat``
-takes whole arrays).
+MDF4: the channel unit), and the run's metadata with its run record (app.run_record): CSV
+``# key: value`` comment lines above the header, Parquet the schema's ``trackbench`` metadata
+(JSON), .mat the ``run`` struct, MDF4 the header comment (JSON), with the MDF4 start of
+measurement set to the run's start. CSV, Parquet and MDF4 are written batch by batch
+(``iter_trace``), so a long run does not have to fit in memory; .mat is written in one go
+(scipy's ``savemat`` takes whole arrays).
 """
 
 from __future__ import annotations
 
 import json
 from collections.abc import Callable, Iterator
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +24,7 @@ import pyarrow.parquet as pq
 from scipy.io import savemat
 from sqlalchemy import Engine
 
+from app.run_record import as_text
 from app.storage import TraceData, iter_trace, read_full_trace, trace_info
 from core.loop import CHANNEL_UNITS
 
@@ -49,10 +54,21 @@ def write_csv(engine: Engine, run_id: int, path: Path, meta: dict[str, Any]) -> 
     channels = data_channels(trace_info(engine, run_id).channels)
     header = ",".join(f"{name} [{unit(name)}]" for name in ["time", *channels])
     with path.open("w", encoding="utf-8", newline="") as file:
+        for line in csv_comment(meta):
+            file.write(f"# {line}\n")
         file.write(header + "\n")
         for batch in _batches(engine, run_id, channels):
             table = np.column_stack([batch.time, *(batch.channels[c] for c in channels)])
             np.savetxt(file, table, delimiter=",", fmt="%.9g")
+
+
+def csv_comment(meta: dict[str, Any]) -> list[str]:
+    """The run's metadata as ``key: value`` lines, the record's keys dotted (``record.seed``)."""
+    flat = {k: v for k, v in meta.items() if k != "record"}
+    lines = [f"{k}: {v}" for k, v in flat.items()]
+    if meta.get("record"):
+        lines += [f"record.{line}" for line in as_text(meta["record"]).splitlines()]
+    return lines
 
 
 def write_parquet(engine: Engine, run_id: int, path: Path, meta: dict[str, Any]) -> None:
@@ -85,6 +101,8 @@ def write_mf4(engine: Engine, run_id: int, path: Path, meta: dict[str, Any]) -> 
     channels = data_channels(trace_info(engine, run_id).channels)
     with MDF(version="4.10") as mdf:
         mdf.header.comment = json.dumps(meta)
+        if meta.get("started_at"):  # start of measurement: the run's, not the export's
+            mdf.header.start_time = datetime.fromisoformat(meta["started_at"])
         group = None
         for batch in _batches(engine, run_id, channels):
             if group is None:

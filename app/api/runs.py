@@ -8,11 +8,22 @@ from fastapi import APIRouter, Query, status
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
+from app import run_record
 from app.api.deps import Operator, SchedulerDep, SessionDep, Viewer
 from app.api.errors import AUTHED, CONFLICT, NOT_FOUND, conflict, not_found
 from app.api.library import bench_out, get_bench
 from app.api.profiles import resolve_version
-from app.api.schemas import BenchOut, EventOut, Id, Name, RunCreate, RunOut, RunPage
+from app.api.schemas import (
+    BenchOut,
+    EventOut,
+    Id,
+    Name,
+    NoteCreate,
+    RunCreate,
+    RunOut,
+    RunPage,
+    Verdict,
+)
 from app.api.schemas import TraceSummaryOut as TraceSummary
 from app.storage import (
     FINAL_STATES,
@@ -24,6 +35,7 @@ from app.storage import (
     RunState,
     Trace,
     User,
+    utcnow,
 )
 
 router = APIRouter()
@@ -53,7 +65,9 @@ def run_out(session: Session, run: Run) -> RunOut:
         hold=bool((run.parameters or {}).get("hold")), parameters=parameters,
         created_at=run.created_at, started_at=run.started_at, finished_at=run.finished_at,
         created_by=run.created_by.name if run.created_by else None, passed=run.passed,
-        message=run.message, metrics=run.metrics,
+        verdict=run.verdict, measurements=(run.metrics or {}).get("measurements") or [],
+        message=run.message, metrics=run.metrics, record=run_record.for_run(run),
+        notes=list(run.notes or []),
         trace=None if trace is None else TraceSummary(
             channels=list(trace.channels), n_samples=trace.n_samples, t_first=trace.t_first,
             t_last=trace.t_last, complete=trace.complete),
@@ -115,6 +129,7 @@ def list_runs(
     state: RunState | None = None,
     bench: Name | None = None,
     campaign_id: Id | None = None,
+    verdict: Verdict | None = None,
     limit: int = Query(50, ge=1, le=1000),
     offset: int = Query(0, ge=0, le=2**31 - 1),
 ) -> RunPage:
@@ -125,6 +140,8 @@ def list_runs(
         query = query.join(Run.bench).where(Bench.name == bench)
     if campaign_id is not None:
         query = query.where(Run.campaign_id == campaign_id)
+    if verdict is not None:
+        query = query.where(Run.verdict == verdict)
     total = session.scalar(select(func.count()).select_from(query.subquery())) or 0
     runs = session.scalars(query.order_by(Run.id.desc()).limit(limit).offset(offset))
     return RunPage(total=total, items=[run_out(session, r) for r in runs])
@@ -208,6 +225,17 @@ def run_metrics(run_id: Id, user: Viewer, session: SessionDep) -> dict[str, Any]
     run = get_run(session, run_id)
     return {"run_id": run.id, "state": run.state.value, "passed": run.passed,
             "metrics": run.metrics}
+
+
+@router.post("/runs/{run_id}/notes", response_model=RunOut, tags=["runs"],
+             summary="Add an operator note to a run (who and when are recorded)",
+             responses=AUTHED | NOT_FOUND)
+def add_note(run_id: Id, body: NoteCreate, user: Operator, session: SessionDep) -> RunOut:
+    run = get_run(session, run_id)
+    note = {"user": user.name, "time": utcnow().isoformat(), "text": body.text}
+    run.notes = [*(run.notes or []), note]  # a new list: JSON columns track assignment only
+    session.commit()
+    return run_out(session, run)
 
 
 # --- bench control -----------------------------------------------------------------------------

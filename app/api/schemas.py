@@ -17,6 +17,7 @@ from app.storage.models import NAME_LENGTH, EventKind, Role, RunState
 Name = Annotated[str, Field(min_length=1, max_length=NAME_LENGTH, pattern=r"\S")]
 Id = Annotated[int, Field(ge=1, le=2**31 - 1)]
 Json = dict[str, Any]
+Verdict = Literal["pass", "fail", "not judged"]
 
 
 class _In(BaseModel):
@@ -242,9 +243,18 @@ class RunOut(BaseModel):
     finished_at: datetime | None
     created_by: str | None
     passed: bool | None
+    verdict: str | None = Field(description="pass, fail or not judged; null until judged")
+    measurements: list[Json] = Field(
+        description="each {name, value, unit, low, high, outcome, reason}; empty until judged")
     message: str
     metrics: Json | None
+    record: Json | None = Field(description="the run record (null before the run started)")
+    notes: list[Json] = Field(description="operator notes: {user, time, text}")
     trace: TraceSummaryOut | None
+
+
+class NoteCreate(BaseModel):
+    text: str = Field(min_length=1, max_length=10_000)
 
 
 class RunPage(BaseModel):

@@ -14,6 +14,7 @@ from fastapi.responses import FileResponse, Response
 from sqlalchemy.orm import Session
 from starlette.background import BackgroundTask
 
+from app import run_record
 from app.api.deps import SessionDep, Viewer
 from app.api.errors import AUTHED, CONFLICT, NOT_FOUND, conflict, invalid
 from app.api.exports import MEDIA_TYPES, WRITERS, data_channels, unit
@@ -120,7 +121,9 @@ def export(
     version = run.profile_version
     meta = {"run_id": run.id, "state": run.state.value, "bench": run.bench.name,
             "profile": version.profile.name, "profile_version": version.version,
-            "n_samples": info.n_samples, "complete": info.complete}
+            "n_samples": info.n_samples, "complete": info.complete, "verdict": run.verdict,
+            "started_at": run.started_at.isoformat() if run.started_at else None,
+            "record": run_record.for_run(run)}
     handle, name = tempfile.mkstemp(prefix=f"trackbench-run{run_id}-", suffix=f".{format}")
     os.close(handle)
     path = Path(name)

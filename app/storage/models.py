@@ -286,6 +286,9 @@ class Run(Base):
     metrics: Mapped[dict[str, Any] | None]
     passed: Mapped[bool | None] = mapped_column(Boolean)
     message: Mapped[str] = mapped_column(Text, default="")  # why it failed / was aborted
+    verdict: Mapped[str | None] = mapped_column(String(16))  # pass, fail, not judged
+    record: Mapped[dict[str, Any] | None]  # the run record at its start (app.run_record)
+    notes: Mapped[list[Any] | None]  # operator notes: {"user", "time", "text"}
 
     profile_version: Mapped[ProfileVersion] = relationship()
     bench: Mapped[Bench] = relationship()
