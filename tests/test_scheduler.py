@@ -80,6 +80,7 @@ def get_run(engine: Engine, run_id: int) -> Run:
     with make_sessionmaker(engine)() as session:
         run = session.get(Run, run_id)
         _ = run.events, [e.user for e in run.events]  # loaded while the session is open
+        _ = run.bench, run.profile_version
         return run
 
 
@@ -157,6 +158,12 @@ def test_runs_complete_in_queue_order_with_traces_metrics_and_live_frames(
         assert run.metrics["samples"] == info.n_samples
         assert run.metrics["status"] == "completed" and run.passed is run.metrics["passed"]
         assert run.metrics["wall_time_s"] > 0 and "sync_deviation_max" in run.metrics
+        assert run.verdict == run.metrics["verdict"] in ("pass", "fail", "not judged")
+        record = run.record  # taken at the start: the worker's process, the exact spec
+        assert record["worker"]["pid"] not in (None, os.getpid())
+        assert record["bench"]["name"] == run.bench.name and record["clock"] == (
+            "real time" if run.realtime else "virtual")
+        assert record["profile"]["spec_sha256"] == run.profile_version.spec_hash
         kinds = [(e.kind, e.message) for e in run.events]
         assert kinds[0][0] is EventKind.STATE and kinds[-1] == (EventKind.STATE,
                                                                 "running → completed")
