@@ -6,15 +6,19 @@ tests use ``run_headless`` directly. A run writes into its directory
 - ``trace.csv`` and ``trace.parquet``: every recorded channel at the lower-layer rate (units in
   the Parquet schema's metadata and in the CSV header),
 - ``speeds.png``, ``torques.png``, ``sync.png``: what a test engineer looks at first,
-- ``metrics.json``, ``events.json`` and ``profile.json`` (the exact profile that ran).
+- ``metrics.json`` (with the ``verdict`` and ``measurements``), ``events.json``,
+  ``profile.json`` (the exact profile that ran) and ``record.json`` (the run record),
+- ``report.html`` and ``report.pdf``: the test report (app.report).
 """
 
 from __future__ import annotations
 
+import getpass
 import json
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -25,9 +29,11 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from tqdm import tqdm
 
+from app import run_record
+from app.report import RunReport, run_html, run_pdf
 from core.bench_interface import VirtualClock
 from core.loop import CHANNEL_NAMES, CHANNEL_UNITS, LoopResult, Trace, run_loop
-from core.metrics import json_safe, run_metrics
+from core.metrics import json_safe, run_metrics, table1_rows
 from core.profiles import TestProfile, load_profile, preset, preset_names
 from drivers.profile_bench import emulated_bench_for
 
@@ -37,6 +43,7 @@ class HeadlessRun:
     profile: TestProfile  # as run (cross-coupling switch applied)
     result: LoopResult
     metrics: dict[str, Any]
+    record: dict[str, Any] = field(default_factory=dict)
 
     @property
     def trace(self) -> Trace:
@@ -68,13 +75,39 @@ def run_headless(
         profile = profile.replace(control=profile.control.replace(cross_coupling=cross_coupling))
     clock = VirtualClock()
     bench = emulated_bench_for(profile, clock)
+    started_at = datetime.now(UTC)
     started = time.perf_counter()
     result = run_loop(profile, bench, clock, progress=progress)
     wall = time.perf_counter() - started
     metrics = run_metrics(result.trace, profile, result.status)
     metrics["wall_time_s"] = wall
     metrics["realtime_factor"] = metrics["simulated_time_s"] / wall if wall > 0 else None
-    return HeadlessRun(profile, result, metrics)
+    record = run_record.build(
+        bench={"name": "headless", "kind": "emulated", "config": {}},
+        profile_spec=profile.to_dict(), profile_version=None, operator=_operator(),
+        realtime=False, queued_at=started_at, started_at=started_at,
+        finished_at=datetime.now(UTC))
+    return HeadlessRun(profile, result, metrics, record)
+
+
+def _operator() -> str | None:
+    try:
+        return getpass.getuser()
+    except (KeyError, OSError):
+        return None
+
+
+def report(run: HeadlessRun) -> RunReport:
+    """The test report of a headless run."""
+    ccc = "with" if run.profile.control.cross_coupling else "without"
+    return RunReport(
+        title=f"{run.profile.name}, {ccc} cross-coupling (headless, emulated bench)",
+        verdict=run.metrics["verdict"], state=run.result.status,
+        measurements=run.metrics["measurements"],
+        table1=table1_rows(run.trace, run.profile.stable_window), trace=run.trace,
+        events=[{"time": f"{e.time:.3f} s", "kind": e.kind, "message": e.message}
+                for e in run.result.events],
+        record=run.record, stable_phase=run.profile.stable_window)
 
 
 def simulate(
@@ -106,10 +139,16 @@ def write_run(run: HeadlessRun, out_dir: Path) -> list[Path]:
         ("metrics.json", run.metrics),
         ("events.json", [asdict(e) for e in run.result.events]),
         ("profile.json", run.profile.to_dict()),
+        ("record.json", run.record),
     ):
         path = out_dir / name
         path.write_text(json.dumps(json_safe(content), indent=2) + "\n")
         paths.append(path)
+    test_report = report(run)
+    paths.append(out_dir / "report.html")
+    paths[-1].write_text(run_html(test_report), encoding="utf-8")
+    paths.append(out_dir / "report.pdf")
+    paths[-1].write_bytes(run_pdf(test_report))
     return paths
 
 

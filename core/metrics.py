@@ -86,6 +86,24 @@ def tracking_errors(trace: dict[str, np.ndarray], window: tuple[float, float]) -
     return out
 
 
+def table1_rows(trace: dict[str, np.ndarray], window: tuple[float, float]) -> list[dict[str, Any]]:
+    """Table 1 as the paper prints it: per side, mean theoretical and measured speed and
+    torque over ``window`` and their relative error (%)."""
+    inside = _window(trace, *window)
+    rows = []
+    for quantity, measured, theory, unit in (("speed", "speed", "target_speed", "rad/s"),
+                                             ("torque", "torque", "road_load", "N·m")):
+        for side, suffix in (("left", "_l"), ("right", "_r")):
+            x, x_star = trace[measured + suffix][inside], trace[theory + suffix][inside]
+            rows.append({
+                "quantity": quantity, "side": side, "unit": unit,
+                "theoretical": float(x_star.mean()) if x_star.size else math.nan,
+                "measured": float(x.mean()) if x.size else math.nan,
+                "error_pct": relative_error_pct(x, x_star),
+            })
+    return rows
+
+
 def response_lags(
     trace: dict[str, np.ndarray], dt: float, commanded: np.ndarray | None = None
 ) -> np.ndarray:

@@ -178,3 +178,21 @@ def test_every_preset_passes_its_limits_with_ccc_and_the_disturbed_ones_fail_wit
     code, off = simulate(capsys, name, "--no-ccc", "--out", str(tmp_path / "off"))
     assert (off["verdict"], code) == (without_ccc, 0 if without_ccc == "pass" else 1)
     assert {m["name"] for m in off["measurements"] if m["outcome"] == "fail"} == failing
+
+
+def test_simulate_writes_a_test_report_whose_pdf_reads_back(short_file, tmp_path, capsys) -> None:
+    from pypdf import PdfReader
+
+    code, metrics = simulate(capsys, str(short_file), "--no-ccc", "--out", str(tmp_path))
+    assert metrics["verdict"] == "fail" and code == 1  # 0.15 rad/s: the pulse without CCC
+    text = " ".join(page.extract_text() for page in PdfReader(tmp_path / "report.pdf").pages)
+    text = re.sub(r"\s+", " ", text)
+    assert "VERDICT: FAIL" in text
+    for m in metrics["measurements"]:
+        assert m["name"] in text
+    assert "Sign-off" in text and "spec_sha256" in text
+    page = (tmp_path / "report.html").read_text()
+    assert "Verdict: FAIL" in page and page.count("data:image/png;base64,") == 5
+    assert not re.search(r"(src|href)=\"(https?:)?//", page)  # self-contained
+    record = json.loads((tmp_path / "record.json").read_text())
+    assert record["clock"] == "virtual" and record["profile"]["name"] == "short-pulse"
