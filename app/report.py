@@ -290,3 +290,113 @@ def run_pdf(report: RunReport) -> bytes:
     SimpleDocTemplate(buffer, pagesize=A4, title=_pdf_text(report.title),
                       leftMargin=2 * cm, rightMargin=2 * cm).build(story)
     return buffer.getvalue()
+
+
+# --- campaign reports ----------------------------------------------------------------------------
+
+
+@dataclass
+class CampaignReport:
+    title: str
+    parameters: list[str]  # the swept paths
+    runs: list[dict[str, Any]]  # {"id", "parameters", "state", "verdict", "measurements"}
+
+
+def measurement_names(runs: Sequence[dict[str, Any]]) -> list[str]:
+    names: list[str] = []
+    for run in runs:
+        for m in run.get("measurements") or []:
+            if m["name"] not in names:
+                names.append(m["name"])
+    return names
+
+
+def campaign_rows(report: CampaignReport) -> tuple[list[str], list[list[str]]]:
+    """Header and one row per run: id, swept parameters, state, verdict, each measurement."""
+    names = measurement_names(report.runs)
+    header = ["run", *report.parameters, "state", "verdict", *names]
+    rows = []
+    for run in report.runs:
+        values = {m["name"]: m for m in run.get("measurements") or []}
+        cells = [str(run["id"]), *(str(run["parameters"].get(p, "")) for p in report.parameters),
+                 run["state"], run.get("verdict") or "-"]
+        for name in names:
+            m = values.get(name)
+            cells.append("-" if m is None else _number(m["value"]) + (
+                " FAIL" if m["outcome"] == "fail" else ""))
+        rows.append(cells)
+    return header, rows
+
+
+def _as_number(value: Any) -> float | None:
+    if isinstance(value, bool):
+        return float(value)
+    return float(value) if isinstance(value, (int, float)) else None
+
+
+def campaign_plots(report: CampaignReport) -> list[tuple[str, bytes]]:
+    """Per swept parameter: one panel per measurement, its value against the parameter."""
+    names = measurement_names(report.runs)
+    out = []
+    for parameter in report.parameters:
+        xs = [_as_number(run["parameters"].get(parameter)) for run in report.runs]
+        if not names or all(x is None for x in xs):
+            continue
+        columns = 3
+        rows = math.ceil(len(names) / columns)
+        figure = Figure(figsize=(8.5, 2.2 * rows), dpi=100, layout="constrained")
+        for i, name in enumerate(names):
+            axes = figure.add_subplot(rows, columns, i + 1)
+            points = [(x, m["value"], m) for x, run in zip(xs, report.runs, strict=True)
+                      for m in run.get("measurements") or []
+                      if m["name"] == name and x is not None and m["value"] is not None]
+            for x, y, m in points:  # filled: judged pass, cross: fail, open: not judged
+                marker = {"pass": "o", "fail": "x"}.get(m["outcome"], "s")
+                axes.plot(x, y, marker, color="black",
+                          fillstyle="full" if m["outcome"] == "pass" else "none")
+            high = next((m["high"] for _, _, m in points if m["high"] is not None), None)
+            if high is not None:
+                axes.axhline(high, linestyle="--", color="grey", linewidth=0.8)
+            axes.set_title(name, fontsize=7)
+            axes.tick_params(labelsize=6)
+            axes.set_xlabel(parameter, fontsize=6)
+        buffer = io.BytesIO()
+        FigureCanvasAgg(figure).print_png(buffer)
+        out.append((parameter, buffer.getvalue()))
+    return out
+
+
+def campaign_html(report: CampaignReport) -> str:
+    header, rows = campaign_rows(report)
+    verdicts = [run.get("verdict") or "not judged" for run in report.runs]
+    summary = ", ".join(f"{verdicts.count(v)} {v}" for v in ("pass", "fail", "not judged"))
+    parts = [f"<h1>{html.escape(report.title)}</h1>", f"<p>{len(rows)} runs: {summary}</p>",
+             "<h2>Measurements by run</h2>", _table(header, rows)]
+    for parameter, png in campaign_plots(report):
+        parts.append(f"<h2>Against {html.escape(parameter)}</h2>")
+        data = base64.b64encode(png).decode()
+        parts.append(f'<p><img alt="{html.escape(parameter)}" '
+                     f'src="data:image/png;base64,{data}"></p>')
+    return _page(report.title, "\n".join(parts))
+
+
+def campaign_pdf(report: CampaignReport) -> bytes:
+    from reportlab.lib.pagesizes import A4, landscape
+    from reportlab.lib.styles import getSampleStyleSheet
+    from reportlab.lib.units import cm
+    from reportlab.platypus import Image, Paragraph, SimpleDocTemplate
+
+    styles = getSampleStyleSheet()
+    header, rows = campaign_rows(report)
+    story = [Paragraph(_pdf_text(html.escape(report.title)), styles["Title"]),
+             Paragraph("Measurements by run", styles["Heading2"]),
+             _pdf_table([[h.replace("_", "\n").replace(".", "\n") for h in header], *rows])]
+    for parameter, png in campaign_plots(report):
+        story.append(Paragraph(_pdf_text(f"Against {parameter}"), styles["Heading2"]))
+        rows_of_panels = math.ceil(len(measurement_names(report.runs)) / 3)
+        story.append(Image(io.BytesIO(png), width=24 * cm,
+                           height=min(24 * cm * 2.2 * rows_of_panels / 8.5, 17 * cm)))
+    buffer = io.BytesIO()
+    SimpleDocTemplate(buffer, pagesize=landscape(A4), title=_pdf_text(report.title),
+                      leftMargin=1 * cm, rightMargin=1 * cm).build(story)
+    return buffer.getvalue()

@@ -190,6 +190,9 @@ ROUTES: dict[tuple[str, str], str | None] = {
     ("GET", "/api/runs/{run_id}/metrics"): "viewer",
     ("GET", "/api/runs/{run_id}/trace"): "viewer",
     ("GET", "/api/runs/{run_id}/export"): "viewer",
+    ("GET", "/api/runs/{run_id}/report"): "viewer",
+    ("POST", "/api/runs/{run_id}/notes"): "operator",
+    ("GET", "/api/campaigns/{campaign_id}/report"): "viewer",
     ("POST", "/api/campaigns"): "operator",
     ("GET", "/api/campaigns"): "viewer",
     ("GET", "/api/campaigns/{campaign_id}"): "viewer",
@@ -679,3 +682,73 @@ def test_exports_read_back(api: Api, tmp_path: Any) -> None:
         assert json.loads(mdf.header.description)["record"] == record
         started = datetime.fromisoformat(record["started_at"])
         assert mdf.header.start_time.timestamp() == pytest.approx(started.timestamp(), abs=1e-6)
+
+
+# --- reports and notes ----------------------------------------------------------------------------
+
+
+def test_run_report_html_and_pdf_with_notes_and_refusals(api: Api) -> None:
+    from pypdf import PdfReader
+
+    run_id = finished_run_with_trace(api, seconds=2.0)
+    measurements = [
+        {"name": "sync_deviation_max", "value": 0.1, "unit": "rad/s", "low": None, "high": 0.5,
+         "outcome": "pass", "reason": None},
+        {"name": "torque_error_table1.left", "value": 14.3, "unit": "%", "low": None,
+         "high": 2.5, "outcome": "not judged", "reason": "signal too small to judge"},
+    ]
+    with session_scope(make_sessionmaker(api.engine)) as session:
+        session.get(Run, run_id).metrics = {"passed": True, "measurements": measurements}
+    noted = api.ok("POST", f"/api/runs/{run_id}/notes", "operator",
+                   json={"text": "chamber at 23 °C"})
+    assert [(n["user"], n["text"]) for n in noted["notes"]] == [("operator", "chamber at 23 °C")]
+    detail = api.ok("GET", f"/api/runs/{run_id}", "viewer")
+    assert detail["verdict"] == "pass" and detail["measurements"] == measurements
+    assert api.ok("GET", "/api/runs", "viewer", params={"verdict": "pass"})["total"] == 1
+    assert api.ok("GET", "/api/runs", "viewer", params={"verdict": "fail"})["total"] == 0
+
+    page = api.call("GET", f"/api/runs/{run_id}/report", "viewer", params={"format": "html"})
+    assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
+    assert "Verdict: PASS" in page.text and "chamber at 23 °C" in page.text
+    assert page.text.count("data:image/png;base64,") == 5 and "http://" not in page.text
+    pdf = api.call("GET", f"/api/runs/{run_id}/report", "viewer", params={"format": "pdf"})
+    assert pdf.headers["content-type"] == "application/pdf"
+    text = " ".join(p.extract_text() for p in PdfReader(io.BytesIO(pdf.content)).pages)
+    assert "VERDICT: PASS" in text and "rig-pc" in text
+    for m in measurements:
+        assert m["name"] in text
+
+    queued = api.ok("POST", "/api/runs", "operator", json={"preset": "straight", "hold": True})
+    api.refused("GET", f"/api/runs/{queued['id']}/report", 409, "its report comes when it has "
+                "ended")
+    api.refused("GET", "/api/runs/999999/report", 404, "run 999999 not found")
+    api.refused("GET", f"/api/runs/{run_id}/report", 422, "'html' or 'pdf'",
+                loc=("query", "format"), params={"format": "doc"})
+    api.refused("POST", f"/api/runs/{run_id}/notes", 422, "at least 1 character",
+                loc=("body", "text"), role="operator", json={"text": ""})
+
+
+def test_campaign_report_puts_measurements_beside_the_swept_parameters(api: Api) -> None:
+    from pypdf import PdfReader
+
+    campaign = api.ok("POST", "/api/campaigns", "operator", json={
+        "name": "masses", "preset": "straight", "hold": True, "realtime": False,
+        "sweep": {"vehicle.mass": [30000.0, 38000.0]}})
+    sessions = make_sessionmaker(api.engine)
+    for run, sync in zip(campaign["runs"], (0.1, 0.7), strict=True):
+        with session_scope(sessions) as session:
+            stored = session.get(Run, run["id"])
+            stored.metrics = {"measurements": [
+                {"name": "sync_deviation_max", "value": sync, "unit": "rad/s", "low": None,
+                 "high": 0.5, "outcome": "pass" if sync < 0.5 else "fail", "reason": None}]}
+            stored.verdict = "pass" if sync < 0.5 else "fail"
+    page = api.call("GET", f"/api/campaigns/{campaign['id']}/report", "viewer")
+    assert page.status_code == 200
+    assert "vehicle.mass" in page.text and "sync_deviation_max" in page.text
+    assert "0.7 FAIL" in page.text and "1 pass, 1 fail" in page.text
+    assert page.text.count("data:image/png;base64,") == 1  # one parameter swept
+    pdf = api.call("GET", f"/api/campaigns/{campaign['id']}/report", "viewer",
+                   params={"format": "pdf"})
+    text = " ".join(p.extract_text() for p in PdfReader(io.BytesIO(pdf.content)).pages)
+    assert "masses" in text and "38000" in text
+    api.refused("GET", "/api/campaigns/999999/report", 404, "campaign 999999 not found")

@@ -3,7 +3,8 @@
 Modules: ``deps`` (session, user, roles), ``errors`` (error answers), ``schemas`` (bodies),
 ``auth`` (log-in, users), ``library`` (vehicles, soils, benches), ``profiles`` (presets,
 versioned profiles, preview), ``runs`` (runs, events, bench e-stop), ``campaigns`` (sweeps),
-``traces`` and ``exports`` (trace queries, file exports), ``live_ws`` (the live WebSocket).
+``traces`` and ``exports`` (trace queries, file exports), ``reports`` (run and campaign test
+reports), ``live_ws`` (the live WebSocket).
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ from fastapi import APIRouter, Request
 from sqlalchemy import select
 
 from app import __version__
-from app.api import auth, campaigns, library, live_ws, profiles, runs, traces
+from app.api import auth, campaigns, library, live_ws, profiles, reports, runs, traces
 from app.api.schemas import HealthOut
 from app.storage import Bench
 
@@ -42,6 +43,6 @@ def build_router() -> APIRouter:
     router = APIRouter(prefix=API_PREFIX)
     router.add_api_route("/health", health, methods=["GET"], response_model=HealthOut,
                          tags=["health"], summary="Server health (no token needed)")
-    for module in (auth, profiles, library, runs, campaigns, traces, live_ws):
+    for module in (auth, profiles, library, runs, campaigns, traces, reports, live_ws):
         router.include_router(module.router)
     return router
