@@ -198,6 +198,8 @@ def cmd_campaign_run(args: argparse.Namespace) -> int:
                 bar.set_postfix_str(", ".join(f"{s} {n}" for s, n in state["states"].items()))
 
             campaign = client.follow_campaign(campaign["id"], update, poll=args.poll)
+        if args.report:
+            print(client.report("campaigns", campaign["id"], args.report), file=sys.stderr)
     print(metrics_table(campaign))
     ok = all(run["state"] == "completed" and run["passed"] for run in campaign["runs"])
     return 0 if ok else 1
@@ -287,6 +289,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--password-stdin", action="store_true",
                    help="read the password from standard input")
     q.add_argument("--poll", type=float, default=0.5, help="seconds between status polls")
+    q.add_argument("--report", metavar="FILE",
+                   help="write the campaign report there (.pdf: PDF, else HTML)")
     q.add_argument("--no-progress", action="store_true", help="do not show a progress bar")
     q.set_defaults(handler=cmd_campaign_run)
 

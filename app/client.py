@@ -177,6 +177,19 @@ class Client:
                     file.write(chunk)
         return path
 
+    def report(self, kind: str, item_id: int, path: str | Path, format: str | None = None
+               ) -> Path:
+        """Download the test report of a run or campaign (``kind``: "runs" or "campaigns")
+        as html or pdf (by default from ``path``'s suffix) into ``path``."""
+        path = Path(path)
+        format = format or ("pdf" if path.suffix.lower() == ".pdf" else "html")
+        answer = self.http.get(f"/api/{kind}/{item_id}/report", params={"format": format},
+                               headers=self._headers())
+        if answer.is_error:
+            self._json(answer)
+        path.write_bytes(answer.content)
+        return path
+
     # -- doing ---------------------------------------------------------------------------
 
     def create_profile(self, spec: Mapping[str, Any] | None = None, *, preset: str | None = None,
@@ -349,12 +362,13 @@ def _metric(metrics: Mapping[str, Any] | None, keys: tuple[str, ...], fmt: str) 
 def metrics_table(campaign: Mapping[str, Any]) -> str:
     """One line per run: its sweep point, state, verdict and the main metrics."""
     params = list(campaign.get("sweep") or {})
-    header = ["run", *params, "state", "passed", *(name for name, _, _ in TABLE_METRICS)]
+    header = ["run", *params, "state", "passed", "verdict",
+              *(name for name, _, _ in TABLE_METRICS)]
     rows = [header]
     for run in campaign["runs"]:
         verdict = {True: "yes", False: "NO", None: "-"}[run["passed"]]
         rows.append([str(run["id"]), *(str(run["parameters"].get(p)) for p in params),
-                     run["state"], verdict,
+                     run["state"], verdict, run.get("verdict") or "-",
                      *(_metric(run["metrics"], keys, fmt) for _, keys, fmt in TABLE_METRICS)])
     widths = [max(len(row[i]) for row in rows) for i in range(len(header))]
     return "\n".join("  ".join(cell.rjust(w) for cell, w in zip(row, widths, strict=True))

@@ -42,7 +42,9 @@ PASSWORD = "client password"
 def spec(name: str, duration: float = 1.0) -> dict[str, Any]:
     data = preset("straight").to_dict()
     data.update(name=name, duration=duration, stable_phase=None,
-                limits={key: None for key in data["limits"]},
+                # only a loose sync limit is judged: the verdict is pass, whatever the start-up
+                limits={**{key: None for key in data["limits"] if key.startswith("max_")},
+                        "max_sync_error": 5.0},
                 segments=[{"start": 0.0, "end": duration, "speed": 2.0}])
     return data
 
@@ -136,8 +138,10 @@ def test_campaign_from_a_spec_file(client: Client, tmp_path: Path) -> None:
     table = metrics_table(done).splitlines()
     assert table[0].split()[:4] == ["run", "segments.0.speed", "control.cross_coupling",
                                     "state"]
-    assert [row.split()[1:5] for row in table[1:]] == [["1.0", "False", "completed", "yes"],
-                                                      ["2.0", "False", "completed", "yes"]]
+    assert [row.split()[1:6] for row in table[1:]] == [
+        ["1.0", "False", "completed", "yes", "pass"], ["2.0", "False", "completed", "yes", "pass"]]
+    report = client.report("campaigns", done["id"], tmp_path / "campaign.html")
+    assert "segments.0.speed" in report.read_text() and "sync_deviation_max" in report.read_text()
     with pytest.raises(ValueError, match="no file"):
         spec_file.write_text(yaml.safe_dump({"name": "x", "profile": "missing.yaml"}))
         load_campaign_spec(spec_file)

@@ -32,11 +32,13 @@ PASSWORDS = {"vera": "viewer password", "otto": "operator password"}
 
 
 def spec(name: str, duration: float, speed: float = 2.0) -> dict[str, Any]:
-    """A short straight run; limits off, so that a run that completes passes."""
+    """A short straight run; limits off but a loose sync limit, so that a run that completes
+    passes (with nothing judged its verdict would be "not judged")."""
     data = preset("straight").to_dict()
     half = duration / 2
     data.update(name=name, duration=duration, stable_phase=None,
-                limits={key: None for key in data["limits"]},
+                limits={**{key: None for key in data["limits"] if key.startswith("max_")},
+                        "max_sync_error": 5.0},
                 segments=[{"start": 0.0, "end": half, "speed": speed},
                           {"start": half, "end": duration, "speed": speed}])
     return data
