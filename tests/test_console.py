@@ -215,6 +215,14 @@ def operator_session(page: Any, server: Server, tmp_path: Path) -> None:
     # a run page: metrics, Table 1, the trace; zooming fetches every sample of the window
     page.goto(f"{server.url}/console/#/runs/{runs[1]['id']}")
     page.wait_for_selector("#metrics tr[data-metric='Sync deviation, max'] .badge.pass")
+    assert page.get_attribute("#verdict", "data-verdict") == done[1]["verdict"]
+    assert f"Verdict: {done[1]['verdict'].upper()}" in page.inner_text("#verdict")
+    page.fill("#note-text", "torque flange recalibrated")
+    page.click("#add-note")
+    page.wait_for_selector("#notes li:has-text('torque flange recalibrated')")
+    with page.expect_download() as report:
+        page.click("#report-downloads button[data-report=pdf]")
+    assert report.value.suggested_filename == f"run-{runs[1]['id']}-report.pdf"
     page.wait_for_selector("#table1 table.table1")
     page.wait_for_selector("#zoom-info[data-points]")
     assert page.get_attribute("#zoom-info", "data-downsampled") == "true"
@@ -233,7 +241,8 @@ def operator_session(page: Any, server: Server, tmp_path: Path) -> None:
         page.click("#downloads button[data-format=csv]")
     path = tmp_path / "run.csv"
     download.value.save_as(path)
-    lines = path.read_text().splitlines()
+    lines = [line for line in path.read_text().splitlines() if not line.startswith("# ")]
+    assert "# record.clock: virtual" in path.read_text()  # the run record heads the file
     assert download.value.suggested_filename == f"run-{runs[1]['id']}.csv"
     assert lines[0].startswith("time [s],speed_l [rad/s]") and len(lines) == 3001
 

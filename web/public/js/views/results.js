@@ -1,8 +1,9 @@
 // Results: the run list with filters and metrics; pick runs to overlay.
 
 import {api, onConnection} from "../api.js";
-import {badge, fill, h, hashQuery, num, passBadge, seconds, when} from "../dom.js";
+import {badge, fill, h, hashQuery, num, seconds, when} from "../dom.js";
 import {setEstopBench} from "../estop.js";
+import {verdictBadge} from "../verdict.js";
 
 const STATES = ["", "queued", "running", "completed", "aborted", "failed", "interrupted"];
 const PAGE = 50;
@@ -17,9 +18,9 @@ export function render(main) {
   const bench = h("select", {id: "filter-bench"}, h("option", {value: ""}, "any bench"));
   const profile = h("input", {id: "filter-profile", placeholder: "profile name contains",
                               value: query.get("profile") || ""});
-  const passed = h("select", {id: "filter-passed"},
-    [["", "pass or fail"], ["yes", "passed"], ["no", "failed"]].map(([v, t]) =>
-      h("option", {value: v, selected: v === (query.get("passed") || "")}, t)));
+  const passed = h("select", {id: "filter-verdict"},
+    [["", "any verdict"], ["pass", "pass"], ["fail", "fail"], ["not judged", "not judged"]]
+      .map(([v, t]) => h("option", {value: v, selected: v === (query.get("verdict") || "")}, t)));
   const campaign = h("input", {id: "filter-campaign", type: "number", min: 1,
                                placeholder: "campaign id", value: query.get("campaign") || ""});
   const overlayButton = h("button", {type: "button", class: "primary", id: "overlay",
@@ -38,7 +39,7 @@ export function render(main) {
     h("div", {class: "panel"},
       h("table", {id: "runs"}, h("thead", {}, h("tr", {},
         h("th", {}, ""), h("th", {}, "Run"), h("th", {}, "Profile"), h("th", {}, "Bench"),
-        h("th", {}, "State"), h("th", {}, "Result"), h("th", {}, "Queued"),
+        h("th", {}, "State"), h("th", {}, "Verdict"), h("th", {}, "Queued"),
         h("th", {class: "num"}, "Duration (s)"), h("th", {class: "num"}, "Sync max (rad/s)"),
         h("th", {class: "num"}, "Speed err L/R (%)"), h("th", {class: "num"}, "Torque err L/R (%)"),
         h("th", {class: "num"}, "Response max (ms)"))), table),
@@ -61,16 +62,14 @@ export function render(main) {
     let page;
     try {
       page = await api("GET", "/runs", {query: {
-        state: state.value || null, bench: bench.value || null,
+        state: state.value || null, bench: bench.value || null, verdict: passed.value || null,
         campaign_id: campaign.value || null, limit: PAGE, offset}});
     } catch (error) {
       fill(info, h("span", {class: "error"}, `Could not load the runs: ${error.message}`));
       return;
     }
     const text = profile.value.trim().toLowerCase();
-    const runs = page.items.filter((r) =>
-      (!text || r.profile_name.toLowerCase().includes(text)) &&
-      (!passed.value || (passed.value === "yes" ? r.passed === true : r.passed === false)));
+    const runs = page.items.filter((r) => !text || r.profile_name.toLowerCase().includes(text));
     fill(table, runs.map((run) => row(run, selected, () => {
       overlayButton.disabled = selected.size < 2;
       overlayButton.textContent = `Overlay selected (${selected.size})`;
@@ -104,7 +103,8 @@ function row(run, selected, changed) {
     h("td", {}, `${run.profile_name} v${run.profile_version}`),
     h("td", {}, run.bench),
     h("td", {}, badge(run.state)),
-    h("td", {}, passBadge(run.passed)),
+    h("td", {}, run.verdict || ["completed", "aborted", "failed", "interrupted"].includes(
+      run.state) ? verdictBadge(run.verdict) : "—"),
     h("td", {}, when(run.created_at)),
     h("td", {class: "num"}, num(m.simulated_time_s ?? seconds(run.started_at, run.finished_at), 1)),
     h("td", {class: "num"}, num(m.sync_deviation_max, 3)),

@@ -1,32 +1,28 @@
-// Run page: summary, metrics with pass/fail, Table 1, the full trace (zoom fetches finer
-// data), events, downloads in every export format, and the link to the 3D view.
+// Run page: the verdict, summary, measurements with outcomes, Table 1, the full trace (zoom
+// fetches finer data), events, operator notes, downloads in every export format and the test
+// report, "Run again", and the link to the 3D view.
 
 import {api, download} from "../api.js";
 import {CHART_CHANNELS, TraceCharts} from "../charts.js";
-import {badge, fill, h, num, passBadge, when} from "../dom.js";
+import {badge, fill, h, num, when} from "../dom.js";
 import {setEstopBench} from "../estop.js";
+import {measurementsTable, verdictBadge, verdictBanner} from "../verdict.js";
 
 export const FORMATS = [["csv", "CSV"], ["parquet", "Parquet"], ["mat", "MATLAB .mat"],
                         ["mf4", "MDF4 .mf4"]];
 const FINAL = ["completed", "aborted", "failed", "interrupted"];
 
-// [label, value(metrics), unit, limit(limits) or null]
+// Metrics beside the judged measurements: [label, value(metrics), unit]
 const METRICS = [
-  ["Sync deviation, max", (m) => m.sync_deviation_max, "rad/s", (l) => l.max_sync_error],
-  ["Sync deviation, mean of the last 1 s", (m) => m.sync_deviation_final, "rad/s", null],
-  ["Speed error, left", (m) => m.speed_error_pct?.left, "%", (l) => l.max_speed_error_pct],
-  ["Speed error, right", (m) => m.speed_error_pct?.right, "%", (l) => l.max_speed_error_pct],
-  ["Torque error, left", (m) => m.torque_error_pct?.left, "%", (l) => l.max_torque_error_pct],
-  ["Torque error, right", (m) => m.torque_error_pct?.right, "%", (l) => l.max_torque_error_pct],
-  ["Response time, max", (m) => m.response_time_ms?.max, "ms", (l) => l.max_response_time_ms,
-   (m) => m.response_time_ms?.windows > 0],
-  ["Response time, mean", (m) => m.response_time_ms?.mean, "ms", null],
+  ["Sync deviation, mean of the last 1 s", (m) => m.sync_deviation_final, "rad/s"],
+  ["Response time, mean", (m) => m.response_time_ms?.mean, "ms"],
+  ["Response windows", (m) => m.response_time_ms?.windows, ""],
   ["Loop lateness p99", (m) => (m.lateness_p99 ?? null) === null ? null : m.lateness_p99 * 1000,
-   "ms", null],
-  ["Loop overruns", (m) => m.overruns, "", null],
-  ["Simulated time", (m) => m.simulated_time_s, "s", null],
-  ["Wall time", (m) => m.wall_time_s, "s", null],
-  ["Samples", (m) => m.samples, "", null],
+   "ms"],
+  ["Loop overruns", (m) => m.overruns, ""],
+  ["Simulated time", (m) => m.simulated_time_s, "s"],
+  ["Wall time", (m) => m.wall_time_s, "s"],
+  ["Samples", (m) => m.samples, ""],
 ];
 
 const POLL_MS = 2000;
@@ -45,17 +41,15 @@ export function render(main, runIdText) {
       api("GET", `/runs/${runId}`), api("GET", `/runs/${runId}/events`)]);
     if (stopped) return;
     setEstopBench(run.bench);
-    let limits = {};
-    try {
-      limits = (await api("GET", `/profiles/${run.profile_id}/versions/${run.profile_version}`))
-        .spec.limits;
-    } catch { /* shown without limits */ }
     const chartsEl = h("div", {class: "charts", id: "trace-charts"});
     const zoomInfo = h("span", {class: "muted small", id: "zoom-info"});
     const tableEl = h("div", {id: "table1"});
     fill(view,
-      header(run), facts(run),
-      h("h2", {}, "Metrics"), metricsTable(run, limits),
+      header(run),
+      FINAL.includes(run.state) ? verdictBanner(run)
+        : h("p", {class: "muted", id: "verdict"}, "The verdict comes when the run ends."),
+      facts(run),
+      h("h2", {}, "Measurements"), metricsTable(run),
       h("h2", {}, "Table 1: theoretical vs measured over the stable phase"), tableEl,
       h("h2", {}, "Trace"),
       h("div", {class: "row"}, zoomInfo, h("span", {class: "spacer"}),
@@ -64,7 +58,8 @@ export function render(main, runIdText) {
       h("p", {class: "muted small"}, "Drag over a chart to zoom in (a finer resolution is " +
         "fetched); double-click to see the whole run."),
       chartsEl,
-      h("h2", {}, "Events"), eventsTable(events));
+      h("h2", {}, "Events"), eventsTable(events),
+      h("h2", {}, "Operator notes"), notesPanel(run, reload));
     showTable1(tableEl, runId);
     if (!FINAL.includes(run.state)) timer = setTimeout(watch, POLL_MS);
     if (!run.trace || !run.trace.n_samples) {
@@ -82,6 +77,12 @@ export function render(main, runIdText) {
       }});
     window.__trackbench = {...(window.__trackbench || {}), trace: charts};
     await charts.load();
+  }
+
+  async function reload() {
+    charts?.destroy();
+    charts = null;
+    await load();
   }
 
   /** A run that has not ended: keep its state current; show everything again once it ends. */
@@ -113,19 +114,55 @@ function header(run) {
   const live = !FINAL.includes(run.state);
   return h("div", {class: "row"},
     h("h1", {}, `Run ${run.id}: ${run.profile_name} v${run.profile_version}`),
-    badge(run.state), passBadge(run.passed), h("span", {class: "spacer"}),
+    badge(run.state), live ? null : verdictBadge(run.verdict), h("span", {class: "spacer"}),
     live ? h("a", {class: "button primary", href: `#/runs/${run.id}/live`}, "Live view") : null,
+    h("button", {type: "button", id: "run-again", onclick: () => runAgain(run)}, "Run again"),
     h("button", {type: "button", id: "open-3d", onclick: () => openView3d(run.id)}, "3D view"),
     h("span", {class: "downloads", id: "downloads"}, "Download: ",
       FORMATS.map(([format, label]) => h("button", {type: "button", "data-format": format,
         onclick: (event) => save(event.target, run.id, format)}, label))),
+    live ? null : h("span", {class: "downloads", id: "report-downloads"}, "Report: ",
+      [["html", "HTML"], ["pdf", "PDF"]].map(([format, label]) => h("button", {type: "button",
+        "data-report": format, onclick: (event) => save(event.target, run.id, format,
+          "report")}, label))),
     h("span", {id: "view3d-link", class: "small"}));
 }
 
-async function save(button, runId, format) {
+/** Queue the same profile version on the same bench and clock, and go to its live view. */
+async function runAgain(run) {
+  try {
+    const again = await api("POST", "/runs", {body: {profile_id: run.profile_id,
+      version: run.profile_version, bench: run.bench, realtime: run.realtime}});
+    location.hash = `#/runs/${again.id}/live`;
+  } catch (error) {
+    alert(`Run again failed: ${error.message}`);
+  }
+}
+
+function notesPanel(run, reload) {
+  const text = h("textarea", {id: "note-text", rows: 2, cols: 60,
+                              placeholder: "A note for the record and the report"});
+  const add = async () => {
+    if (!text.value.trim()) return;
+    try {
+      await api("POST", `/runs/${run.id}/notes`, {body: {text: text.value}});
+      await reload();
+    } catch (error) {
+      alert(`The note was not saved: ${error.message}`);
+    }
+  };
+  return h("div", {class: "panel", id: "notes"},
+    (run.notes || []).length ? h("ul", {}, run.notes.map((n) => h("li", {},
+      h("span", {class: "muted small"}, `${when(n.time)} ${n.user}: `), n.text)))
+      : h("p", {class: "muted"}, "No notes."),
+    h("div", {class: "row"}, text,
+      h("button", {type: "button", id: "add-note", onclick: add}, "Add note")));
+}
+
+async function save(button, runId, format, what = "export") {
   button.disabled = true;
   try {
-    await download(`/runs/${runId}/export`, {format});
+    await download(`/runs/${runId}/${what}`, {format});
   } catch (error) {
     alert(`Download failed: ${error.message}`);
   } finally {
@@ -169,29 +206,22 @@ function facts(run) {
         `${run.trace.complete ? "" : " (incomplete)"}` : "none"));
 }
 
-function metricsTable(run, limits) {
+function metricsTable(run) {
   const m = run.metrics;
-  if (!m) return h("p", {class: "muted", id: "metrics"}, "Metrics come when the run ends.");
-  const rows = METRICS.map(([label, value, unit, limit, judged]) => {
-    const v = value(m);
-    const l = limit ? limit(limits) : null;
-    let verdict = null;
-    if (limit && l !== null && l !== undefined && (!judged || judged(m))) {
-      verdict = v !== null && v !== undefined && v <= l;
-    }
-    return h("tr", {class: verdict === false ? "metric-fail" : "", "data-metric": label},
-      h("td", {}, label), h("td", {class: "num"}, num(v, unit === "" ? 0 : 3)),
-      h("td", {}, unit), h("td", {class: "num"}, l === null || l === undefined ? "—" : num(l, 2)),
-      h("td", {}, verdict === null ? h("span", {class: "muted"}, limit ? "not judged" : "")
-        : passBadge(verdict)));
-  });
+  if (!m) {
+    return h("p", {class: "muted", id: "metrics"}, FINAL.includes(run.state)
+      ? `No measurements: the run ended ${run.state} before any were taken.`
+      : "Measurements come when the run ends.");
+  }
+  const rows = METRICS.map(([label, value, unit]) => h("tr", {"data-metric": label},
+    h("td", {}, label), h("td", {class: "num"}, num(value(m), unit === "" ? 0 : 3)),
+    h("td", {}, unit)));
   return h("div", {class: "panel", id: "metrics"},
+    (run.measurements || []).length ? measurementsTable(run.measurements)
+      : h("p", {class: "muted"}, "This run has no judged measurements."),
+    h("h3", {}, "Other metrics"),
     h("table", {}, h("tr", {}, h("th", {}, "Metric"), h("th", {class: "num"}, "Value"),
-      h("th", {}, ""), h("th", {class: "num"}, "Limit"), h("th", {}, "Result")), rows),
-    (m.failures || []).length
-      ? h("ul", {class: "error"}, m.failures.map((f) => h("li", {}, f))) : null,
-    h("p", {}, "Overall: ", passBadge(run.passed),
-      m.status && m.status !== "completed" ? ` (the run ended ${m.status})` : ""));
+      h("th", {}, "")), rows));
 }
 
 async function showTable1(el, runId) {

@@ -5,6 +5,7 @@ import {CHART_CHANNELS, LiveCharts} from "../charts.js";
 import {badge, confirmDialog, fill, h, num} from "../dom.js";
 import {setEstopBench} from "../estop.js";
 import {LiveStream, SampleBuffer} from "../live.js";
+import {verdictBanner} from "../verdict.js";
 import {indicator} from "./benches.js";
 import {openView3d} from "./run.js";
 
@@ -179,17 +180,17 @@ class LiveView {
     this.ended = true;
     this.setState(message.state);
     this.pollBench(); // the bench's state now (e-stopped, idle) rather than in 2 s
-    const judged = message.state === "completed" && typeof message.passed === "boolean";
-    const passed = judged ? (message.passed ? " · passed its limits" : " · failed its limits") : "";
     const why = h("span", {}, message.message || "");
+    const verdict = h("div", {id: "live-verdict"});
     fill(this.banner, h("div", {class: "banner ended", id: "live-ended"},
-      `Run ended: ${message.state}${passed}. `, why, " ",
-      h("a", {href: `#/runs/${this.runId}`}, "Open the results")));
+      `Run ended: ${message.state}. `, why, " ",
+      h("a", {href: `#/runs/${this.runId}`}, "Open the results"), verdict));
     this.charts.markDirty();
-    if (!message.message) { // a late joiner's end carries no reason: the run record has it
-      api("GET", `/runs/${this.runId}`).then((run) => { why.textContent = run.message; })
-        .catch(() => {});
-    }
+    // the verdict and the reason are in the stored run (a late joiner's end carries no reason)
+    api("GET", `/runs/${this.runId}`).then((run) => {
+      if (!message.message) why.textContent = run.message;
+      fill(verdict, verdictBanner(run));
+    }).catch(() => {});
   }
 
   addEvent(event) {
