@@ -148,3 +148,10 @@ def test_verdict_rule() -> None:
     assert Measurement("e", math.nan, "m").to_dict()["value"] is None
     with pytest.raises(ValueError, match="f.low"):
         judged("f", 1.0, "m", low=3.0, high=2.0)
+
+
+def test_a_limit_on_an_unknown_measurement_is_refused_with_its_path() -> None:
+    with pytest.raises(ValueError, match="limits.max_sync_err"):
+        preset("straight").replace(limits={"max_sync_err": 0.5})
+    with pytest.raises(ValueError, match="limits.table1_min_share_pct"):
+        preset("straight").replace(limits={"table1_min_share_pct": 120})
