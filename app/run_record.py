@@ -56,7 +56,7 @@ def file_hash(path: str | Path) -> dict[str, Any]:
     """``{"path", "sha256"}`` of a file (sha256 None if it cannot be read)."""
     try:
         digest: str | None = hashlib.sha256(Path(path).read_bytes()).hexdigest()
-    except OSError:
+    except (OSError, TypeError, ValueError):  # unreadable, or not a path: the record says so
         digest = None
     return {"path": str(path), "sha256": digest}
 
