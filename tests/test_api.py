@@ -704,8 +704,10 @@ def test_run_report_html_and_pdf_with_notes_and_refusals(api: Api) -> None:
     assert [(n["user"], n["text"]) for n in noted["notes"]] == [("operator", "chamber at 23 °C")]
     detail = api.ok("GET", f"/api/runs/{run_id}", "viewer")
     assert detail["verdict"] == "pass" and detail["measurements"] == measurements
-    assert api.ok("GET", "/api/runs", "viewer", params={"verdict": "pass"})["total"] == 1
-    assert api.ok("GET", "/api/runs", "viewer", params={"verdict": "fail"})["total"] == 0
+    passing = api.ok("GET", "/api/runs", "viewer", params={"verdict": "pass"})["items"]
+    assert run_id in {r["id"] for r in passing} and {r["verdict"] for r in passing} == {"pass"}
+    failing = api.ok("GET", "/api/runs", "viewer", params={"verdict": "fail"})["items"]
+    assert run_id not in {r["id"] for r in failing}
 
     page = api.call("GET", f"/api/runs/{run_id}/report", "viewer", params={"format": "html"})
     assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
