@@ -182,8 +182,11 @@ def read_export(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """(time, speed_l) from an exported file."""
     fmt = path.suffix[1:]
     if fmt == "csv":
-        header = path.read_text().splitlines()[0].split(",")
-        table = np.loadtxt(path, delimiter=",", skiprows=1)
+        lines = path.read_text().splitlines()
+        comments = sum(line.startswith("# ") for line in lines)  # the run record heads the file
+        assert lines[0].startswith("# run_id: ") and comments > 10
+        header = lines[comments].split(",")
+        table = np.loadtxt(path, delimiter=",", skiprows=comments + 1)
         return table[:, 0], table[:, header.index("speed_l [rad/s]")]
     if fmt == "parquet":
         table = pq.read_table(path)
