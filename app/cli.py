@@ -40,7 +40,8 @@ def cmd_figures(args: argparse.Namespace) -> int:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    """Run a test headless against the emulated bench; exit 0 if it passed, 1 if not."""
+    """Run a test headless against the emulated bench; exit 0 if its verdict is pass (and it
+    completed), 1 for fail or not judged."""
     from app.simulate import simulate
     from core.metrics import json_safe
 
@@ -52,7 +53,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     else:
         for path in paths:
             print(path)
-        verdict = "passed" if run.metrics["passed"] else "FAILED"
+        verdict = run.metrics["verdict"].upper()
         print(f"{run.profile.name}: {verdict}", *run.metrics["failures"], sep="\n  ",
               file=sys.stderr)
     return 0 if run.metrics["passed"] else 1
@@ -185,6 +186,8 @@ def cmd_campaign_run(args: argparse.Namespace) -> int:
                 bar.set_postfix_str(", ".join(f"{s} {n}" for s, n in state["states"].items()))
 
             campaign = client.follow_campaign(campaign["id"], update, poll=args.poll)
+        if args.report:
+            print(client.report("campaigns", campaign["id"], args.report), file=sys.stderr)
     print(metrics_table(campaign))
     ok = all(run["state"] == "completed" and run["passed"] for run in campaign["runs"])
     return 0 if ok else 1
@@ -311,6 +314,8 @@ def build_parser(settings: Settings | None = None) -> argparse.ArgumentParser:
     q.add_argument("--password-stdin", action="store_true",
                    help="read the password from standard input")
     q.add_argument("--poll", type=float, default=0.5, help="seconds between status polls")
+    q.add_argument("--report", metavar="FILE",
+                   help="write the campaign report there (.pdf: PDF, else HTML)")
     q.add_argument("--no-progress", action="store_true", help="do not show a progress bar")
     q.set_defaults(handler=cmd_campaign_run)
 

@@ -34,11 +34,13 @@ PASSWORDS = {"vera": "viewer password", "otto": "operator password"}
 
 
 def spec(name: str, duration: float, speed: float = 2.0) -> dict[str, Any]:
-    """A short straight run; limits off, so that a run that completes passes."""
+    """A short straight run; limits off but a loose sync limit, so that a run that completes
+    passes (with nothing judged its verdict would be "not judged")."""
     data = preset("straight").to_dict()
     half = duration / 2
     data.update(name=name, duration=duration, stable_phase=None,
-                limits={key: None for key in data["limits"]},
+                limits={**{key: None for key in data["limits"] if key.startswith("max_")},
+                        "max_sync_error": 5.0},
                 segments=[{"start": 0.0, "end": half, "speed": speed},
                           {"start": half, "end": duration, "speed": speed}])
     return data
@@ -178,8 +180,11 @@ def read_export(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """(time, speed_l) from an exported file."""
     fmt = path.suffix[1:]
     if fmt == "csv":
-        header = path.read_text().splitlines()[0].split(",")
-        table = np.loadtxt(path, delimiter=",", skiprows=1)
+        lines = path.read_text().splitlines()
+        comments = sum(line.startswith("# ") for line in lines)  # the run record heads the file
+        assert lines[0].startswith("# run_id: ") and comments > 10
+        header = lines[comments].split(",")
+        table = np.loadtxt(path, delimiter=",", skiprows=comments + 1)
         return table[:, 0], table[:, header.index("speed_l [rad/s]")]
     if fmt == "parquet":
         table = pq.read_table(path)

@@ -3,9 +3,9 @@
 Modules: ``deps`` (session, user, roles), ``errors`` (error answers), ``schemas`` (bodies),
 ``auth`` (log-in, users), ``library`` (vehicles, soils, benches), ``profiles`` (presets,
 versioned profiles, preview), ``runs`` (runs, events, bench e-stop), ``campaigns`` (sweeps),
-``traces`` and ``exports`` (trace queries, file exports), ``live_ws`` (the live WebSocket),
-``security`` (body limit, strict JSON, security headers, token redaction in logs) and
-``throttle`` (log-in backoff).
+``traces`` and ``exports`` (trace queries, file exports), ``reports`` (run and campaign test
+reports), ``live_ws`` (the live WebSocket), ``security`` (body limit, strict JSON, security
+headers, token redaction in logs) and ``throttle`` (log-in backoff).
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from fastapi import APIRouter, Request
 from sqlalchemy import select
 
 from app import __version__
-from app.api import auth, campaigns, library, live_ws, profiles, runs, traces
+from app.api import auth, campaigns, library, live_ws, profiles, reports, runs, traces
 from app.api.schemas import HealthOut
 from app.storage import BenchRow
 
@@ -45,6 +45,6 @@ def build_router() -> APIRouter:
     router = APIRouter(prefix=API_PREFIX)
     router.add_api_route("/health", health, methods=["GET"], response_model=HealthOut,
                          tags=["health"], summary="Server health (no token needed)")
-    for module in (auth, profiles, library, runs, campaigns, traces, live_ws):
+    for module in (auth, profiles, library, runs, campaigns, traces, reports, live_ws):
         router.include_router(module.router)
     return router

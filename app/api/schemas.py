@@ -51,6 +51,7 @@ Password = Annotated[SecretStr, AfterValidator(_password_rule), WithJsonSchema(
      "minLength": PASSWORD_MIN, "maxLength": PASSWORD_MAX})]
 Id = Annotated[int, Field(ge=1, le=2**31 - 1)]
 Json = dict[str, Any]
+Verdict = Literal["pass", "fail", "not judged"]
 
 
 class _In(BaseModel):
@@ -281,9 +282,18 @@ class RunOut(BaseModel):
     finished_at: datetime | None
     created_by: str | None
     passed: bool | None
+    verdict: str | None = Field(description="pass, fail or not judged; null until judged")
+    measurements: list[Json] = Field(
+        description="each {name, value, unit, low, high, outcome, reason}; empty until judged")
     message: str
     metrics: Json | None
+    record: Json | None = Field(description="the run record (null before the run started)")
+    notes: list[Json] = Field(description="operator notes: {user, time, text}")
     trace: TraceSummaryOut | None
+
+
+class NoteCreate(BaseModel):
+    text: str = Field(min_length=1, max_length=10_000)
 
 
 class RunPage(BaseModel):

@@ -130,6 +130,7 @@ class Recorder:
             run = session.get(Run, active.run_id)
             run.metrics = metrics
             run.passed = bool(metrics.get("passed"))
+            run.verdict = metrics.get("verdict")
             user = session.get(User, active.stop_user_id) if active.stop_user_id else None
             transition(run, status, message=message,
                        user=user if status == RunState.ABORTED else None)

@@ -20,6 +20,7 @@ from typing import Any
 
 from sqlalchemy import Engine, select, update
 
+from app import run_record
 from app.live import LiveHub
 from app.protocol import (
     Abort,
@@ -401,6 +402,7 @@ class Scheduler:
             event = transition(run, RunState.RUNNING,
                                user=session.get(User, uid) if uid else None)
             event.message = f"queued → running ({how})"
+            run.record = run_record.at_start(run, slot.link.info if slot.link else None)
         try:
             profile = profile_from_dict(spec)
         except ValueError as exc:
