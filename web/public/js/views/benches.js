@@ -158,16 +158,15 @@ async function startForm(panel) {
     fill(panel, h("p", {class: "muted"}, "Starting runs needs the operator role."));
     return;
   }
-  let presets = [];
-  let profiles = [];
-  let benches = [];
+  let loaded;
   try {
-    [presets, profiles, benches] = await Promise.all([
+    loaded = await Promise.all([
       api("GET", "/presets"), api("GET", "/profiles"), api("GET", "/benches")]);
   } catch (error) {
     fill(panel, h("p", {class: "error"}, `Could not load the profiles: ${error.message}`));
     return;
   }
+  const [presets, profiles, benches] = loaded;
   const source = h("select", {id: "run-source"},
     h("optgroup", {label: "Presets"},
       presets.map((p) => h("option", {value: `preset:${p.name}`}, `${p.name} (${p.duration} s)`))),
