@@ -31,7 +31,7 @@ $(STAMP): pyproject.toml
 run: install
 	$(VENV)/bin/trackbench serve
 
-# Lint (ruff, and ESLint from the lock file's devDependencies), then the whole test suite. pytest exits 5 when it collects no tests; a suite with no
+# Lint, then the whole test suite. pytest exits 5 when it collects no tests; a suite with no
 # tests is broken, so that is turned into a failure with a clear message (make itself would only
 # report "Error 5", and callers of make see every failure as exit 2 anyway).
 test: install
