@@ -32,10 +32,15 @@ CHROMIUM = "/usr/bin/chromium"
 USER, PASSWORD = "bench", "bench password"
 TARGET_FPS = 30.0
 
-MEASURE_JS = """async (seconds) => {
-  const live = window.__trackbench.live;
+DRAW_MEASURE = "trackbench:live-charts-draw"  # web/public/js/charts.js: one per redraw
+
+# The page's own clock: requestAnimationFrame stamps, and the live charts' redraws as the
+# User Timing measures they record (seen by a PerformanceObserver, nothing global).
+MEASURE_JS = """async ([seconds, name]) => {
+  const draws = [];
+  const observer = new PerformanceObserver((list) => draws.push(...list.getEntriesByName(name)));
+  observer.observe({type: "measure"});
   const stamps = [];
-  const draws0 = live.charts.stats.draws, ms0 = live.charts.stats.drawMs;
   await new Promise((resolve) => {
     const end = performance.now() + seconds * 1000;
     const tick = (t) => {
@@ -44,9 +49,11 @@ MEASURE_JS = """async (seconds) => {
     };
     requestAnimationFrame(tick);
   });
-  const draws = live.charts.stats.draws - draws0;
-  return {stamps, draws, drawMs: live.charts.stats.drawMs - ms0,
-          samples: live.buffer.view(["speed_l"], live.buffer.lastTime - 10)[0].length};
+  draws.push(...observer.takeRecords().filter((entry) => entry.name === name));
+  observer.disconnect();
+  return {stamps, draws: draws.length,
+          drawMs: draws.reduce((sum, entry) => sum + entry.duration, 0),
+          samples: draws.length ? draws[draws.length - 1].detail.samples : 0};
 }"""
 
 
@@ -90,9 +97,10 @@ def measure(url: str, run_id: int, seconds: float, repeat: int) -> list[dict]:
         page.click("button[type=submit]")
         page.wait_for_selector("#benches")
         page.goto(f"{url}/console/#/runs/{run_id}/live")
-        page.wait_for_function("window.__trackbench?.live?.buffer?.lastTime >= 11", timeout=60_000)
+        page.wait_for_function("Number(document.getElementById('run-time')?.dataset.t) >= 11",
+                               timeout=60_000)
         for _ in range(repeat):
-            raw = page.evaluate(MEASURE_JS, seconds)
+            raw = page.evaluate(MEASURE_JS, [seconds, DRAW_MEASURE])
             result = summarise(raw["stamps"], raw["draws"], raw["drawMs"], seconds)
             result["window_samples"] = raw["samples"]
             results.append(result)

@@ -97,10 +97,14 @@ export function followSize(entries) {
 
 // --- live charts ---------------------------------------------------------------------------
 
+export const DRAW_MEASURE = "trackbench:live-charts-draw";
+
 /**
  * Charts that follow a SampleBuffer: redrawn at most once per animation frame when new
  * samples came, showing the last `windowSeconds` (follow) or holding still (pause; drag to
- * zoom then). `stats` counts frames and the time spent drawing (for the benchmark).
+ * zoom then). Each redraw is a User Timing measure named DRAW_MEASURE (its duration: the
+ * four charts' redraw; its detail: the samples in the window), which bench/bench_console.py
+ * reads with a PerformanceObserver.
  */
 export class LiveCharts {
   constructor(container, buffer, {windowSeconds = 10, specs = CHARTS} = {}) {
@@ -109,7 +113,6 @@ export class LiveCharts {
     this.following = true;
     this.dirty = true;
     this.specs = specs;
-    this.stats = {frames: 0, draws: 0, drawMs: 0};
     const range = (u, min, max) => {
       if (!this.following) return [min, max];
       const end = this.buffer.lastTime ?? 0;
@@ -120,7 +123,6 @@ export class LiveCharts {
     this.running = true;
     const tick = () => {
       if (!this.running) return;
-      this.stats.frames += 1;
       if (this.dirty && this.following) this.draw();
       requestAnimationFrame(tick);
     };
@@ -142,9 +144,14 @@ export class LiveCharts {
       const {chart} = this.entries[i];
       chart.setData(this.data(this.specs[i], chart));
     }
-    this.stats.draws += 1;
-    // uPlot redraws in a microtask queued by setData: this one runs after all of them
-    queueMicrotask(() => { this.stats.drawMs += performance.now() - started; });
+    const end = this.buffer.lastTime ?? 0;
+    const detail = {samples: this.buffer.countSince(end - this.windowSeconds)};
+    // uPlot redraws in a microtask queued by setData: this one runs after all of them.
+    // Cleared at once: an observer still gets it, and a long run's timeline does not grow.
+    queueMicrotask(() => {
+      performance.measure(DRAW_MEASURE, {start: started, detail});
+      performance.clearMeasures(DRAW_MEASURE);
+    });
   }
 
   markDirty() { this.dirty = true; }

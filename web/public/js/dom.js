@@ -1,4 +1,4 @@
-// Small DOM and formatting helpers shared by the views.
+// Small DOM and formatting helpers shared by the views (widgets are in widgets.js).
 
 /** An element: h("button", {class: "primary", onclick: fn}, "Save"). */
 export function h(tag, attrs = {}, ...children) {
@@ -45,17 +45,6 @@ export function num(value, digits = 3) {
   return value.toFixed(digits);
 }
 
-/** A state badge: <span class="badge running">running</span>. */
-export function badge(state, text) {
-  return h("span", {class: `badge ${state}`, "data-state": state}, text ?? state);
-}
-
-export function passBadge(passed) {
-  if (passed === true) return badge("pass", "pass");
-  if (passed === false) return badge("fail", "fail");
-  return badge("unknown", "—");
-}
-
 /** A server timestamp as local date and time. */
 export function when(iso) {
   if (!iso) return "—";
@@ -76,18 +65,6 @@ export function hashQuery() {
   const hash = location.hash;
   const at = hash.indexOf("?");
   return new URLSearchParams(at < 0 ? "" : hash.slice(at + 1));
-}
-
-/** Ask the operator to confirm (the page's <dialog>); resolves to true or false. */
-export function confirmDialog(text, okLabel = "Confirm") {
-  const dialog = document.getElementById("confirm");
-  document.getElementById("confirm-text").textContent = text;
-  document.getElementById("confirm-ok").textContent = okLabel;
-  return new Promise((resolve) => {
-    dialog.addEventListener("close", () => resolve(dialog.returnValue === "ok"), {once: true});
-    dialog.returnValue = "cancel";
-    dialog.showModal();
-  });
 }
 
 /** Binary search: the first index i with array[i] >= value (array sorted ascending). */

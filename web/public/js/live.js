@@ -3,6 +3,7 @@
 
 import {api, connectionFailed, liveUrl, onConnection} from "./api.js";
 import {lowerBound} from "./dom.js";
+import {isFinal} from "./states.js";
 
 const RECONNECT_S = [0.5, 1, 2, 3, 5];
 
@@ -113,6 +114,11 @@ export class SampleBuffer {
     return best;
   }
 
+  /** The number of samples from `start` (s) on. */
+  countSince(start) {
+    return this.length - lowerBound(this.time, start, this.length);
+  }
+
   last(name) {
     return this.length ? this.columns[name][this.length - 1] : null;
   }
@@ -171,7 +177,7 @@ export class LiveStream {
     this.onStatus({connected: false, ended: false, attempt: this.attempt + 1});
     try {
       const run = await api("GET", `/runs/${this.runId}`); // 401 signs out; 404 stops here
-      if (["completed", "aborted", "failed", "interrupted"].includes(run.state)) {
+      if (isFinal(run.state)) {
         this.ended = true;
         this.onMessage({type: "end", run_id: this.runId, state: run.state,
                         message: run.message, passed: run.passed, fromRest: true});

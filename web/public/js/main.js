@@ -3,6 +3,7 @@
 import {connection, onConnection, session, signOut, whenSignedOut} from "./api.js";
 import {fill, h} from "./dom.js";
 import {installEstop} from "./estop.js";
+import {CHANGING_STATES} from "./states.js";
 import * as benches from "./views/benches.js";
 import * as editor from "./views/editor.js";
 import * as overlay from "./views/overlay.js";
@@ -11,6 +12,7 @@ import * as results from "./views/results.js";
 import * as run from "./views/run.js";
 import * as runLive from "./views/runlive.js";
 import * as signin from "./views/signin.js";
+import {markUnknown} from "./widgets.js";
 
 // [pattern, view, nav item]; a view's render(main, params) returns a cleanup function.
 const ROUTES = [
@@ -78,17 +80,11 @@ function showConnection() {
     `(attempt ${connection.attempt + 1}). States shown are unknown until it is back.`;
 }
 
-// States that can change: while the server is unreachable they are shown as unknown (the views
+// While the server is unreachable, states that can change are shown as unknown (the views
 // fetch them again when it is back).
-const LIVE_STATES = ["running", "queued", "idle", "estopped", "offline"];
-
 function markStatesUnknown() {
-  for (const el of main.querySelectorAll(".badge[data-state]")) {
-    if (!LIVE_STATES.includes(el.dataset.state)) continue;
-    el.className = "badge unknown";
-    el.dataset.state = "unknown";
-    el.textContent = "unknown";
-  }
+  markUnknown([...main.querySelectorAll(".badge[data-state]")]
+    .filter((el) => CHANGING_STATES.includes(el.dataset.state)));
 }
 
 onConnection(showConnection);

@@ -1,8 +1,9 @@
 // Benches overview: each bench's state, current run, loop and drive health, and its queue.
 
 import {ApiError, api, onConnection, session} from "../api.js";
-import {badge, confirmDialog, fill, h, num, seconds, when} from "../dom.js";
+import {fill, h, num, seconds, when} from "../dom.js";
 import {rememberBenches, setEstopBench} from "../estop.js";
+import {badge, confirmDialog, indicator, markUnknown} from "../widgets.js";
 
 const REFRESH_MS = 2000;
 
@@ -42,11 +43,7 @@ export function render(main) {
 
 /** The connection is gone: keep the cards but say their states are unknown. */
 function showUnknown(list, error) {
-  for (const el of list.querySelectorAll(".badge[data-state]")) {
-    el.className = "badge unknown";
-    el.dataset.state = "unknown";
-    el.textContent = "unknown";
-  }
+  markUnknown(list.querySelectorAll(".badge[data-state]"));
   if (!list.querySelector(".stale")) {
     const why = error && !(error instanceof ApiError) ? "" : (error ? `: ${error.message}` : "");
     list.prepend(h("p", {class: "stale error"},
@@ -103,12 +100,6 @@ function health(status, lastRun, faults) {
     indicator("Drives", lastFault ? "fault" : "no fault",
               lastFault ? "bad" : "ok",
               lastFault ? `${when(lastFault.time)}: ${lastFault.message}` : "no fault on record"));
-}
-
-export function indicator(label, value, level, detail) {
-  return h("div", {class: `indicator ${level}`, "data-indicator": label},
-    h("span", {class: "label"}, label), h("span", {class: "value"}, value),
-    detail ? h("div", {class: "small muted"}, detail) : null);
 }
 
 function queueList(runs) {

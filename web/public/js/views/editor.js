@@ -63,7 +63,6 @@ const SOIL = [["name", "text", "Soil name"], ["k_c", "number", "k_c"], ["k_phi",
 export function render(main, profileIdText) {
   setEstopBench(null);
   const editor = new Editor(main, profileIdText ? Number(profileIdText) : null);
-  window.__trackbench = {...(window.__trackbench || {}), editor};
   return () => editor.destroy();
 }
 

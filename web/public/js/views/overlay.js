@@ -4,8 +4,9 @@ import uPlot from "uplot";
 
 import {api} from "../api.js";
 import {RUN_COLOURS, followSize} from "../charts.js";
-import {fill, h, hashQuery, num, passBadge} from "../dom.js";
+import {fill, h, hashQuery, num} from "../dom.js";
 import {setEstopBench} from "../estop.js";
+import {passBadge} from "../widgets.js";
 
 const CHANNELS = ["speed_l", "speed_r", "target_speed_l", "target_speed_r", "torque_l",
                   "torque_r", "sync_error", "road_load_l", "road_load_r", "inertia_l",

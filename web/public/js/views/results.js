@@ -1,10 +1,12 @@
 // Results: the run list with filters and metrics; pick runs to overlay.
 
 import {api, onConnection} from "../api.js";
-import {badge, fill, h, hashQuery, num, passBadge, seconds, when} from "../dom.js";
+import {fill, h, hashQuery, num, seconds, when} from "../dom.js";
 import {setEstopBench} from "../estop.js";
+import {RUN_STATES} from "../states.js";
+import {badge, passBadge} from "../widgets.js";
 
-const STATES = ["", "queued", "running", "completed", "aborted", "failed", "interrupted"];
+const STATES = ["", ...RUN_STATES]; // "": any state
 const PAGE = 50;
 
 export function render(main) {

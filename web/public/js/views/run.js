@@ -3,12 +3,14 @@
 
 import {api, download} from "../api.js";
 import {CHART_CHANNELS, TraceCharts} from "../charts.js";
-import {badge, fill, h, num, passBadge, when} from "../dom.js";
+import {fill, h, num, when} from "../dom.js";
 import {setEstopBench} from "../estop.js";
+import {isFinal} from "../states.js";
+import {openView3d} from "../view3d.js";
+import {badge, passBadge} from "../widgets.js";
 
-export const FORMATS = [["csv", "CSV"], ["parquet", "Parquet"], ["mat", "MATLAB .mat"],
+const FORMATS = [["csv", "CSV"], ["parquet", "Parquet"], ["mat", "MATLAB .mat"],
                         ["mf4", "MDF4 .mf4"]];
-const FINAL = ["completed", "aborted", "failed", "interrupted"];
 
 // [label, value(metrics), unit, limit(limits) or null]
 const METRICS = [
@@ -66,7 +68,7 @@ export function render(main, runIdText) {
       chartsEl,
       h("h2", {}, "Events"), eventsTable(events));
     showTable1(tableEl, runId);
-    if (!FINAL.includes(run.state)) timer = setTimeout(watch, POLL_MS);
+    if (!isFinal(run.state)) timer = setTimeout(watch, POLL_MS);
     if (!run.trace || !run.trace.n_samples) {
       fill(chartsEl, h("p", {class: "muted"}, "No trace recorded yet."));
       return;
@@ -80,7 +82,6 @@ export function render(main, runIdText) {
         zoomInfo.dataset.points = trace.time.length;
         zoomInfo.dataset.downsampled = trace.downsampled;
       }});
-    window.__trackbench = {...(window.__trackbench || {}), trace: charts};
     await charts.load();
   }
 
@@ -89,7 +90,7 @@ export function render(main, runIdText) {
     if (stopped) return;
     try {
       const run = await api("GET", `/runs/${runId}`);
-      if (FINAL.includes(run.state)) {
+      if (isFinal(run.state)) {
         charts?.destroy();
         charts = null;
         await load();
@@ -110,7 +111,7 @@ export function render(main, runIdText) {
 }
 
 function header(run) {
-  const live = !FINAL.includes(run.state);
+  const live = !isFinal(run.state);
   return h("div", {class: "row"},
     h("h1", {}, `Run ${run.id}: ${run.profile_name} v${run.profile_version}`),
     badge(run.state), passBadge(run.passed), h("span", {class: "spacer"}),
@@ -130,23 +131,6 @@ async function save(button, runId, format) {
     alert(`Download failed: ${error.message}`);
   } finally {
     button.disabled = false;
-  }
-}
-
-/** Show the run in the 3D view (viser, its own port) and open it in a new tab. */
-export async function openView3d(runId) {
-  const tab = window.open("", "trackbench-3d"); // now, inside the click: not a blocked pop-up
-  try {
-    const view = await api("POST", "/console/view3d", {body: {run_id: runId}});
-    const url = `${location.protocol}//${location.hostname}:${view.port}/`;
-    const link = document.getElementById("view3d-link");
-    if (link) fill(link, h("a", {href: url, target: "trackbench-3d"}, `3D view: ${url}`));
-    if (tab) tab.location.href = url;
-    return url;
-  } catch (error) {
-    tab?.close();
-    alert(`The 3D view could not show run ${runId}: ${error.message}`);
-    return null;
   }
 }
 
@@ -219,7 +203,7 @@ async function showTable1(el, runId) {
   }
 }
 
-export function eventsTable(events) {
+function eventsTable(events) {
   if (!events.length) return h("p", {class: "muted"}, "No events.");
   return h("div", {class: "panel events"}, h("table", {},
     h("tr", {}, h("th", {}, "When"), h("th", {class: "num"}, "t (s)"), h("th", {}, "Kind"),

@@ -2,24 +2,23 @@
 
 import {api, onConnection, session} from "../api.js";
 import {CHART_CHANNELS, LiveCharts} from "../charts.js";
-import {badge, confirmDialog, fill, h, num} from "../dom.js";
+import {fill, h, num} from "../dom.js";
 import {setEstopBench} from "../estop.js";
 import {LiveStream, SampleBuffer} from "../live.js";
-import {indicator} from "./benches.js";
-import {openView3d} from "./run.js";
+import {isFinal} from "../states.js";
+import {openView3d} from "../view3d.js";
+import {badge, confirmDialog, indicator} from "../widgets.js";
 
 const WINDOWS = [5, 10, 30, 60];
 const STATUS_MS = 250;
 const BENCH_POLL_MS = 2000;
 const MARGIN_SPAN_S = 2; // limit margins over the last seconds
 const RATE_SPAN_MS = 2000; // frames come every 50 ms: count over a few dozen
-const FINAL = ["completed", "aborted", "failed", "interrupted"];
 const FLAG_TEXT = {1: "bad sample", 2: "no steady state"};
 
 export function render(main, runIdText) {
   const runId = Number(runIdText);
   const view = new LiveView(main, runId);
-  window.__trackbench = {...(window.__trackbench || {}), live: view};
   return () => view.destroy();
 }
 
@@ -162,7 +161,7 @@ class LiveView {
   /** The state badge: never "running" unless the stream is connected. */
   showState() {
     let shown = this.state;
-    if (!this.ended && !FINAL.includes(this.state) && !this.connected) shown = "unknown";
+    if (!this.ended && !isFinal(this.state) && !this.connected) shown = "unknown";
     fill(this.stateEl, badge(shown, shown === "unknown" && !this.ended
       ? "unknown (connection lost, retrying)" : shown));
     if (!this.connected && !this.ended && this.stream) {
@@ -172,7 +171,7 @@ class LiveView {
     } else if (!this.ended) {
       fill(this.banner);
     }
-    this.abortButton.disabled = !session.can("operator") || FINAL.includes(this.state) || this.ended;
+    this.abortButton.disabled = !session.can("operator") || isFinal(this.state) || this.ended;
   }
 
   end(message) {
