@@ -8,14 +8,19 @@ confirm it, aborts another run (after a confirmation), opens the results, overla
 zooms a trace, downloads a CSV and opens the 3D view. A second server is killed under a live
 view: the console shows the connection lost (never a stale "running") and picks up the run's
 real state when the server is back.
-Every page is saved as a screenshot under out/screenshots/.
+
+Each step is its own test, in its own browser context, on one server for the module (the lost
+connection has its own, since it kills it): a test that needs the bench first makes it idle,
+whatever an earlier test left, so any test runs alone or in any order, and one failure does not
+hide the others. The tests observe only what an operator or the network sees: the page's DOM,
+its canvas pixels, the API. Every page is saved as a screenshot under out/screenshots/.
 """
 
 from __future__ import annotations
 
 import re
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -51,14 +56,63 @@ def api_client(server: Server) -> httpx.Client:
     return http
 
 
-def wait_run(http: httpx.Client, run_id: int, states: tuple[str, ...]) -> dict:
+def poll(fetch: Callable[[], dict], done: Callable[[dict], bool], what: str) -> dict:
+    """Fetch until `done` says so (60 s at most); the last answer."""
     deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        run = http.get(f"/api/runs/{run_id}").json()
-        if run["state"] in states:
-            return run
+    while True:
+        answer = fetch()
+        if done(answer):
+            return answer
+        if time.monotonic() > deadline:
+            raise AssertionError(f"{what}: still {answer}")
         time.sleep(0.1)
-    raise AssertionError(f"run {run_id} stayed {run['state']}")
+
+
+def wait_run(http: httpx.Client, run_id: int, states: tuple[str, ...]) -> dict:
+    return poll(lambda: http.get(f"/api/runs/{run_id}").json(),
+                lambda run: run["state"] in states, f"run {run_id} to end {states}")
+
+
+def bench_status(http: httpx.Client) -> dict:
+    return http.get("/api/benches/emulated").json()["status"]
+
+
+def make_bench_idle(http: httpx.Client) -> None:
+    """Whatever an earlier test left: its run aborted, the e-stop released."""
+    status = bench_status(http)
+    if status["run_id"] is not None:
+        http.post(f"/api/runs/{status['run_id']}/abort")
+        status = poll(lambda: bench_status(http), lambda s: s["run_id"] is None,
+                      "the bench to end its run")
+    if status["state"] == "estopped":
+        http.post("/api/benches/emulated/reset").raise_for_status()
+    poll(lambda: bench_status(http), lambda s: s["state"] == "idle", "the bench to be idle")
+
+
+def long_run(http: httpx.Client) -> int:
+    """A real-time run that lasts long enough to be stopped by a test."""
+    profile = http.post("/api/profiles", json={"spec": short_spec("long", 60.0, 3.0)}).json()
+    return http.post("/api/runs", json={"profile_id": profile["id"]}).json()["id"]
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    database = tmp_path_factory.mktemp("console") / "console.db"
+    server = Server(f"sqlite:///{database}", VIEW3D).start()
+    yield server
+    server.stop()
+
+
+@pytest.fixture(scope="module")
+def http(server: Server) -> Iterator[httpx.Client]:
+    client = api_client(server)
+    yield client
+    client.close()
+
+
+@pytest.fixture
+def idle_bench(http: httpx.Client) -> None:
+    make_bench_idle(http)
 
 
 @pytest.fixture(scope="module")
@@ -94,13 +148,16 @@ def sign_in(page: Any, server: Server) -> None:
     page.goto(f"{server.url}/")  # "/" redirects to the console, which asks to sign in
     page.wait_for_selector("#username")
     page.fill("#username", "admin")
-    page.fill("#password", "not the password")
-    page.click("button[type=submit]")
-    page.wait_for_selector("#signin-error:has-text('Incorrect')")
-    shot(page, "signin")
     page.fill("#password", server.admin_password)
     page.click("button[type=submit]")
     page.wait_for_selector("#benches .bench[data-bench=emulated]")
+
+
+@pytest.fixture
+def operator(page: Any, server: Server) -> Any:
+    """A page signed in as the admin, on the benches overview."""
+    sign_in(page, server)
+    return page
 
 
 def field_error(page: Any, path: str) -> str:
@@ -108,33 +165,42 @@ def field_error(page: Any, path: str) -> str:
         ".field-error").inner_text()
 
 
-LAST_DRAWN = ("(c => c.data[0][c.data[0].length - 1])"
-              "(window.__trackbench.live.charts.entries[0].chart)")
+# The rightmost column of the speed chart's canvas that the left side's lines (blue: b - r > 80)
+# colour, as a fraction of its width: it moves right as the live chart draws newer samples.
+DRAWN_RIGHT = """() => {
+  const canvas = document.querySelector("[data-chart=speed] canvas");
+  const {width, height} = canvas;
+  const pixels = canvas.getContext("2d").getImageData(0, 0, width, height).data;
+  let right = -1;
+  for (let i = 0; i < pixels.length; i += 4) {
+    if (pixels[i + 2] - pixels[i] > 80) right = Math.max(right, (i / 4) % width);
+  }
+  return right / width;
+}"""
 
 
-def last_drawn(page: Any) -> float:
-    """Time of the last sample the speed chart has drawn."""
-    return page.evaluate(LAST_DRAWN)
-
-
-def test_an_operator_plans_runs_watches_stops_and_judges(page: Any, tmp_path: Path) -> None:
-    server = Server(f"sqlite:///{tmp_path}/console.db", VIEW3D).start()
-    try:
-        operator_session(page, server, tmp_path)
-    finally:
-        server.stop()
-
-
-def operator_session(page: Any, server: Server, tmp_path: Path) -> None:
-    sign_in(page, server)
-    page.wait_for_selector("[data-bench=emulated] .badge[data-state=idle]")
+def test_a_wrong_password_is_refused_then_the_benches_show(page: Any, server: Server) -> None:
+    page.goto(f"{server.url}/")
+    page.wait_for_selector("#username")
+    page.fill("#username", "admin")
+    page.fill("#password", "not the password")
+    page.click("button[type=submit]")
+    page.wait_for_selector("#signin-error:has-text('Incorrect')")
+    assert page.locator("#nav").is_hidden()
+    shot(page, "signin")
+    page.fill("#password", server.admin_password)
+    page.click("button[type=submit]")
+    page.wait_for_selector("[data-bench=emulated] .badge[data-state]")
+    assert page.locator("#nav").is_visible()
     shot(page, "benches")
 
     page.click("#nav a[data-nav=profiles]")
     page.wait_for_selector("#presets tr[data-preset=load-steering-test]")
     shot(page, "profiles")
 
-    # the editor: a malformed field, then an out-of-range one, each explained at the field
+
+def test_the_editor_shows_each_server_message_at_its_field(operator: Any, server: Server) -> None:
+    page = operator
     page.goto(f"{server.url}/console/#/profiles/new?preset=straight")
     page.wait_for_selector("#profile-valid")
     page.fill("[data-path='segments.0.end']", "ten")
@@ -148,34 +214,57 @@ def operator_session(page: Any, server: Server, tmp_path: Path) -> None:
     assert field_error(page, "segments.0.end") == ""
     shot(page, "editor-error")
     page.fill("[data-path='segments.1.slope_deg']", "0")
+    page.wait_for_selector("#profile-valid")
+    assert page.locator("[aria-invalid=true]").count() == 0
+    page.wait_for_selector("[data-chart=preview-speed] canvas")
+
+
+def test_a_saved_profile_runs_and_its_live_charts_advance(operator: Any, server: Server,
+                                                          http: httpx.Client,
+                                                          idle_bench: None) -> None:
+    page = operator
+    page.goto(f"{server.url}/console/#/profiles/new?preset=straight")
+    page.wait_for_selector("#profile-valid")
     page.fill("[data-path='name']", "console straight")
     page.wait_for_selector("#profile-valid")
     page.wait_for_selector("[data-chart=preview-speed] canvas")
     shot(page, "editor")
 
-    # save and run it: the live charts follow the run
     page.click("#save-run")
     page.wait_for_url(re.compile(r"#/runs/\d+/live$"))
     run_id = int(re.search(r"/runs/(\d+)/live", page.url).group(1))
+    assert http.get(f"/api/runs/{run_id}").json()["profile_name"] == "console straight"
     page.wait_for_selector("#run-state .badge[data-state=running]")
     page.wait_for_function("Number(document.getElementById('run-time').dataset.t) > 1")
-    first = last_drawn(page)
-    page.wait_for_function(f"{LAST_DRAWN} > {first + 0.5}")
+    first = page.evaluate(DRAWN_RIGHT)
+    assert first > 0  # the lines are drawn
+    page.wait_for_function(f"({DRAWN_RIGHT})() > {first + 0.02}", polling=100)
     page.wait_for_selector("[data-indicator='Drives'].ok")
     shot(page, "live")
 
-    # the e-stop: no confirmation, and the bench confirms the stop
-    page.click("#estop")
+
+def test_the_estop_stops_the_run_and_the_bench_confirms_it(operator: Any, server: Server,
+                                                           http: httpx.Client,
+                                                           idle_bench: None) -> None:
+    page = operator
+    run_id = long_run(http)
+    page.goto(f"{server.url}/console/#/runs/{run_id}/live")
+    page.wait_for_selector("#run-state .badge[data-state=running]")
+    page.wait_for_function("Number(document.getElementById('run-time').dataset.t) > 0.5")
+    page.click("#estop")  # no confirmation
     page.wait_for_selector("#estop-status[data-result=confirmed]")
     assert "bench confirmed the stop" in page.inner_text("#estop-status")
     page.wait_for_selector("#run-state .badge[data-state=aborted]")
     page.wait_for_selector("#live-ended")
     shot(page, "estop")
-    http = api_client(server)
-    assert http.get("/api/benches/emulated").json()["status"]["state"] == "estopped"
+    assert bench_status(http)["state"] == "estopped"
     assert http.get(f"/api/runs/{run_id}").json()["state"] == "aborted"
 
-    # release the bench from the overview; abort a run (after a confirmation)
+
+def test_the_bench_is_released_and_a_run_aborted_after_a_confirmation(
+        operator: Any, server: Server, http: httpx.Client, idle_bench: None) -> None:
+    page = operator
+    http.post("/api/benches/emulated/estop").raise_for_status()
     page.goto(f"{server.url}/console/#/benches")
     page.click("[data-bench=emulated] button:has-text('Reset e-stop')")
     page.wait_for_selector("[data-bench=emulated] .badge[data-state=idle]")
@@ -190,6 +279,13 @@ def operator_session(page: Any, server: Server, tmp_path: Path) -> None:
     assert "Abort run" in page.inner_text("#confirm-text")
     page.click("#confirm-ok")
     page.wait_for_selector("#run-state .badge[data-state=aborted]")
+
+
+@pytest.fixture(scope="module")
+def finished(http: httpx.Client) -> dict[str, Any]:
+    """Two completed runs (a straight and a turn on a ramp, as fast as possible) and an
+    aborted one (queued on hold, then cancelled)."""
+    make_bench_idle(http)
     specs = [short_spec("quick straight", 3.0, 2.0),
              short_spec("quick turn on a ramp", 3.0, 3.0, curvature=1 / 30, slope_deg=8.0)]
     profiles = [http.post("/api/profiles", json={"spec": spec}).json() for spec in specs]
@@ -197,13 +293,24 @@ def operator_session(page: Any, server: Server, tmp_path: Path) -> None:
             for p in profiles]
     done = [wait_run(http, r["id"], ("completed", "failed", "aborted")) for r in runs]
     assert [r["state"] for r in done] == ["completed", "completed"]
+    held = http.post("/api/runs", json={"profile_id": profiles[0]["id"], "hold": True}).json()
+    http.post(f"/api/runs/{held['id']}/abort").raise_for_status()
+    assert wait_run(http, held["id"], ("aborted",))["state"] == "aborted"
+    return {"completed": [r["id"] for r in runs], "aborted": held["id"]}
 
+
+def test_results_filter_by_state_and_overlay_two_runs(operator: Any, server: Server,
+                                                      finished: dict[str, Any]) -> None:
+    page = operator
+    completed = finished["completed"]
     page.goto(f"{server.url}/console/#/results")
-    page.wait_for_selector(f"#runs tr[data-run='{runs[1]['id']}']")
+    page.wait_for_selector(f"#runs tr[data-run='{finished['aborted']}']")
     page.select_option("#filter-state", "completed")
-    page.wait_for_selector(f"#runs tr[data-run='{run_id}']", state="detached")  # aborted
-    for run in runs:
-        page.check(f"#runs input[data-run='{run['id']}']")
+    page.wait_for_selector(f"#runs tr[data-run='{finished['aborted']}']", state="detached")
+    for run_id in completed:
+        page.check(f"#runs input[data-run='{run_id}']")
+    states = page.locator("#runs tbody tr td:nth-child(5) .badge").all_inner_texts()
+    assert set(states) == {"completed"}
     shot(page, "results")
     page.click("#overlay")
     page.wait_for_selector("#overlay-charts [data-chart=speed_l] canvas")
@@ -212,8 +319,13 @@ def operator_session(page: Any, server: Server, tmp_path: Path) -> None:
     assert series == 3  # time + one line per run
     shot(page, "overlay")
 
-    # a run page: metrics, Table 1, the trace; zooming fetches every sample of the window
-    page.goto(f"{server.url}/console/#/runs/{runs[1]['id']}")
+
+def test_a_run_page_zooms_to_every_sample_and_downloads_a_csv(operator: Any, server: Server,
+                                                              finished: dict[str, Any],
+                                                              tmp_path: Path) -> None:
+    page = operator
+    run_id = finished["completed"][1]
+    page.goto(f"{server.url}/console/#/runs/{run_id}")
     page.wait_for_selector("#metrics tr[data-metric='Sync deviation, max'] .badge.pass")
     page.wait_for_selector("#table1 table.table1")
     page.wait_for_selector("#zoom-info[data-points]")
@@ -234,16 +346,26 @@ def operator_session(page: Any, server: Server, tmp_path: Path) -> None:
     path = tmp_path / "run.csv"
     download.value.save_as(path)
     lines = path.read_text().splitlines()
-    assert download.value.suggested_filename == f"run-{runs[1]['id']}.csv"
+    assert download.value.suggested_filename == f"run-{run_id}.csv"
     assert lines[0].startswith("time [s],speed_l [rad/s]") and len(lines) == 3001
 
-    # the 3D view of that run, on its own port
+
+def test_the_3d_view_opens_on_its_own_port_with_the_run(operator: Any, server: Server,
+                                                         http: httpx.Client,
+                                                         finished: dict[str, Any]) -> None:
+    page = operator
+    run_id = finished["completed"][1]
+    page.goto(f"{server.url}/console/#/runs/{run_id}")
+    page.wait_for_selector("#open-3d")
     with page.context.expect_page() as popup:
         page.click("#open-3d")
     viewer = popup.value
     viewer.wait_for_url(re.compile(r"^http://127\.0\.0\.1:\d+/$"))
     viewer.wait_for_selector("canvas")
-    assert http.get("/api/console/view3d").json()["run_id"] == runs[1]["id"]
+    assert http.get("/api/console/view3d").json()["run_id"] == run_id
+    # the console named the address before it sent the tab there (a page in the background:
+    # read at once, not polled by animation frames, which a background tab does not get)
+    assert page.evaluate("document.querySelector('#view3d-link a')?.href") == viewer.url
     viewer.wait_for_timeout(4000)  # let the scene arrive and fade in (software WebGL)
     shot(viewer, "view3d")
 
