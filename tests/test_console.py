@@ -139,9 +139,9 @@ def page(browser: Any) -> Iterator[Any]:
     assert not errors, errors  # no uncaught script error on any page
 
 
-def shot(page: Any, name: str) -> None:
+def shot(page: Any, name: str, timeout_ms: float = TIMEOUT_MS) -> None:
     page.evaluate("window.scrollTo(0, 0)")  # the sticky header then sits at the top
-    page.screenshot(path=str(SHOTS / f"{name}.png"), full_page=True)
+    page.screenshot(path=str(SHOTS / f"{name}.png"), full_page=True, timeout=timeout_ms)
 
 
 def sign_in(page: Any, server: Server) -> None:
@@ -366,8 +366,9 @@ def test_the_3d_view_opens_on_its_own_port_with_the_run(operator: Any, server: S
     # the console named the address before it sent the tab there (a page in the background:
     # read at once, not polled by animation frames, which a background tab does not get)
     assert page.evaluate("document.querySelector('#view3d-link a')?.href") == viewer.url
+    viewer.bring_to_front()  # a tab in the background draws no frame to screenshot
     viewer.wait_for_timeout(4000)  # let the scene arrive and fade in (software WebGL)
-    shot(viewer, "view3d")
+    shot(viewer, "view3d", timeout_ms=90_000)  # a software WebGL frame on a loaded machine
 
 
 def test_a_lost_connection_is_shown_and_never_left_running(page: Any, tmp_path: Path) -> None:
