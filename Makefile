@@ -36,6 +36,7 @@ run: install
 # report "Error 5", and callers of make see every failure as exit 2 anyway).
 test: install
 	$(VENV)/bin/ruff check .
+	cd web && npx --no-install eslint .
 	$(VENV)/bin/pytest -q; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "pytest collected no tests" >&2; exit 1; fi; \
 	exit $$rc

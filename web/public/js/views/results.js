@@ -1,11 +1,13 @@
 // Results: the run list with filters and metrics; pick runs to overlay.
 
 import {api, onConnection} from "../api.js";
-import {badge, fill, h, hashQuery, num, seconds, when} from "../dom.js";
+import {fill, h, hashQuery, num, seconds, when} from "../dom.js";
 import {setEstopBench} from "../estop.js";
+import {RUN_STATES} from "../states.js";
 import {verdictBadge} from "../verdict.js";
+import {badge} from "../widgets.js";
 
-const STATES = ["", "queued", "running", "completed", "aborted", "failed", "interrupted"];
+const STATES = ["", ...RUN_STATES]; // "": any state
 const PAGE = 50;
 
 export function render(main) {

@@ -4,13 +4,15 @@
 
 import {api, download} from "../api.js";
 import {CHART_CHANNELS, TraceCharts} from "../charts.js";
-import {badge, fill, h, num, when} from "../dom.js";
+import {fill, h, num, when} from "../dom.js";
 import {setEstopBench} from "../estop.js";
+import {isFinal} from "../states.js";
 import {measurementsTable, verdictBadge, verdictBanner} from "../verdict.js";
+import {openView3d} from "../view3d.js";
+import {badge} from "../widgets.js";
 
-export const FORMATS = [["csv", "CSV"], ["parquet", "Parquet"], ["mat", "MATLAB .mat"],
+const FORMATS = [["csv", "CSV"], ["parquet", "Parquet"], ["mat", "MATLAB .mat"],
                         ["mf4", "MDF4 .mf4"]];
-const FINAL = ["completed", "aborted", "failed", "interrupted"];
 
 // Metrics beside the judged measurements: [label, value(metrics), unit]
 const METRICS = [
@@ -46,7 +48,7 @@ export function render(main, runIdText) {
     const tableEl = h("div", {id: "table1"});
     fill(view,
       header(run),
-      FINAL.includes(run.state) ? verdictBanner(run)
+      isFinal(run.state) ? verdictBanner(run)
         : h("p", {class: "muted", id: "verdict"}, "The verdict comes when the run ends."),
       facts(run),
       h("h2", {}, "Measurements"), metricsTable(run),
@@ -61,7 +63,7 @@ export function render(main, runIdText) {
       h("h2", {}, "Events"), eventsTable(events),
       h("h2", {}, "Operator notes"), notesPanel(run, reload));
     showTable1(tableEl, runId);
-    if (!FINAL.includes(run.state)) timer = setTimeout(watch, POLL_MS);
+    if (!isFinal(run.state)) timer = setTimeout(watch, POLL_MS);
     if (!run.trace || !run.trace.n_samples) {
       fill(chartsEl, h("p", {class: "muted"}, "No trace recorded yet."));
       return;
@@ -75,7 +77,6 @@ export function render(main, runIdText) {
         zoomInfo.dataset.points = trace.time.length;
         zoomInfo.dataset.downsampled = trace.downsampled;
       }});
-    window.__trackbench = {...(window.__trackbench || {}), trace: charts};
     await charts.load();
   }
 
@@ -90,7 +91,7 @@ export function render(main, runIdText) {
     if (stopped) return;
     try {
       const run = await api("GET", `/runs/${runId}`);
-      if (FINAL.includes(run.state)) {
+      if (isFinal(run.state)) {
         charts?.destroy();
         charts = null;
         await load();
@@ -111,7 +112,7 @@ export function render(main, runIdText) {
 }
 
 function header(run) {
-  const live = !FINAL.includes(run.state);
+  const live = !isFinal(run.state);
   return h("div", {class: "row"},
     h("h1", {}, `Run ${run.id}: ${run.profile_name} v${run.profile_version}`),
     badge(run.state), live ? null : verdictBadge(run.verdict), h("span", {class: "spacer"}),
@@ -170,23 +171,6 @@ async function save(button, runId, format, what = "export") {
   }
 }
 
-/** Show the run in the 3D view (viser, its own port) and open it in a new tab. */
-export async function openView3d(runId) {
-  const tab = window.open("", "trackbench-3d"); // now, inside the click: not a blocked pop-up
-  try {
-    const view = await api("POST", "/console/view3d", {body: {run_id: runId}});
-    const url = `${location.protocol}//${location.hostname}:${view.port}/`;
-    const link = document.getElementById("view3d-link");
-    if (link) fill(link, h("a", {href: url, target: "trackbench-3d"}, `3D view: ${url}`));
-    if (tab) tab.location.href = url;
-    return url;
-  } catch (error) {
-    tab?.close();
-    alert(`The 3D view could not show run ${runId}: ${error.message}`);
-    return null;
-  }
-}
-
 function facts(run) {
   const params = Object.entries(run.parameters || {});
   return h("dl", {class: "facts panel"},
@@ -209,7 +193,7 @@ function facts(run) {
 function metricsTable(run) {
   const m = run.metrics;
   if (!m) {
-    return h("p", {class: "muted", id: "metrics"}, FINAL.includes(run.state)
+    return h("p", {class: "muted", id: "metrics"}, isFinal(run.state)
       ? `No measurements: the run ended ${run.state} before any were taken.`
       : "Measurements come when the run ends.");
   }
@@ -249,7 +233,7 @@ async function showTable1(el, runId) {
   }
 }
 
-export function eventsTable(events) {
+function eventsTable(events) {
   if (!events.length) return h("p", {class: "muted"}, "No events.");
   return h("div", {class: "panel events"}, h("table", {},
     h("tr", {}, h("th", {}, "When"), h("th", {class: "num"}, "t (s)"), h("th", {}, "Kind"),
