@@ -60,7 +60,7 @@ from core.profiles import TestProfile, preset, profile_from_dict
 from core.realtime_clock import RealTimeClock
 from drivers.can import CanBench, CanBenchConfig
 from drivers.can.loop import can_bench_for, can_metrics, config_from_dict, loop_config
-from drivers.profile_bench import bench_disturbances, emulated_bench_for
+from drivers.profile_bench import PLANT_DISTURBANCES, emulated_bench_for
 
 logger = logging.getLogger(__name__)
 
@@ -341,7 +341,8 @@ def _bench_notes(spec: BenchSpec, profile: TestProfile, realtime: bool) -> list[
     notes = []
     if spec.kind in CAN_KINDS and not realtime:
         notes.append(f"{spec.kind} bench: runs in real time only, not as fast as possible")
-    if spec.kind == "can" and bench_disturbances(profile):
+    if spec.kind == "can" and any(isinstance(d, PLANT_DISTURBANCES)
+                                   for d in profile.disturbances):
         notes.append("can bench: the profile's torque pulses and sensor biases are emulator "
                      "disturbances and are not applied on a real bench")
     return notes

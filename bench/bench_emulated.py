@@ -30,7 +30,8 @@ from dataclasses import dataclass
 from core.bench_interface import BenchSample, VirtualClock
 from core.control import LowerLayer, LowerLayerConfig
 from core.pair import Pair
-from drivers.emulated import EmulatedBench, TorquePulse
+from core.profiles import TorquePulse
+from drivers.emulated import EmulatedBench
 
 DT = 0.001  # s, the loop period
 TURN = Pair(17.0, 17.6)  # rad/s, the default scenario's steady left turn
@@ -55,7 +56,7 @@ def _turn_bench(clock: VirtualClock) -> EmulatedBench:
         clock,
         driver_input=lambda t, v: (speed, 0.1, TURN.right - TURN.left),
         feedforward=Pair(4_000.0, 6_000.0),
-        disturbances=[TorquePulse("left", 2_000.0, start=5.0, duration=0.5)],
+        disturbances=[TorquePulse(side="left", amplitude=2_000.0, start=5.0, duration=0.5)],
         initial_speed=TURN,
     )
 

@@ -47,9 +47,10 @@ from scipy.linalg import expm
 
 from core.bench_interface import BenchSample, Clock
 from core.pair import Pair, tuple_new
+from core.profiles import CommandDelay, SensorBias, TorquePulse
+from core.validation import check_fields, in_range, one_of
 
 SIDES = ("left", "right")
-CHANNELS = ("speed", "torque")
 _NOISE_BLOCK = 4096  # normals drawn at a time; four are used per read()
 
 DriverInput = Callable[[float, float], tuple[float, float, float]]
@@ -63,29 +64,9 @@ Feedforward = TorqueEstimate | Callable[[float], TorqueEstimate]
 """The drive torque the driver expects to need: a total (split equally) or a per-side Pair."""
 
 
-def _check_numbers(
-    obj: object,
-    positive: tuple[str, ...] = (),
-    nonnegative: tuple[str, ...] = (),
-    finite: tuple[str, ...] = (),
-) -> None:
-    """Raise ValueError naming the field unless each listed field is a finite number in range."""
-    owner = type(obj).__name__
-    for name in positive + nonnegative + finite:
-        value = getattr(obj, name)
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ValueError(f"{owner}.{name}: must be a number, got {value!r}")
-        if not math.isfinite(value):
-            raise ValueError(f"{owner}.{name}: must be finite, got {value!r}")
-        if name in positive and value <= 0:
-            raise ValueError(f"{owner}.{name}: must be > 0, got {value!r}")
-        if name in nonnegative and value < 0:
-            raise ValueError(f"{owner}.{name}: must be >= 0, got {value!r}")
-
-
-def _check_side(owner: str, side: str) -> None:
-    if side not in SIDES:
-        raise ValueError(f"{owner}.side: must be 'left' or 'right', got {side!r}")
+def _check(obj: object, **fields: tuple[str, ...]) -> None:
+    """core.validation.check_fields with the class name as the field prefix (``Owner.field``)."""
+    check_fields(obj, prefix=f"{type(obj).__name__}.", **fields)
 
 
 # --- configuration ---------------------------------------------------------------------------
@@ -100,8 +81,7 @@ class LoadMotorParams:
     max_torque: float = 30_000.0  # N·m: top of the 5-30 kN·m range the bench must load
 
     def __post_init__(self) -> None:
-        _check_numbers(self, positive=("time_constant", "max_torque"),
-                       nonnegative=("transport_delay",))
+        _check(self, positive=("time_constant", "max_torque"), non_negative=("transport_delay",))
 
 
 @dataclass(frozen=True)
@@ -116,8 +96,8 @@ class ShaftParams:
     coulomb_smoothing_speed: float = 0.05  # rad/s: tanh(ω/ω_s) instead of sign(ω)
 
     def __post_init__(self) -> None:
-        _check_numbers(self, positive=("inertia", "coulomb_smoothing_speed"),
-                       nonnegative=("viscous_friction", "coulomb_friction"))
+        _check(self, positive=("inertia", "coulomb_smoothing_speed"),
+               non_negative=("viscous_friction", "coulomb_friction"))
 
 
 @dataclass(frozen=True)
@@ -132,11 +112,9 @@ class SensorParams:
     torque_quantum: float = 1.5  # N·m: 16 bits over +-50 kN·m
 
     def __post_init__(self) -> None:
-        _check_numbers(
-            self,
-            nonnegative=("speed_noise", "speed_quantum", "torque_noise", "torque_quantum"),
-            finite=("speed_bias", "torque_bias"),
-        )
+        _check(self, non_negative=("speed_noise", "speed_quantum", "torque_noise",
+                                   "torque_quantum"),
+               finite_fields=("speed_bias", "torque_bias"))
 
 
 @dataclass(frozen=True)
@@ -171,14 +149,11 @@ class VehicleUnderTestParams:
     steer_ki: float = 5_000.0  # N·m per rad of integrated Δω error
 
     def __post_init__(self) -> None:
-        _check_numbers(
-            self,
-            positive=("sprocket_radius", "track_gauge", "max_torque", "time_constant",
-                      "driver_period"),
-            nonnegative=("max_brake_torque", "speed_kp", "speed_ki", "steer_kp", "steer_ki"),
-        )
+        _check(self, positive=("sprocket_radius", "track_gauge", "max_torque", "time_constant",
+                               "driver_period"),
+               non_negative=("max_brake_torque", "speed_kp", "speed_ki", "steer_kp", "steer_ki"))
         if self.max_power is not None:
-            _check_numbers(self, positive=("max_power",))
+            _check(self, positive=("max_power",))
 
 
 @dataclass(frozen=True)
@@ -193,10 +168,8 @@ class EmulatorParams:
     stop_ramp_time: float = 0.05  # s: stop() ramps torque to zero within this, then disables
 
     def __post_init__(self) -> None:
-        _check_numbers(self, positive=("substep", "stop_ramp_time"),
-                       nonnegative=("max_command_delay",))
-        if self.substep > 0.01:
-            raise ValueError(f"EmulatorParams.substep: must be <= 0.01 s, got {self.substep}")
+        _check(self, positive=("stop_ramp_time",), non_negative=("max_command_delay",))
+        in_range("EmulatorParams.substep", self.substep, 0.0, 0.01, low_open=True, unit="s")
         if self.vehicle.driver_period < self.substep:
             raise ValueError(
                 f"VehicleUnderTestParams.driver_period: must be >= substep ({self.substep} s), "
@@ -210,50 +183,10 @@ class EmulatorParams:
 # --- disturbances ----------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class TorquePulse:
-    """An extra torque on one shaft for a while; positive brakes forward rotation, like load."""
-
-    side: str
-    amplitude: float  # N·m at the sprocket
-    start: float  # s
-    duration: float  # s
-
-    def __post_init__(self) -> None:
-        _check_side("TorquePulse", self.side)
-        _check_numbers(self, positive=("duration",), nonnegative=("start",), finite=("amplitude",))
-
-
-@dataclass(frozen=True)
-class CommandDelay:
-    """From ``start`` on, that side's torque commands reach the motor ``delay`` seconds later
-    than the transport delay alone would (0 restores the normal path). The latest one wins."""
-
-    side: str
-    delay: float  # s
-    start: float  # s
-
-    def __post_init__(self) -> None:
-        _check_side("CommandDelay", self.side)
-        _check_numbers(self, nonnegative=("delay", "start"))
-
-
-@dataclass(frozen=True)
-class SensorBias:
-    """From ``start`` on, add ``value`` (rad/s or N·m) to one side's speed or torque reading."""
-
-    side: str
-    channel: str  # "speed" | "torque"
-    value: float
-    start: float  # s
-
-    def __post_init__(self) -> None:
-        _check_side("SensorBias", self.side)
-        if self.channel not in CHANNELS:
-            raise ValueError(
-                f"SensorBias.channel: must be 'speed' or 'torque', got {self.channel!r}"
-            )
-        _check_numbers(self, nonnegative=("start",), finite=("value",))
+# The profile's disturbance types (core.profiles) act on the plant directly: a TorquePulse on
+# the shaft, a SensorBias on a reading, a CommandDelay on the command path. (Run from a profile,
+# the command delay is the loop's to apply, see drivers/profile_bench.py.) A DriveFault has no
+# profile counterpart: it is a drive's report, injected to test the reaction to it.
 
 
 @dataclass(frozen=True)
@@ -268,8 +201,8 @@ class DriveFault:
     start: float  # s
 
     def __post_init__(self) -> None:
-        _check_side("DriveFault", self.side)
-        _check_numbers(self, nonnegative=("start",))
+        one_of("DriveFault.side", self.side, SIDES)
+        _check(self, non_negative=("start",))
 
 
 Disturbance = TorquePulse | CommandDelay | SensorBias | DriveFault
@@ -439,7 +372,12 @@ class EmulatedBench:
     driver's torque estimate: a constant or a function of t, a total (split equally) or a
     per-side Pair. ``initial_motor_torque`` None starts the bench in equilibrium at
     ``initial_speed`` (motor torque = drive torque - friction), so a run can start at speed; the
-    command path is pre-filled with it. ``seed`` makes noise repeatable.
+    command path is pre-filled with it. ``seed`` makes noise repeatable. ``start_time`` is
+    where the plant's time starts (None: the clock's time now); a plant built on a clock that is
+    restarted at 0 before the run (a RealTimeClock's ``start_run(reset_time=True)``) starts at 0.
+
+    Lifecycle (core.bench_interface.Bench): nothing to bring up, so ``activate()`` only marks the
+    bench active (read and write work before it too); ``deactivate()`` and ``close()`` stop it.
     """
 
     def __init__(
@@ -453,6 +391,7 @@ class EmulatedBench:
         initial_speed: float | Pair = 0.0,
         initial_motor_torque: float | Pair | None = None,
         seed: int | None = 0,
+        start_time: float | None = None,
     ) -> None:
         self._clock = clock
         self.params = params if params is not None else EmulatorParams()
@@ -460,7 +399,9 @@ class EmulatedBench:
         self._feedforward = feedforward
         self._h = self.params.substep
         self._inv_h = 1.0 / self._h
-        self._k = math.floor(clock.now() * self._inv_h + 1e-6)  # substeps integrated so far
+        start = clock.now() if start_time is None else in_range("start_time", start_time, 0.0)
+        self._k = math.floor(start * self._inv_h + 1e-6)  # substeps integrated so far
+        self.active = False
         self._advanced_to = math.nan  # the clock time of the last _advance_to
         self._init_plant(_as_pair(initial_speed, "initial_speed"), initial_motor_torque)
         self._init_sensors(seed)
@@ -691,6 +632,28 @@ class EmulatedBench:
         self._stop_k = self._k
         self._sides[:, _U_STOP] = self._sides[:, _U]
         self.stop_time = self._k * self._h
+
+    # the lifecycle
+
+    def activate(self) -> None:
+        """Nothing to bring up: an emulated plant is live from construction."""
+        self.active = True
+
+    def deactivate(self) -> None:
+        """Stop (torque ramped to zero, drives disabled); idempotent."""
+        self.stop()
+        self.active = False
+
+    def close(self) -> None:
+        """Deactivate; the plant holds no resources."""
+        self.deactivate()
+
+    def __enter__(self) -> EmulatedBench:
+        self.activate()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
     @property
     def integrated_time(self) -> float:

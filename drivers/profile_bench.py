@@ -1,8 +1,9 @@
 """An emulated bench set up for a test profile: its vehicle, driver, start state and disturbances.
 
-The profile's torque pulses and sensor biases are injected into the emulated plant (a real bench
-would meet them as a real disturbance). Its command delays are not: the loop applies them on the
-speed-reference path (core/loop.py), the same on any bench.
+The profile's torque pulses and sensor biases are injected into the emulated plant as they are
+(drivers/emulated.py takes core.profiles' disturbance types; a real bench would meet them as a
+real disturbance). Its command delays are not: the loop applies them on the speed-reference
+path (core/loop.py), the same on any bench; adhesion changes are the upper layer's terrain.
 """
 
 from __future__ import annotations
@@ -15,8 +16,10 @@ from core.pair import Pair
 from core.profiles import ProfileState, SensorBias, TestProfile, TorquePulse
 from core.road_load import SteadyTurn, solve_steady_turn
 from core.upper import MIN_MODEL_SPEED
-from drivers import emulated
 from drivers.emulated import EmulatedBench, EmulatorParams
+
+PLANT_DISTURBANCES = (TorquePulse, SensorBias)
+"""The profile disturbances a bench meets physically, in its plant (see the module docstring)."""
 
 
 def emulator_params(profile: TestProfile, base: EmulatorParams | None = None) -> EmulatorParams:
@@ -130,25 +133,14 @@ class ProfileDriver:
         return state.speed, angle, difference
 
 
-def bench_disturbances(profile: TestProfile) -> list[emulated.Disturbance]:
-    """The profile's torque pulses and sensor biases as emulator disturbances."""
-    out: list[emulated.Disturbance] = []
-    for event in profile.disturbances:
-        if isinstance(event, TorquePulse):
-            out.append(emulated.TorquePulse(event.side, event.amplitude, event.start,
-                                            event.duration))
-        elif isinstance(event, SensorBias):
-            out.append(emulated.SensorBias(event.side, event.channel, event.value, event.start))
-    return out
-
-
 def emulated_bench_for(
     profile: TestProfile,
     clock: Clock,
     params: EmulatorParams | None = None,
     seed: int | None = None,
 ) -> EmulatedBench:
-    """An emulated bench ready to run ``profile`` from t = 0 (seed None: the profile's seed)."""
+    """An emulated bench ready to run ``profile`` from t = 0 (seed None: the profile's seed);
+    its plant starts at 0 whatever ``clock`` reads now (a real-time run restarts it at 0)."""
     driver = ProfileDriver(profile)
     speed = profile.initial_speed / profile.vehicle.sprocket_radius
     return EmulatedBench(
@@ -156,7 +148,8 @@ def emulated_bench_for(
         emulator_params(profile, params),
         driver_input=driver,
         feedforward=driver.feedforward,
-        disturbances=bench_disturbances(profile),
+        disturbances=[d for d in profile.disturbances if isinstance(d, PLANT_DISTURBANCES)],
         initial_speed=speed,
         seed=profile.seed if seed is None else seed,
+        start_time=0.0,
     )

@@ -10,17 +10,15 @@ import pytest
 
 from core.bench_interface import BenchSample, VirtualClock
 from core.pair import Pair
+from core.profiles import CommandDelay, SensorBias, TorquePulse
 from drivers.emulated import (
-    CommandDelay,
     DriveFault,
     EmulatedBench,
     EmulatorParams,
     LoadMotorParams,
-    SensorBias,
     SensorParams,
     ShaftParams,
     SideParams,
-    TorquePulse,
     VehicleUnderTestParams,
 )
 
@@ -94,7 +92,7 @@ def test_coulomb_spin_down_is_linear_and_settles_at_rest() -> None:
 
 def test_torque_pulse_is_an_impulse_on_its_side_only() -> None:
     clock = VirtualClock()
-    pulse = TorquePulse("left", amplitude=500.0, start=1.0, duration=0.1)
+    pulse = TorquePulse(side="left", amplitude=500.0, start=1.0, duration=0.1)
     bench = EmulatedBench(clock, params(), initial_speed=10.0, disturbances=[pulse])
     states = drive_loop(bench, clock, 2.0, command=Pair(0.0, 0.0))
     peak = max(s.disturbance_torque.left for s in states)
@@ -132,7 +130,7 @@ def test_motor_command_is_clamped_to_its_limit() -> None:
 
 def test_command_delay_shifts_the_motor_response_by_exactly_the_delay() -> None:
     runs = []
-    for disturbances in ((), (CommandDelay("left", delay=0.1, start=0.5),)):
+    for disturbances in ((), (CommandDelay(side="left", delay=0.1, start=0.5),)):
         clock = VirtualClock()
         bench = EmulatedBench(clock, params(), disturbances=disturbances)
         drive_loop(bench, clock, 1.0, command=Pair(0.0, 0.0))
@@ -149,11 +147,12 @@ def test_command_delay_shifts_the_motor_response_by_exactly_the_delay() -> None:
 def test_delay_longer_than_the_buffer_is_refused() -> None:
     emulator = params(max_command_delay=0.5)
     with pytest.raises(ValueError, match=r"delay: 0\.6 s exceeds .*max_command_delay = 0\.5"):
-        EmulatedBench(VirtualClock(), emulator, disturbances=[CommandDelay("left", 0.6, 1.0)])
+        EmulatedBench(VirtualClock(), emulator,
+                      disturbances=[CommandDelay(side="left", delay=0.6, start=1.0)])
     bench = EmulatedBench(VirtualClock(), emulator)
-    bench.inject(CommandDelay("right", 0.5, 1.0))  # the limit itself fits
+    bench.inject(CommandDelay(side="right", delay=0.5, start=1.0))  # the limit itself fits
     with pytest.raises(ValueError, match="delay"):
-        bench.inject(CommandDelay("right", 0.75, 1.0))
+        bench.inject(CommandDelay(side="right", delay=0.75, start=1.0))
 
 
 # --- sensors ---------------------------------------------------------------------------------
@@ -187,7 +186,7 @@ def test_sensor_noise_bias_and_quantisation_statistics() -> None:
 
 def test_sensor_bias_disturbance_shifts_one_channel_from_its_start() -> None:
     clock = VirtualClock()
-    bias = SensorBias("right", "torque", value=250.0, start=1.0)
+    bias = SensorBias(side="right", channel="torque", value=250.0, start=1.0)
     bench = EmulatedBench(clock, params(), feedforward=Pair(4e3, 6e3), disturbances=[bias])
     clock.wait_until(0.999)
     before = bench.read()
@@ -290,8 +289,8 @@ def test_extra_reads_between_writes_leave_the_plant_unchanged() -> None:
         clock = VirtualClock()
         bench = EmulatedBench(  # near its targets: the driver's PI is active, not clamped
             clock, driver_input=lambda t, v: (4.0, 0.1, 0.3), feedforward=Pair(1_000.0, 1_200.0),
-            disturbances=[TorquePulse("left", 800.0, start=0.2013, duration=0.1),
-                          CommandDelay("right", delay=0.02, start=0.3071)],  # off-grid
+            disturbances=[TorquePulse(side="left", amplitude=800.0, start=0.2013, duration=0.1),
+                          CommandDelay(side="right", delay=0.02, start=0.3071)],  # off-grid
             initial_speed=Pair(13.8, 14.2),
         )  # fmt: skip
         states = []
@@ -361,10 +360,10 @@ def test_stop_ramps_torque_to_zero_and_ignores_later_writes() -> None:
         (lambda: EmulatorParams(substep=0.0), "substep"),
         (lambda: EmulatorParams(vehicle=VehicleUnderTestParams(driver_period=1e-4)),
          "driver_period"),
-        (lambda: TorquePulse("middle", 500.0, 1.0, 0.1), "side"),
-        (lambda: TorquePulse("left", 500.0, 1.0, 0.0), "duration"),
-        (lambda: SensorBias("left", "pressure", 1.0, 0.0), "channel"),
-        (lambda: CommandDelay("left", -0.1, 0.0), "delay"),
+        (lambda: TorquePulse(side="middle", amplitude=500.0, start=1.0, duration=0.1), "side"),
+        (lambda: TorquePulse(side="left", amplitude=500.0, start=1.0, duration=0.0), "duration"),
+        (lambda: SensorBias(side="left", channel="pressure", value=1.0, start=0.0), "channel"),
+        (lambda: CommandDelay(side="left", delay=-0.1, start=0.0), "delay"),
     ],
 )
 def test_invalid_configuration_names_the_field(build, field: str) -> None:
