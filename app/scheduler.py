@@ -60,6 +60,7 @@ from app.worker import FRAME_INTERVAL, WORKER_KEY_ENV
 from core.loop import CHANNEL_NAMES
 from core.metrics import json_safe, run_metrics
 from core.profiles import TestProfile, profile_from_dict
+from drivers.registry import runs_local_worker
 
 logger = logging.getLogger(__name__)
 
@@ -850,8 +851,7 @@ class Scheduler:
 
     def _maybe_spawn(self, slot: _Slot) -> None:
         # benches this machine can run itself; a real CAN bench's worker runs on its computer
-        local = (self.spawn_local_workers and slot.kind in ("emulated", "emulated-can")
-                 and slot.enabled)
+        local = self.spawn_local_workers and runs_local_worker(slot.kind) and slot.enabled
         if not local or slot.link is not None:
             return
         process = slot.process

@@ -3,13 +3,15 @@
 It connects to the server (``multiprocessing.connection``, authenticated with a shared key, so
 it can run on another machine), says hello with its bench name and runs one test at a time:
 the two-layer loop (core/loop.py) against the bench's drives on a ``RealTimeClock`` for a
-real-time run, else on a ``VirtualClock`` (as fast as possible). The bench's kind (BenchSpec):
+real-time run, else on a ``VirtualClock`` (as fast as possible). The bench's kind and config
+(BenchSpec) are looked up in drivers/registry.py, which opens the bench; the worker activates
+it, starts the run's clock and runs the loop:
 
 - ``emulated``: the in-process emulated bench (drivers/profile_bench.py), either clock;
 - ``can``: CiA 402 drives and DBC sensors on a real bus (drivers/can/), configured by the bench's
   config JSON (CanBenchConfig's fields: interface, channel, bitrate, node ids, ...);
 - ``emulated-can``: the same CAN bench against emulated nodes on python-can's virtual bus
-  (drivers/can/loop.py), for demos and CI.
+  (drivers/can/rehearsal.py), for demos and CI.
 
 A CAN bench runs in real time only (a run asked for as fast as possible runs in real time, and
 an event says so). The kind and config come from the server — the welcome's info or a start's
@@ -24,7 +26,7 @@ Protocol (pickled tuples):
   None), ``("frames", run_id, rows)`` every ``frame_interval`` s of loop time (rows in
   ``CHANNEL_NAMES`` order), ``("event", run_id, time, kind, message)``, and
   ``("done", run_id, status, metrics_or_None)`` (a real-time run's lateness, RealTimeClock's
-  ``as_metrics()``, and on a CAN bench the ``can_*`` counters of drivers/can/loop.can_metrics).
+  ``as_metrics()``, and on a CAN bench the ``can_*`` counters of drivers/can/bench.can_metrics).
 - server → worker: ``("start", run_id, profile_dict, realtime[, options])`` (options:
   ``{"frame_interval": s, "bench": {"kind": ..., "config": {...}}}``, each optional),
   ``("abort", run_id, user)``, ``("estop", user)``, ``("shutdown",)``. The server answers the
@@ -47,20 +49,18 @@ import queue
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator, Mapping, Sequence
-from contextlib import ExitStack, contextmanager
-from dataclasses import dataclass, field
+from collections.abc import Callable, Mapping, Sequence
+from contextlib import ExitStack
 from multiprocessing.connection import Client, Connection
 from pathlib import Path
 from typing import Any
 
-from core.bench_interface import Bench, Clock, VirtualClock
+from core.bench_interface import VirtualClock
 from core.loop import CHANNEL_NAMES, Event, run_loop
 from core.profiles import TestProfile, preset, profile_from_dict
 from core.realtime_clock import RealTimeClock
-from drivers.can import CanBench, CanBenchConfig
-from drivers.can.loop import can_bench_for, can_metrics, config_from_dict, loop_config
-from drivers.profile_bench import PLANT_DISTURBANCES, emulated_bench_for
+from drivers.profile_bench import emulated_bench_for
+from drivers.registry import BenchSpec, kind_names
 
 logger = logging.getLogger(__name__)
 
@@ -69,47 +69,7 @@ FRAME_INTERVAL = 0.05  # s of loop time per frames message
 HEARTBEAT_INTERVAL = 1.0  # s without anything to send before a heartbeat
 CONNECT_TIMEOUT = 30.0  # s to keep retrying a refused connection (the server starting up)
 HELLO_TIMEOUT = 10.0  # s to wait for the server's answer to the hello
-BENCH_KINDS = ("emulated", "can", "emulated-can")
-CAN_KINDS = ("can", "emulated-can")
-
-
-@dataclass(frozen=True)
-class BenchSpec:
-    """The bench a worker drives: its ``kind`` (BENCH_KINDS) and ``config`` (the bench's config
-    JSON: CanBenchConfig's fields for a CAN kind, nothing for ``emulated``). ValueError naming
-    the problem for a bad one."""
-
-    kind: str = "emulated"
-    config: Mapping[str, Any] = field(default_factory=dict)
-
-    def __post_init__(self) -> None:
-        if self.kind not in BENCH_KINDS:
-            raise ValueError(f"bench kind: must be one of {', '.join(BENCH_KINDS)}, "
-                             f"got {self.kind!r}")
-        if not isinstance(self.config, Mapping):
-            raise ValueError(f"bench config: must be a JSON object, got "
-                             f"{type(self.config).__name__}")
-        if self.kind == "emulated" and self.config:
-            raise ValueError(f"bench config: the emulated bench takes none, got "
-                             f"{', '.join(map(repr, self.config))}")
-        if self.kind == "emulated-can" and self.config.get("interface", "virtual") != "virtual":
-            raise ValueError(f"bench config: interface of an emulated-can bench must be "
-                             f"'virtual', got {self.config['interface']!r}")
-        if self.kind in CAN_KINDS:
-            self.can_config()  # fail now, not when a run starts
-
-    def can_config(self) -> CanBenchConfig:
-        """The CanBenchConfig of a CAN kind (emulated-can: the virtual bus, a fresh channel
-        unless the config names one); its loop rate is a run's to set (loop_config)."""
-        defaults = {"interface": "virtual", "channel": ""} if self.kind == "emulated-can" else {}
-        return config_from_dict({**defaults, **self.config})
-
-    @classmethod
-    def from_info(cls, info: object, default: BenchSpec | None = None) -> BenchSpec:
-        """The spec a server sent (``{"kind": ..., "config": {...}}``), else ``default``."""
-        if isinstance(info, Mapping) and info.get("kind") is not None:
-            return cls(info["kind"], info.get("config") or {})
-        return default if default is not None else cls()
+BENCH_KINDS = kind_names()  # drivers/registry.py: BenchSpec, how each kind is opened
 
 
 def parse_address(text: str) -> tuple[str, int]:
@@ -252,33 +212,6 @@ class _Worker:
         return send
 
 
-class _RealTimeRun:
-    """The clock of a real-time run, for the loop, the emulated plant and the CAN bench alike.
-
-    The ``RealTimeClock``'s run (time 0, GC out of the cycle, real-time scheduling) starts at
-    the loop's first wait, so setting up the bench and the loop is not counted as lateness;
-    until then the clock reads time 0 (an emulated plant waits at its start state).
-    """
-
-    def __init__(self, period: float, on_start: Callable[[float], None]) -> None:
-        self.clock = RealTimeClock(period=period)
-        self.on_start = on_start
-        self.started = False
-
-    def now(self) -> float:
-        return self.clock.now() if self.started else 0.0
-
-    def wait_until(self, t: float) -> None:
-        if not self.started:
-            self.clock.start_run(reset_time=True)
-            self.started = True
-            self.on_start(time.time() - self.clock.now())
-        self.clock.wait_until(t)
-
-    def end(self) -> dict[str, Any] | None:
-        return self.clock.end_run().as_metrics() if self.started else None
-
-
 def run_test(
     profile: TestProfile,
     realtime: bool,
@@ -297,10 +230,11 @@ def run_test(
     spec = bench or BenchSpec()
     dt = profile.control.lower_period
     block_steps = max(1, round(frame_interval / dt))
-    notes = _bench_notes(spec, profile, realtime)
-    clock: _RealTimeRun | VirtualClock
-    if realtime or spec.kind in CAN_KINDS:
-        clock = _RealTimeRun(dt, lambda t0: send(("started", t0)))
+    notes = spec.notes(profile, realtime)
+    realtime = realtime or spec.entry.realtime_only
+    clock: RealTimeClock | VirtualClock
+    if realtime:
+        clock = RealTimeClock(period=dt)
     else:
         clock = VirtualClock()
         send(("started", None))
@@ -310,55 +244,32 @@ def run_test(
     def event(e: Event) -> None:
         send(("event", e.time, e.kind, e.message))
 
-    metrics: dict[str, Any] = {}
-    try:
-        with ExitStack() as stack:
-            try:
-                device = stack.enter_context(open_bench(spec, profile, clock))
-            except Exception as exc:
-                logger.exception("could not set up the %s bench", spec.kind)
-                send(("event", 0.0, "fault", f"bench setup failed: {type(exc).__name__}: {exc}"))
-                return "failed", None
-            try:
-                result = run_loop(
-                    profile, device, clock, stop_request=stop_request,
-                    on_block=lambda rows: send(("frames", rows)), block_steps=block_steps,
-                    on_event=event, keep_trace=False,
-                )  # fmt: skip
-                status = result.status
-            except Exception:  # run_loop stopped the bench and sent a fault event already
-                logger.exception("run failed")
-                status = "failed"
-            if isinstance(device, CanBench):
-                metrics = can_metrics(device)
-    finally:
-        lateness = clock.end() if isinstance(clock, _RealTimeRun) else None
+    with ExitStack() as stack:
+        try:  # configure, then activate (a CAN bench's bring-up): not counted as lateness
+            device = stack.enter_context(spec.open(profile, clock))
+            device.activate()
+        except Exception as exc:
+            logger.exception("could not set up the %s bench", spec.kind)
+            send(("event", 0.0, "fault", f"bench setup failed: {type(exc).__name__}: {exc}"))
+            return "failed", None
+        if isinstance(clock, RealTimeClock):  # the run's time 0, for the loop and the plant
+            clock.start_run(reset_time=True)
+            send(("started", time.time() - clock.now()))
+        try:
+            result = run_loop(
+                profile, device, clock, stop_request=stop_request,
+                on_block=lambda rows: send(("frames", rows)), block_steps=block_steps,
+                on_event=event, keep_trace=False,
+            )  # fmt: skip
+            status = result.status
+        except Exception:  # run_loop stopped the bench and sent a fault event already
+            logger.exception("run failed")
+            status = "failed"
+        finally:
+            lateness = (clock.end_run().as_metrics() if isinstance(clock, RealTimeClock)
+                        else None)
+        metrics = spec.entry.metrics(device)
     return status, None if lateness is None else {**lateness, **metrics}
-
-
-def _bench_notes(spec: BenchSpec, profile: TestProfile, realtime: bool) -> list[str]:
-    """What the operator should know about this bench and run before it starts."""
-    notes = []
-    if spec.kind in CAN_KINDS and not realtime:
-        notes.append(f"{spec.kind} bench: runs in real time only, not as fast as possible")
-    if spec.kind == "can" and any(isinstance(d, PLANT_DISTURBANCES)
-                                   for d in profile.disturbances):
-        notes.append("can bench: the profile's torque pulses and sensor biases are emulator "
-                     "disturbances and are not applied on a real bench")
-    return notes
-
-
-@contextmanager
-def open_bench(spec: BenchSpec, profile: TestProfile, clock: Clock) -> Iterator[Bench]:
-    """The bench of ``spec`` set up for ``profile`` on ``clock``; closed (CAN) on exit."""
-    if spec.kind == "emulated":
-        yield emulated_bench_for(profile, clock)
-    elif spec.kind == "can":
-        with CanBench(loop_config(profile, spec.can_config()), clock) as bench:
-            yield bench
-    else:
-        with can_bench_for(profile, clock, spec.can_config()) as (bench, _):
-            yield bench
 
 
 def warm_up() -> None:

@@ -1,7 +1,8 @@
 """What the two-layer loop needs from a bench and a clock.
 
 The loop (core/loop.py) only talks to these protocols, so the emulated bench in virtual time
-(drivers/emulated.py) and CAN drives in real time (drivers/can/, later) plug in unchanged.
+(drivers/emulated.py) and CAN drives in real time (drivers/can/) plug in unchanged; which bench
+a run gets is drivers/registry.py's.
 """
 
 from __future__ import annotations
@@ -27,7 +28,15 @@ class BenchSample(NamedTuple):
 
 
 class Bench(Protocol):
-    """Sensors in, load-motor torque commands out (both sides)."""
+    """Sensors in, load-motor torque commands out (both sides).
+
+    Lifecycle (ros2_control's configure -> activate -> deactivate -> cleanup): constructing a
+    bench configures it and touches no hardware; ``activate()`` brings it up (a CAN bench opens
+    the bus and enables the drives); the loop then reads, writes and finally stops it;
+    ``deactivate()`` stops it if the loop did not and ends its cyclic exchange; ``close()``
+    deactivates and frees what it holds. ``with bench:`` activates on entry and closes on exit.
+    The loop (core/loop.py) only reads, writes and stops: the lifecycle is its owner's.
+    """
 
     def read(self) -> BenchSample:
         """The latest sample at the clock's current time."""
@@ -39,6 +48,26 @@ class Bench(Protocol):
 
     def stop(self) -> None:
         """Ramp torque to zero and disable the drives (e-stop / end of run)."""
+        ...
+
+    def activate(self) -> None:
+        """Bring the bench up, ready for read() and write() (idempotent while active)."""
+        ...
+
+    def deactivate(self) -> None:
+        """Stop if not yet stopped and end the cyclic exchange (idempotent)."""
+        ...
+
+    def close(self) -> None:
+        """Deactivate if active and release the bench's resources (idempotent)."""
+        ...
+
+    def __enter__(self) -> Bench:
+        """activate(), then the bench."""
+        ...
+
+    def __exit__(self, *exc: object) -> None:
+        """close()."""
         ...
 
 

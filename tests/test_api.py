@@ -400,7 +400,7 @@ def test_benches(api: Api) -> None:
     made = api.ok("POST", "/api/benches", json={"name": "spare", "enabled": False})
     assert made["status"]["state"] in ("offline", "idle")
     api.refused("POST", "/api/benches", 422, "already exists", json={"name": "spare"})
-    api.refused("POST", "/api/benches", 422, "Input should be 'emulated', 'emulated-can' or 'can'",
+    api.refused("POST", "/api/benches", 422, "Input should be 'emulated', 'can' or 'emulated-can'",
                 loc=("body", "kind"), json={"name": "x", "kind": "steam"})
     api.refused("POST", "/api/benches", 422, "interface of an emulated-can bench must be",
                 loc=("body", "config"),

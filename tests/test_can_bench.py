@@ -11,7 +11,7 @@ import pytest
 from core.bench_interface import VirtualClock
 from core.pair import Pair
 from core.realtime_clock import RealTimeClock
-from drivers.can import CanBench, CanBenchConfig
+from drivers.can import CanBench, CanBenchConfig, CanVelocityBench
 from drivers.can import protocol as p
 from drivers.can.emulated_nodes import EmulatedCanNodes, emulated_can_bench
 from drivers.emulated import EmulatedBench, EmulatorParams, SensorParams, SideParams
@@ -167,7 +167,8 @@ def test_csv_mode_tracks_speed_in_the_drive(clock: RealTimeClock) -> None:
             assert drive.value(p.MODES_OF_OPERATION) == p.MODES["CSV"]
             assert [drive.value(0x1600, s) for s in range(4)] == [
                 3, 0x60400010, 0x60FF0020, 0x60720010]
-        with pytest.raises(RuntimeError, match="CSV mode, use write_velocity"):
+        assert isinstance(bench, CanVelocityBench)  # not a torque Bench: write() refuses
+        with pytest.raises(TypeError, match="commanded by speed, use write_velocity"):
             bench.write(Pair(0.0, 0.0))
         samples = cycles(bench, clock, round(1.0 * RATE), lambda s, t: Pair(5.0, 3.0))
         assert all(s.faults == () for s in samples)

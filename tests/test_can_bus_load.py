@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from drivers.can import CanBench, CanBenchConfig, FrameLoad, bus_load, check_bus_load, frame_bits
-from drivers.can.bench import expected_bus_load, expected_frames
+from drivers.can.config import expected_bus_load, expected_frames
 
 
 def test_standard_frame_bits_with_worst_case_stuffing() -> None:

@@ -69,7 +69,7 @@ def test_drive_in_fault_is_reset_at_bring_up() -> None:
 def test_persistent_fault_fails_bring_up() -> None:
     nodes, config, clock = nodes_with_fault("right", 0x2310, persistent=True)
     with nodes, pytest.raises(CanBenchError) as info:
-        CanBench(config, clock)
+        CanBench(config, clock).activate()
     text = str(info.value)
     assert text.startswith("drive right (node 2): could not reach OPERATION ENABLED (")
     assert text.endswith("state FAULT, error code 0x2310 (the fault persists after fault reset)")
@@ -78,7 +78,7 @@ def test_persistent_fault_fails_bring_up() -> None:
 def test_fault_without_reset_is_refused() -> None:
     nodes, config, clock = nodes_with_fault("left", 0x2310)
     with nodes, pytest.raises(CanBenchError) as info:
-        CanBench(replace(config, reset_faults=False), clock)
+        CanBench(replace(config, reset_faults=False), clock).activate()
     assert str(info.value) == ("drive left (node 1): in FAULT (0x603F error code 0x2310) and "
                                "reset_faults is off")
 
@@ -86,15 +86,18 @@ def test_fault_without_reset_is_refused() -> None:
 def test_unknown_interface() -> None:
     with pytest.raises(CanBenchError, match="CAN bus: cannot open interface 'no-such-bus' "
                                             "channel 'can0'"):
-        CanBench(CanBenchConfig(interface="no-such-bus"), RealTimeClock(realtime=False))
+        CanBench(CanBenchConfig(interface="no-such-bus"), RealTimeClock(realtime=False)).activate()
 
 
 @pytest.mark.parametrize(("field", "value", "message"), [
-    ("mode", "CSP", "CanBenchConfig.mode: must be 'CST' or 'CSV'"),
+    ("mode", "CSP", "CanBenchConfig.mode: must be one of 'CST', 'CSV', got 'CSP'"),
     ("right_node_id", 1, "CanBenchConfig.right_node_id: must differ from left_node_id"),
-    ("left_node_id", 128, "CanBenchConfig.left_node_id: must be a node id 1..127"),
-    ("bitrate", 0, "CanBenchConfig.bitrate: must be an integer > 0"),
-    ("loop_rate", float("nan"), "CanBenchConfig.loop_rate: must be a finite number > 0"),
+    ("left_node_id", 128, "CanBenchConfig.left_node_id: must be <= 127, got 128"),
+    ("bitrate", 0, "CanBenchConfig.bitrate: must be >= 1, got 0"),
+    ("bitrate", 1e6, "CanBenchConfig.bitrate: must be an integer, got 1000000.0"),
+    ("loop_rate", float("nan"), "CanBenchConfig.loop_rate: must be a finite number, got nan"),
+    ("loop_rate", -1.0, "CanBenchConfig.loop_rate: must be > 0, got -1.0"),
+    ("heartbeat_period", 70.0, "CanBenchConfig.heartbeat_period: must be <= 65.535 s"),
     ("loop_rate", 300.0, "CanBenchConfig.loop_rate: the period .* cannot be written to 0x60C2"),
     ("heartbeat_timeout", 0.01, "CanBenchConfig.heartbeat_timeout: must exceed heartbeat_period"),
     ("dbc", "/nonexistent.dbc", "CanBenchConfig.dbc: cannot load /nonexistent.dbc"),

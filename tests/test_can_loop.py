@@ -27,14 +27,9 @@ from core.realtime_clock import LatenessStats, RealTimeClock
 from core.safety import SafetyLimits
 from drivers.can import CanBenchConfig, StopReport
 from drivers.can import protocol as p
+from drivers.can.config import config_from_dict, loop_config
 from drivers.can.emulated_nodes import EmulatedCanNodes
-from drivers.can.loop import (
-    PlantClock,
-    PlantTiming,
-    can_bench_for,
-    config_from_dict,
-    loop_config,
-)
+from drivers.can.rehearsal import PlantClock, PlantTiming, can_bench_for
 from drivers.emulated import TrueState
 from drivers.profile_bench import emulated_bench_for
 
@@ -81,7 +76,7 @@ def run_over_can(profile: TestProfile, inject: Callable[[EmulatedCanNodes], None
                  realtime: bool = False, plant_timing: PlantTiming = "realtime") -> CanRun:
     """run_loop over emulated CAN in real time; ``inject`` is called once at INJECT_AT.
     ``realtime``: ask for SCHED_FIFO and mlockall (RealTimeClock's ``realtime``);
-    ``plant_timing``: the plant's clock, real time or SYNC (see drivers/can/loop.py)."""
+    ``plant_timing``: the plant's clock, real time or SYNC (see drivers/can/rehearsal.py)."""
     clock = RealTimeClock(profile.control.lower_period, realtime=realtime)
     with can_bench_for(profile, clock, CONFIG, plant_timing=plant_timing) as (bench, nodes):
         injected = []
@@ -341,7 +336,7 @@ def test_worker_takes_the_bench_from_the_server(info: dict | None, options: dict
                                                  r"bench must be 'virtual', got 'socketcan'"),
     ("can", {"loop_rate": 500}, r"bench config: 'loop_rate' is set by the test profile "
                                 r"\(control.lower_rate_hz\), not by the bench"),
-    ("can", {"left_node_id": 0}, r"CanBenchConfig.left_node_id: must be a node id 1..127, got 0"),
+    ("can", {"left_node_id": 0}, r"CanBenchConfig.left_node_id: must be >= 1, got 0"),
     ("can", [], r"bench config: must be a JSON object, got list"),
 ])  # fmt: skip
 def test_bench_spec_errors_name_the_field(kind: str, config: object, message: str) -> None:
@@ -373,9 +368,9 @@ def test_bench_spec_from_the_server_or_the_command_line(tmp_path) -> None:
     path = tmp_path / "bench.json"
     path.write_text(json.dumps({"channel": "can1", "bitrate": 500_000}))
     spec = bench_spec_from_args("can", f"@{path}")
-    assert spec is not None and spec.can_config() == CanBenchConfig(channel="can1",
-                                                                    bitrate=500_000)
-    assert loop_config(steering_profile(1.0), spec.can_config()).loop_rate == RATE
+    assert spec is not None and spec.settings() == CanBenchConfig(channel="can1",
+                                                                  bitrate=500_000)
+    assert loop_config(steering_profile(1.0), spec.settings()).loop_rate == RATE
     with pytest.raises(ValueError, match=r"--config: not valid JSON"):
         bench_spec_from_args("can", "{channel")
     assert config_from_dict({"channel": "vcan0", "mode": "CSV"}) == CanBenchConfig(

@@ -32,6 +32,7 @@ from app.api.schemas import (
 )
 from app.storage import Bench, Event, Run, Soil, Vehicle
 from core.profiles import SoilSpec, VehicleSpec
+from drivers.registry import BenchSpec
 
 router = APIRouter()
 
@@ -167,8 +168,6 @@ def add_bench(body: BenchIn, user: Admin, session: SessionDep, scheduler: Schedu
 
 def _check_bench_config(kind: str, config: Any) -> None:
     """422 at body.config unless the worker could drive this kind with this config."""
-    from app.worker import BenchSpec  # the worker's own check: one definition of a bench
-
     try:
         BenchSpec(kind, config)
     except ValueError as exc:

@@ -13,6 +13,9 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from app.storage.models import NAME_LENGTH, EventKind, Role, RunState
+from drivers.registry import kind_names
+
+BenchKindName = Literal[kind_names()]  # type: ignore[valid-type] # drivers/registry.py's kinds
 
 Name = Annotated[str, Field(min_length=1, max_length=NAME_LENGTH, pattern=r"\S")]
 Id = Annotated[int, Field(ge=1, le=2**31 - 1)]
@@ -106,7 +109,7 @@ class BenchStatusOut(BaseModel):
 
 class BenchIn(_In):
     name: Name
-    kind: Literal["emulated", "emulated-can", "can"] = "emulated"
+    kind: BenchKindName = "emulated"
     config: Json = Field(default_factory=dict)
     description: str = ""
     enabled: bool = True

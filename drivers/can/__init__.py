@@ -1,6 +1,14 @@
 """CAN bench: CiA 402 load drives (canopen), DBC sensor frames (cantools), emulated nodes."""
 
-from drivers.can.bench import CanBench, CanBenchConfig, CanBenchError, CanStats, StopReport
+from drivers.can.bench import (
+    CanBench,
+    CanBenchConfig,
+    CanBenchError,
+    CanStats,
+    CanVelocityBench,
+    StopReport,
+    open_can_bench,
+)
 from drivers.can.bus_load import FrameLoad, bus_load, check_bus_load, frame_bits
 from drivers.can.emulated_nodes import EmulatedCanNodes, emulated_can_bench
 
@@ -9,6 +17,7 @@ __all__ = [
     "CanBenchConfig",
     "CanBenchError",
     "CanStats",
+    "CanVelocityBench",
     "EmulatedCanNodes",
     "FrameLoad",
     "StopReport",
@@ -16,4 +25,5 @@ __all__ = [
     "check_bus_load",
     "emulated_can_bench",
     "frame_bits",
+    "open_can_bench",
 ]

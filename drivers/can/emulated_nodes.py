@@ -49,7 +49,7 @@ from canopen.sdo import SdoAbortedError
 from core.bench_interface import BenchSample, Clock
 from core.pair import Pair
 from drivers.can import protocol as p
-from drivers.can.bench import CanBench, CanBenchConfig
+from drivers.can.bench import CanBench, CanBenchConfig, open_can_bench
 from drivers.emulated import EmulatedBench, TrueState
 
 logger = logging.getLogger(__name__)
@@ -414,7 +414,7 @@ class EmulatedSensors:
             self._send(p.SPROCKET_FRAMES[side], {"Speed": sample.sprocket_speed[i],
                                                   "Torque": sample.sprocket_torque[i]})
         # the sensor's own timer, not the plant's time: a plant held at t = 0 until the loop
-        # starts (drivers/can/loop.py) must not silence it
+        # starts (drivers/can/rehearsal.py) must not silence it
         now = time.monotonic()
         steering = self.db.get_message_by_name(p.STEERING_FRAME)
         due = self._next_cyclic.get(p.STEERING_FRAME, -math.inf)
@@ -455,7 +455,7 @@ class EmulatedCanNodes:
     ``plant`` runs on a real-time clock of its own or the CAN bench's (its time need not be the
     loop's: only its rate matters). ``on_sync(n)`` is called as the n-th SYNC since
     construction is processed, before the plant is read (a plant clock may start or move on
-    there, see drivers/can/loop.py). The nodes boot (boot-up message, PRE-OPERATIONAL) on
+    there, see drivers/can/rehearsal.py). The nodes boot (boot-up message, PRE-OPERATIONAL) on
     construction; ``close()`` takes them off the bus.
     """
 
@@ -638,16 +638,17 @@ def emulated_can_bench(
     clock: Clock,
     config: CanBenchConfig | None = None,
     *,
-    bench_factory: Callable[[CanBenchConfig, Clock], CanBench] = CanBench,
+    activate: bool = True,
     **node_options: Any,
 ) -> Iterator[tuple[CanBench, EmulatedCanNodes]]:
     """A CanBench on emulated nodes over python-can's virtual bus, for tests and demos.
 
     ``config`` defaults to CanBenchConfig on the virtual interface; its channel is replaced by
     a fresh one unless it is given explicitly (a virtual channel is shared by every bus of the
-    process that names it). ``bench_factory(config, clock)`` makes the bench (CanBench or a
-    subclass). ``node_options`` go to EmulatedCanNodes (node_ids defaults to the config's). Both
-    are closed on exit.
+    process that names it). Its mode picks the class (CST: CanBench, CSV: CanVelocityBench).
+    The bench is activated (brought up) unless ``activate`` is False, when that is the
+    caller's to do. ``node_options`` go to EmulatedCanNodes (node_ids defaults to the
+    config's). Both are closed on exit.
     """
     config = config or CanBenchConfig(interface="virtual", channel="")
     if config.interface != "virtual":
@@ -658,8 +659,10 @@ def emulated_can_bench(
     nodes = EmulatedCanNodes(plant, channel=config.channel, bitrate=config.bitrate,
                              **node_options)
     try:
-        bench = bench_factory(config, clock)
+        bench = open_can_bench(config, clock)
         try:
+            if activate:
+                bench.activate()
             yield bench, nodes
         finally:
             bench.close()

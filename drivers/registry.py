@@ -1,0 +1,164 @@
+"""The bench kinds, in one table: what each is configured with and how it is opened for a run.
+
+python-can's interface table is the model: a kind's name maps to its config model (parsed and
+checked from the bench's JSON config, errors naming the field) and its factory (the bench for a
+profile on a clock, configured but not yet activated: the caller activates it, see
+core.bench_interface.Bench). The API's accepted kinds, the scheduler's local-worker rule and the
+worker's construction all read this table, so adding a kind is one entry in ``KINDS``.
+
+    spec = BenchSpec("emulated-can", {"bitrate": 500_000})  # ValueError naming a bad field
+    with spec.open(profile, clock) as bench:  # configured
+        bench.activate()  # brought up
+        run_loop(profile, bench, clock)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator, Mapping
+from contextlib import AbstractContextManager, closing, contextmanager
+from dataclasses import dataclass, field
+from typing import Any
+
+from core.bench_interface import Bench, Clock
+from core.profiles import TestProfile
+from drivers.can.bench import CanBench, can_metrics
+from drivers.can.config import CanBenchConfig, config_from_dict, loop_config
+from drivers.can.rehearsal import can_bench_for
+from drivers.profile_bench import PLANT_DISTURBANCES, emulated_bench_for
+
+Opener = Callable[[Any, TestProfile, Clock], AbstractContextManager[Bench]]
+
+
+@dataclass(frozen=True)
+class BenchKind:
+    """One kind of bench: how to read its config and open it, and how it runs."""
+
+    name: str
+    description: str
+    parse: Callable[[Mapping[str, Any]], Any]  # the bench's JSON config -> its config model
+    open: Opener  # (config model, profile, clock) -> a context of the configured bench
+    local_worker: bool  # the server spawns its worker on its own machine (no hardware)
+    realtime_only: bool  # a run asked for as fast as possible runs in real time
+    real_plant: bool  # real hardware: the profile's emulator disturbances are not applied
+    metrics: Callable[[Bench], dict[str, Any]] = lambda bench: {}  # a run's bench metrics
+
+
+# --- the kinds -------------------------------------------------------------------------------
+
+
+def _no_config(config: Mapping[str, Any]) -> None:
+    if config:
+        raise ValueError(f"bench config: the emulated bench takes none, got "
+                         f"{', '.join(map(repr, config))}")
+
+
+def _open_emulated(_: None, profile: TestProfile, clock: Clock) -> AbstractContextManager:
+    return closing(emulated_bench_for(profile, clock))
+
+
+def _open_can(config: CanBenchConfig, profile: TestProfile, clock: Clock
+              ) -> AbstractContextManager:
+    return closing(CanBench(loop_config(profile, config), clock))  # no bus touched yet
+
+
+def _emulated_can_config(config: Mapping[str, Any]) -> CanBenchConfig:
+    if config.get("interface", "virtual") != "virtual":
+        raise ValueError(f"bench config: interface of an emulated-can bench must be "
+                         f"'virtual', got {config['interface']!r}")
+    # the virtual bus, a fresh channel unless the config names one
+    return config_from_dict({"interface": "virtual", "channel": "", **config})
+
+
+@contextmanager
+def _open_emulated_can(config: CanBenchConfig, profile: TestProfile, clock: Clock
+                       ) -> Iterator[Bench]:
+    with can_bench_for(profile, clock, config, activate=False) as (bench, _):
+        yield bench
+
+
+def _can_metrics(bench: Bench) -> dict[str, Any]:
+    return can_metrics(bench)  # type: ignore[arg-type]
+
+
+KINDS: dict[str, BenchKind] = {kind.name: kind for kind in (
+    BenchKind("emulated", "the in-process emulated bench (drivers/emulated.py), either clock",
+              _no_config, _open_emulated, local_worker=True, realtime_only=False,
+              real_plant=False),
+    BenchKind("can", "CiA 402 drives and DBC sensors on a real bus (drivers/can/)",
+              config_from_dict, _open_can, local_worker=False, realtime_only=True,
+              real_plant=True, metrics=_can_metrics),
+    BenchKind("emulated-can", "the CAN bench against emulated nodes on python-can's virtual "
+              "bus (drivers/can/rehearsal.py), for demos and CI",
+              _emulated_can_config, _open_emulated_can, local_worker=True,
+              realtime_only=True, real_plant=False, metrics=_can_metrics),
+)}  # fmt: skip
+
+
+# --- reading the table -----------------------------------------------------------------------
+
+
+def kind_names() -> tuple[str, ...]:
+    """Every bench kind, in the table's order."""
+    return tuple(KINDS)
+
+
+def bench_kind(name: object) -> BenchKind:
+    """The kind called ``name``; ValueError listing the kinds for any other."""
+    kind = KINDS.get(name) if isinstance(name, str) else None
+    if kind is None:
+        raise ValueError(f"bench kind: must be one of {', '.join(KINDS)}, got {name!r}")
+    return kind
+
+
+def runs_local_worker(name: str) -> bool:
+    """The server spawns this kind's worker itself (False for an unknown kind)."""
+    kind = KINDS.get(name)
+    return kind is not None and kind.local_worker
+
+
+@dataclass(frozen=True)
+class BenchSpec:
+    """The bench a worker drives: its ``kind`` (a KINDS name) and ``config`` (the bench's config
+    JSON, checked by the kind's config model). ValueError naming the problem for a bad one."""
+
+    kind: str = "emulated"
+    config: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        bench_kind(self.kind)
+        if not isinstance(self.config, Mapping):
+            raise ValueError(f"bench config: must be a JSON object, got "
+                             f"{type(self.config).__name__}")
+        self.settings()  # fail now, not when a run starts
+
+    @property
+    def entry(self) -> BenchKind:
+        return bench_kind(self.kind)
+
+    def settings(self) -> Any:
+        """The config model of the kind (a CanBenchConfig for a CAN kind, whose loop rate is a
+        run's to set; None for ``emulated``)."""
+        return self.entry.parse(self.config)
+
+    def open(self, profile: TestProfile, clock: Clock) -> AbstractContextManager[Bench]:
+        """A context of the bench set up for ``profile`` on ``clock``: configured, not
+        activated; closed on exit."""
+        return self.entry.open(self.settings(), profile, clock)
+
+    def notes(self, profile: TestProfile, realtime: bool) -> list[str]:
+        """What the operator should know about this bench and run before it starts."""
+        entry, notes = self.entry, []
+        if entry.realtime_only and not realtime:
+            notes.append(f"{self.kind} bench: runs in real time only, not as fast as possible")
+        if entry.real_plant and any(isinstance(d, PLANT_DISTURBANCES)
+                                    for d in profile.disturbances):
+            notes.append(f"{self.kind} bench: the profile's torque pulses and sensor biases are "
+                         f"emulator disturbances and are not applied on a real bench")
+        return notes
+
+    @classmethod
+    def from_info(cls, info: object, default: BenchSpec | None = None) -> BenchSpec:
+        """The spec a server sent (``{"kind": ..., "config": {...}}``), else ``default``."""
+        if isinstance(info, Mapping) and info.get("kind") is not None:
+            return cls(info["kind"], info.get("config") or {})
+        return default if default is not None else cls()
