@@ -52,6 +52,16 @@ def _no_config(config: Mapping[str, Any]) -> None:
                          f"{', '.join(map(repr, config))}")
 
 
+def _torque_config(config: Mapping[str, Any]) -> CanBenchConfig:
+    """A CAN kind's config: the loop commands torque, so the drives run in CST."""
+    parsed = config_from_dict(config)
+    if parsed.mode != CanBench.MODE:
+        raise ValueError(f"CanBenchConfig.mode: a run's loop commands torque, so must be "
+                         f"{CanBench.MODE!r}, got {parsed.mode!r} (CanVelocityBench drives "
+                         f"CSV outside runs)")
+    return parsed
+
+
 def _open_emulated(_: None, profile: TestProfile, clock: Clock) -> AbstractContextManager:
     return closing(emulated_bench_for(profile, clock))
 
@@ -66,7 +76,7 @@ def _emulated_can_config(config: Mapping[str, Any]) -> CanBenchConfig:
         raise ValueError(f"bench config: interface of an emulated-can bench must be "
                          f"'virtual', got {config['interface']!r}")
     # the virtual bus, a fresh channel unless the config names one
-    return config_from_dict({"interface": "virtual", "channel": "", **config})
+    return _torque_config({"interface": "virtual", "channel": "", **config})
 
 
 @contextmanager
@@ -85,7 +95,7 @@ KINDS: dict[str, BenchKind] = {kind.name: kind for kind in (
               _no_config, _open_emulated, local_worker=True, realtime_only=False,
               real_plant=False),
     BenchKind("can", "CiA 402 drives and DBC sensors on a real bus (drivers/can/)",
-              config_from_dict, _open_can, local_worker=False, realtime_only=True,
+              _torque_config, _open_can, local_worker=False, realtime_only=True,
               real_plant=True, metrics=_can_metrics),
     BenchKind("emulated-can", "the CAN bench against emulated nodes on python-can's virtual "
               "bus (drivers/can/rehearsal.py), for demos and CI",
