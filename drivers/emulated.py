@@ -48,7 +48,7 @@ from scipy.linalg import expm
 from core.bench_interface import BenchSample, Clock
 from core.pair import Pair, tuple_new
 from core.profiles import CommandDelay, SensorBias, TorquePulse
-from core.validation import check_fields, in_range, one_of
+from core.validation import check_fields, finite, in_range, one_of
 
 SIDES = ("left", "right")
 _NOISE_BLOCK = 4096  # normals drawn at a time; four are used per read()
@@ -346,13 +346,10 @@ def _side_row(side: SideParams, drive_time_constant: float, h: float, speed: flo
 
 
 def _as_pair(value: float | Pair | tuple[float, float], name: str) -> Pair:
+    """A per-side value (a Pair, a tuple, or one number for both) of finite floats."""
     if isinstance(value, tuple):
-        pair = Pair(float(value[0]), float(value[1]))
-    else:
-        pair = Pair(float(value), float(value))
-    if not (math.isfinite(pair.left) and math.isfinite(pair.right)):
-        raise ValueError(f"{name}: must be finite, got {value!r}")
-    return pair
+        return Pair(finite(f"{name}.left", value[0]), finite(f"{name}.right", value[1]))
+    return Pair(finite(name, value), finite(name, value))
 
 
 def _split_torque(value: TorqueEstimate) -> tuple[float, float]:

@@ -39,6 +39,7 @@ from typing import Any, Literal
 
 from core.bench_interface import Clock
 from core.profiles import TestProfile
+from core.validation import one_of
 from drivers.can.bench import CanBench
 from drivers.can.config import CanBenchConfig, loop_config
 from drivers.can.emulated_nodes import EmulatedCanNodes, emulated_can_bench
@@ -130,8 +131,7 @@ def can_bench_for(
     ``config`` defaults to CanBenchConfig on the virtual interface (a fresh channel unless it
     names one); its loop rate is the profile's. ``node_options`` go to EmulatedCanNodes.
     """
-    if plant_timing not in ("realtime", "sync"):
-        raise ValueError(f"plant_timing: must be 'realtime' or 'sync', got {plant_timing!r}")
+    one_of("plant_timing", plant_timing, ("realtime", "sync"))
     config = loop_config(profile, config or CanBenchConfig(interface="virtual", channel=""))
     plant_clock = PlantClock(profile.control.lower_period if plant_timing == "sync" else None)
     plant = emulated_bench_for(profile, plant_clock, params, seed)
