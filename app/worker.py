@@ -252,22 +252,27 @@ def run_test(
             logger.exception("could not set up the %s bench", spec.kind)
             send(("event", 0.0, "fault", f"bench setup failed: {type(exc).__name__}: {exc}"))
             return "failed", None
-        if isinstance(clock, RealTimeClock):  # the run's time 0, for the loop and the plant
+        started = False  # the real-time clock's run, started by the loop before its first wait
+
+        def start_clock() -> None:  # the run's time 0, for the loop and the plant
+            nonlocal started
             clock.start_run(reset_time=True)
+            started = True
             send(("started", time.time() - clock.now()))
+
         try:
             result = run_loop(
                 profile, device, clock, stop_request=stop_request,
                 on_block=lambda rows: send(("frames", rows)), block_steps=block_steps,
                 on_event=event, keep_trace=False,
+                on_start=start_clock if isinstance(clock, RealTimeClock) else None,
             )  # fmt: skip
             status = result.status
         except Exception:  # run_loop stopped the bench and sent a fault event already
             logger.exception("run failed")
             status = "failed"
         finally:
-            lateness = (clock.end_run().as_metrics() if isinstance(clock, RealTimeClock)
-                        else None)
+            lateness = clock.end_run().as_metrics() if started else None  # type: ignore[union-attr]
         metrics = spec.entry.metrics(device)
     return status, None if lateness is None else {**lateness, **metrics}
 

@@ -182,13 +182,16 @@ def run_loop(
     on_event: Callable[[Event], None] | None = None,
     progress: Callable[[float], None] | None = None,
     keep_trace: bool = True,
+    on_start: Callable[[], None] | None = None,
 ) -> LoopResult:
     """Run ``profile`` on ``bench`` from clock time 0 to the profile's duration.
 
     ``cross_coupling`` overrides the profile's switch; ``lower_config`` replaces the lower layer
     the profile configures (for experiments on the controllers). Rows (tuples in CHANNELS
     order) reach ``on_block`` every ``block_steps`` periods and at the end; events reach
-    ``on_event`` as they happen; ``progress`` gets the simulated time once per upper step.
+    ``on_event`` as they happen; ``progress`` gets the simulated time once per upper step;
+    ``on_start`` is called once just before the first wait (a real-time clock's run starts
+    there, so the loop's own set-up is not counted as lateness).
     Any safety trip, bench fault or stop request stops the bench (torque ramps to zero) and
     ends the run with an event; the data up to that moment is kept. An exception inside the
     loop also stops the bench first.
@@ -199,7 +202,8 @@ def run_loop(
     block: list[tuple] = []
     try:
         status = run.execute(stop_request, progress, _recorder(rows, block, on_block,
-                                                                block_steps, keep_trace))
+                                                                block_steps, keep_trace),
+                             on_start)
     except Exception as exc:
         bench.stop()
         run.emit("fault", f"loop error: {type(exc).__name__}: {exc}")
@@ -256,7 +260,7 @@ class _Run:
         if self.on_event is not None:
             self.on_event(event)
 
-    def execute(self, stop_request, progress, record) -> str:
+    def execute(self, stop_request, progress, record, on_start=None) -> str:
         profile, lower = self.profile, self.lower
         control = profile.control
         dt, per_upper = control.lower_period, control.lower_steps_per_upper
@@ -273,6 +277,8 @@ class _Run:
         target = held = None
         steps_l = steps_r = 0
         out: tuple = (0.0,) * len(CYCLE_OUTPUTS)
+        if on_start is not None:
+            on_start()
         for k in range(steps):
             t = k * dt
             wait(t)
