@@ -30,7 +30,8 @@ linearly implicit, so the step is stable for any smoothing speed. The state live
 grid: a read between grid points reports the state at the last grid point (at most one substep
 old). Delays and event times are rounded to the substep. The substeps and the sensor model are
 compiled with numba (``cache=True``: compiled once per machine, then loaded from ``__pycache__``);
-the driver and the events stay in Python.
+the driver and the events stay in Python. One file: the kernels and the class share the column
+layout of the plant's state array (``_sides``), which must not drift apart.
 """
 
 from __future__ import annotations
