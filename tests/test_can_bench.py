@@ -167,9 +167,8 @@ def test_csv_mode_tracks_speed_in_the_drive(clock: RealTimeClock) -> None:
             assert drive.value(p.MODES_OF_OPERATION) == p.MODES["CSV"]
             assert [drive.value(0x1600, s) for s in range(4)] == [
                 3, 0x60400010, 0x60FF0020, 0x60720010]
-        assert isinstance(bench, CanVelocityBench)  # not a torque Bench: write() refuses
-        with pytest.raises(TypeError, match="commanded by speed, use write_velocity"):
-            bench.write(Pair(0.0, 0.0))
+        assert isinstance(bench, CanVelocityBench)
+        assert not hasattr(bench, "write")  # commanded by speed: never a torque Bench
         samples = cycles(bench, clock, round(1.0 * RATE), lambda s, t: Pair(5.0, 3.0))
         assert all(s.faults == () for s in samples)
         assert samples[-1].sprocket_speed == pytest.approx((5.0, 3.0), abs=0.05)

@@ -26,8 +26,8 @@ the max torque 0x6072), then sends shutdown until the drives confirm they are di
 ``disable_timeout`` passes: it returns within stop_ramp_time + disable_timeout (+ a cycle). What
 happened is in ``stop_report``.
 
-``CanBench`` commands torque (CST), as the loop does; ``CanVelocityBench`` is the same exchange
-in CSV, commanded by speed (``write_velocity``): not a core Bench, whose write is a torque.
+``CanDrives`` is the exchange; ``CanBench`` commands it by torque (CST), as the loop does, and
+``CanVelocityBench`` by speed in CSV (``write_velocity``): not a core Bench, it has no write.
 
 Load torque (the Bench's sign: positive brakes forward rotation) is sent to the drives as the
 negative target torque, see the EDS header for the units.
@@ -55,7 +55,8 @@ from drivers.can.watchdog import DriveView, ErrorFrames, Watchdog
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["CanBench", "CanBenchConfig", "CanBenchError", "CanStats", "CanVelocityBench",
+__all__ = ["CanBench", "CanBenchConfig", "CanBenchError", "CanDrives", "CanStats",
+           "CanVelocityBench",
            "RoundTrips", "StopReport", "can_metrics", "open_can_bench"]
 
 ROUND_TRIP_WINDOW = 65_536  # round trips kept for the percentiles: about a minute at 1 kHz
@@ -119,10 +120,12 @@ class RoundTrips:
         return np.percentile(recent, q).tolist() if recent.size else [0.0] * len(q)
 
 
-class CanBench(BringUp, Watchdog):
-    """The Bench protocol over CAN, torque-commanded (CST); see the module docstring."""
+class CanDrives(BringUp, Watchdog):
+    """The cyclic exchange with the two drives and the sensor node: lifecycle, read(), stop(),
+    statistics (see the module docstring). A subclass commands it in its ``MODE``: CanBench by
+    torque, CanVelocityBench by speed."""
 
-    MODE = "CST"
+    MODE = ""
 
     def __init__(self, config: CanBenchConfig, clock: Clock) -> None:
         if config.mode != self.MODE:
@@ -197,7 +200,7 @@ class CanBench(BringUp, Watchdog):
         self.deactivate()
         self._disconnect()
 
-    def __enter__(self) -> CanBench:
+    def __enter__(self) -> CanDrives:
         self.activate()
         return self
 
@@ -230,20 +233,6 @@ class CanBench(BringUp, Watchdog):
                       min(f.rx_time for f in self._frames.values() if f.per_cycle))
         return BenchSample(arrived, Pair(*self._speed), Pair(*self._torque), self._steering,
                            faults)
-
-    def write(self, torque_command: Pair) -> None:
-        """Load torque per side (N·m, > 0 brakes forward rotation), clamped to max_torque, sent
-        as RPDO1 + SYNC; ignored after stop()."""
-        if self._stop_started:
-            return
-        limit = self.config.max_torque
-        raw = []
-        for drive, value in zip(self._drives, torque_command, strict=True):
-            if not math.isfinite(value):
-                raise ValueError(f"torque_command.{drive.side}: must be finite, got {value!r}")
-            load = max(-limit, min(limit, float(value)))
-            raw.append(p.torque_to_permille(-load, drive.rated))
-        self._command(raw)
 
     def stop(self) -> None:
         """Ramp the torque to zero, then disable the drives (bounded time, see stop_report)."""
@@ -399,18 +388,34 @@ class CanBench(BringUp, Watchdog):
         self._hold_thread.join()
 
 
-class CanVelocityBench(CanBench):
+class CanBench(CanDrives):
+    """The Bench protocol over CAN: the drives in CST follow the loop's load torque."""
+
+    MODE = "CST"
+
+    def write(self, torque_command: Pair) -> None:
+        """Load torque per side (N·m, > 0 brakes forward rotation), clamped to max_torque, sent
+        as RPDO1 + SYNC; ignored after stop()."""
+        if self._stop_started:
+            return
+        limit = self.config.max_torque
+        raw = []
+        for drive, value in zip(self._drives, torque_command, strict=True):
+            if not math.isfinite(value):
+                raise ValueError(f"torque_command.{drive.side}: must be finite, got {value!r}")
+            load = max(-limit, min(limit, float(value)))
+            raw.append(p.torque_to_permille(-load, drive.rated))
+        self._command(raw)
+
+
+class CanVelocityBench(CanDrives):
     """The CAN exchange in CSV: the drives' own speed loops follow ``write_velocity``.
 
-    Not a core.bench_interface.Bench (the loop commands torque): ``write`` refuses, so that a
-    velocity bench never stands in for a torque one unnoticed.
+    Not a core.bench_interface.Bench: it has no ``write`` (the loop commands torque), so it
+    cannot stand in for one.
     """
 
     MODE = "CSV"
-
-    def write(self, torque_command: Pair) -> None:
-        raise TypeError("CanVelocityBench.write: a CSV bench is commanded by speed, use "
-                        "write_velocity() (the loop's torque commands need CanBench, CST)")
 
     def write_velocity(self, speed: Pair) -> None:
         """Target sprocket speed per side (rad/s), sent as RPDO1 + SYNC; ignored after stop()."""
@@ -424,13 +429,13 @@ class CanVelocityBench(CanBench):
         self._command(raw)
 
 
-def open_can_bench(config: CanBenchConfig, clock: Clock) -> CanBench:
+def open_can_bench(config: CanBenchConfig, clock: Clock) -> CanDrives:
     """The bench class of ``config.mode`` (CST: CanBench, CSV: CanVelocityBench), configured."""
     cls = CanVelocityBench if config.mode == CanVelocityBench.MODE else CanBench
     return cls(config, clock)
 
 
-def can_metrics(bench: CanBench) -> dict[str, float | int | bool]:
+def can_metrics(bench: CanDrives) -> dict[str, float | int | bool]:
     """The CAN side of a run's metrics: round trip, lost and error frames, bus load, stop."""
     stats = bench.stats()
     metrics: dict[str, float | int | bool] = {

@@ -49,7 +49,7 @@ from canopen.sdo import SdoAbortedError
 from core.bench_interface import BenchSample, Clock
 from core.pair import Pair
 from drivers.can import protocol as p
-from drivers.can.bench import CanBench, CanBenchConfig, open_can_bench
+from drivers.can.bench import CanBenchConfig, CanDrives, open_can_bench
 from drivers.emulated import EmulatedBench, TrueState
 
 logger = logging.getLogger(__name__)
@@ -640,8 +640,8 @@ def emulated_can_bench(
     *,
     activate: bool = True,
     **node_options: Any,
-) -> Iterator[tuple[CanBench, EmulatedCanNodes]]:
-    """A CanBench on emulated nodes over python-can's virtual bus, for tests and demos.
+) -> Iterator[tuple[CanDrives, EmulatedCanNodes]]:
+    """A CAN bench on emulated nodes over python-can's virtual bus, for tests and demos.
 
     ``config`` defaults to CanBenchConfig on the virtual interface; its channel is replaced by
     a fresh one unless it is given explicitly (a virtual channel is shared by every bus of the

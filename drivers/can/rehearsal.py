@@ -40,7 +40,7 @@ from typing import Any, Literal
 from core.bench_interface import Clock
 from core.profiles import TestProfile
 from core.validation import one_of
-from drivers.can.bench import CanBench
+from drivers.can.bench import CanDrives
 from drivers.can.config import CanBenchConfig, loop_config
 from drivers.can.emulated_nodes import EmulatedCanNodes, emulated_can_bench
 from drivers.emulated import EmulatorParams
@@ -120,7 +120,7 @@ def can_bench_for(
     plant_timing: PlantTiming = "realtime",
     activate: bool = True,
     **node_options: Any,
-) -> Iterator[tuple[CanBench, EmulatedCanNodes]]:
+) -> Iterator[tuple[CanDrives, EmulatedCanNodes]]:
     """A CanBench on ``clock`` and emulated nodes backed by ``emulated_bench_for(profile,
     plant_clock, params, seed)``, ready for ``run_loop(profile, bench, clock)``; both closed on
     exit. The plant's clock is a PlantClock that starts at the SYNC of
