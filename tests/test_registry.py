@@ -158,6 +158,7 @@ def test_can_bench_context_closes_and_velocity_bench_is_its_own_class() -> None:
         CanBench(replace(CAN_CONFIG, mode="CSV"), clock)
     with pytest.raises(ValueError, match=r"CanVelocityBench runs in CSV"):
         CanVelocityBench(CAN_CONFIG, clock)
+    assert not issubclass(CanVelocityBench, CanBench)  # a speed-commanded bench is no Bench
 
 
 def test_round_trips_are_kept_in_bounded_memory() -> None:
@@ -168,3 +169,5 @@ def test_round_trips_are_kept_in_bounded_memory() -> None:
     assert sorted(trips.recent().tolist()) == [2.0, 3.0, 4.0, 5.0]  # the last window only
     assert trips.percentiles([50]) == [3.5]
     assert RoundTrips().percentiles([50, 99]) == [0.0, 0.0]
+    with pytest.raises(ValueError, match="window: must be >= 1"):
+        RoundTrips(window=0)

@@ -48,6 +48,7 @@ import numpy as np
 
 from core.bench_interface import BenchSample, Clock
 from core.pair import Pair
+from core.validation import in_range
 from drivers.can import protocol as p
 from drivers.can.bringup import BringUp, CanBenchError
 from drivers.can.config import CanBenchConfig, expected_bus_load, load_dbc
@@ -98,9 +99,7 @@ class RoundTrips:
     hour). One writer (the receive thread); a reader sees a consistent enough snapshot."""
 
     def __init__(self, window: int = ROUND_TRIP_WINDOW) -> None:
-        if window < 1:
-            raise ValueError(f"window: must be >= 1, got {window!r}")
-        self._ring = np.zeros(window)
+        self._ring = np.zeros(int(in_range("window", window, 1)))
         self.count = 0
         self.max = 0.0
 
