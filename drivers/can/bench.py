@@ -99,19 +99,20 @@ class RoundTrips:
     hour). One writer (the receive thread); a reader sees a consistent enough snapshot."""
 
     def __init__(self, window: int = ROUND_TRIP_WINDOW) -> None:
-        self._ring = np.zeros(int(in_range("window", window, 1)))
+        self._size = int(in_range("window", window, 1))
+        self._ring = np.zeros(self._size)
         self.count = 0
         self.max = 0.0
 
     def add(self, seconds: float) -> None:
-        self._ring[self.count % len(self._ring)] = seconds
+        self._ring[self.count % self._size] = seconds
         self.count += 1
         if seconds > self.max:
             self.max = seconds
 
     def recent(self) -> np.ndarray:
         """The last min(count, window) round trips (in no particular order)."""
-        return self._ring[:min(self.count, len(self._ring))].copy()
+        return self._ring[:min(self.count, self._size)].copy()
 
     def percentiles(self, q: list[float]) -> list[float]:
         """Percentiles ``q`` of the recent round trips; zeros if there are none."""
