@@ -414,7 +414,7 @@ def test_benches(api: Api) -> None:
     assert made["status"]["state"] in ("offline", "idle")
     api.refused("POST", "/api/benches", 409, "a bench named 'spare' already exists",
                 json={"name": "spare"})
-    api.refused("POST", "/api/benches", 422, "Input should be 'emulated', 'emulated-can' or 'can'",
+    api.refused("POST", "/api/benches", 422, "Input should be 'emulated', 'can' or 'emulated-can'",
                 loc=("body", "kind"), json={"name": "x", "kind": "steam"})
     api.refused("POST", "/api/benches", 422, "interface of an emulated-can bench must be",
                 loc=("body", "config"),

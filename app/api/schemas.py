@@ -23,6 +23,9 @@ from pydantic import (
 
 from app.storage.auth import PASSWORD_MAX, PASSWORD_MIN, check_password
 from app.storage.models import NAME_LENGTH, EventKind, Role, RunState
+from drivers.registry import kind_names
+
+BenchKindName = Literal[kind_names()]  # type: ignore[valid-type] # drivers/registry.py's kinds
 
 # A name that refers to something stored: anything a stored name may be (names stored before
 # the stricter rules below must stay reachable).
@@ -146,7 +149,7 @@ class BenchStatusOut(BaseModel):
 
 class BenchIn(_In):
     name: SafeName
-    kind: Literal["emulated", "emulated-can", "can"] = "emulated"
+    kind: BenchKindName = "emulated"
     config: Json = Field(default_factory=dict)
     description: Description = ""
     enabled: bool = True

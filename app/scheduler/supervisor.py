@@ -17,6 +17,7 @@ from pathlib import Path
 
 from app.scheduler.slot import BenchSlot
 from app.settings import env_name, format_address
+from drivers.registry import runs_local_worker
 
 logger = logging.getLogger(__name__)
 
@@ -73,8 +74,7 @@ class WorkerSupervisor:
 
     def _maybe_spawn(self, slot: BenchSlot) -> None:
         # benches this machine can run itself; a real CAN bench's worker runs on its computer
-        local = (self.spawn_local_workers and slot.kind in ("emulated", "emulated-can")
-                 and slot.enabled)
+        local = self.spawn_local_workers and runs_local_worker(slot.kind) and slot.enabled
         if not local or slot.link is not None:
             return
         process = slot.process
