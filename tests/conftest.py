@@ -26,3 +26,16 @@ def run_cli(capsys: pytest.CaptureFixture[str]) -> Callable[..., CliResult]:
         return CliResult(code, captured.out, captured.err)
 
     return run
+
+
+CATEGORIES = ("unit", "integration", "browser", "fuzz")
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Every test carries one of the category markers (a module's ``pytestmark``), so that
+    ``-m unit`` and the like select what they say."""
+    unmarked = sorted({item.module.__name__ for item in items
+                       if not any(item.get_closest_marker(c) for c in CATEGORIES)})
+    if unmarked:
+        raise pytest.UsageError(f"test modules without a category marker "
+                                f"({', '.join(CATEGORIES)}): {', '.join(unmarked)}")

@@ -32,6 +32,8 @@ from drivers.chamber.register_map import (
     parse_register_map,
 )
 
+pytestmark = pytest.mark.integration
+
 ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "chamber.md"
 

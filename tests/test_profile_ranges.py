@@ -19,6 +19,8 @@ from core.profiles import PRESETS, VehicleSpec, preset, profile_from_dict
 from core.profiles.loading import ProfileError
 from drivers.profile_bench import emulated_bench_for
 
+pytestmark = pytest.mark.unit
+
 PAPER_BOX = PAPER_VEHICLE.mass * (5.0**2 + 3.5**2) / 12  # yaw_inertia default, kg·m²
 VEHICLE = VehicleSpec.from_params(PAPER_VEHICLE).model_dump() | {"yaw_inertia": None}
 SOIL = {"k_c": PAPER_SOIL.k_c, "k_phi": PAPER_SOIL.k_phi, "n": PAPER_SOIL.n, "E1": PAPER_SOIL.E1,

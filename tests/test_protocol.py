@@ -28,6 +28,8 @@ from app.protocol import (
 )
 from core.loop import TRACE_COLUMNS
 
+pytestmark = pytest.mark.unit
+
 WORKER_SAMPLES = [
     Hello("rig", TRACE_COLUMNS, pid=42, host="bench-pc", kind="can"),
     Heartbeat(),

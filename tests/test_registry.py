@@ -23,6 +23,8 @@ from drivers.can.emulated_nodes import EmulatedCanNodes
 from drivers.emulated import EmulatedBench
 from drivers.registry import KINDS, BenchKind, BenchSpec, bench_kind, runs_local_worker
 
+pytestmark = pytest.mark.integration
+
 PROFILE = preset("straight").replace(
     duration=0.05, segments=[{"start": 0.0, "end": 0.05, "speed": 5.0}], stable_phase=None)
 CAN_CONFIG = CanBenchConfig(interface="virtual", channel="", loop_rate=500.0,

@@ -7,10 +7,14 @@ import os
 import subprocess
 from pathlib import Path
 
+import pytest
+
 from app import __version__, run_record
 from app.storage.profiles import spec_hash
 from core.profiles import preset
 from drivers.can.protocol import DEFAULT_DBC, DEFAULT_EDS
+
+pytestmark = pytest.mark.integration
 
 
 def test_a_can_bench_record_hashes_its_files_and_the_exact_spec(tmp_path: Path) -> None:

@@ -38,6 +38,8 @@ from app.storage import (
 )
 from core.profiles import preset
 
+pytestmark = pytest.mark.integration
+
 PASSWORD = "correct horse battery"
 ROLES = ("viewer", "operator", "admin")
 

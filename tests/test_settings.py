@@ -17,6 +17,8 @@ from app.cli import main as trackbench
 from app.settings import Settings, format_address, load_settings, parse_address, settings_table
 from app.storage import database_url
 
+pytestmark = pytest.mark.integration
+
 REPO = Path(__file__).resolve().parents[1]
 
 
