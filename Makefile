@@ -12,9 +12,16 @@ WEB   := web/node_modules/.install-stamp
 # from the lock file, and Debian's chromium for the browser tests.
 install: $(STAMP) $(WEB) system
 
-# Debian's chromium (the browser tests drive /usr/bin/chromium); apt-get runs as root.
+# Debian's chromium (the browser tests drive /usr/bin/chromium) and postgresql (the tests start
+# a private server from its binaries when none answers on 127.0.0.1:5432); apt-get runs as root.
+PG_INITDB = /usr/lib/postgresql/*/bin/initdb
 system:
-	@command -v chromium >/dev/null || { apt-get update && apt-get install -y --no-install-recommends chromium; }
+	@missing=""; \
+	command -v chromium >/dev/null || missing="$$missing chromium"; \
+	command -v $(PG_INITDB) >/dev/null 2>&1 || missing="$$missing postgresql"; \
+	if [ -n "$$missing" ]; then \
+		apt-get update && apt-get install -y --no-install-recommends $$missing; \
+	fi
 
 # npm ci installs exactly the lock file's versions.
 $(WEB): web/package-lock.json

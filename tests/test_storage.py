@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import subprocess
 import sys
+from collections.abc import Iterator
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
@@ -55,6 +56,7 @@ from app.storage import (
 )
 from app.storage.engine import REPO_ROOT, alembic_config
 from core.profiles.presets import preset, preset_names
+from tests.conftest import Databases
 
 pytestmark = pytest.mark.integration
 
@@ -65,15 +67,10 @@ TABLES = {
 }  # fmt: skip
 
 
-def sqlite_url(path: Path) -> str:
-    return f"sqlite:///{path}"
-
-
-@pytest.fixture(scope="module")
-def engine(tmp_path_factory: pytest.TempPathFactory) -> Engine:
-    url = sqlite_url(tmp_path_factory.mktemp("storage") / "test.db")
-    upgrade(url)
-    engine = make_engine(url)
+@pytest.fixture
+def engine(database_url: str) -> Iterator[Engine]:
+    """An engine on a fresh migrated database, SQLite and PostgreSQL in turn (conftest.py)."""
+    engine = make_engine(database_url)
     yield engine
     engine.dispose()
 
@@ -96,8 +93,8 @@ def tables(url: str) -> set[str]:
 # --- migrations and engine ------------------------------------------------------------------
 
 
-def test_migrations_upgrade_downgrade_and_upgrade_again(tmp_path: Path) -> None:
-    url = sqlite_url(tmp_path / "fresh.db")
+def test_migrations_upgrade_downgrade_and_upgrade_again(empty_database_url: str) -> None:
+    url = empty_database_url
     assert current_revision(url) is None
     upgrade(url)
     assert current_revision(url) == head_revision()
@@ -118,9 +115,9 @@ def columns(url: str, table: str) -> set[str]:
 
 
 def test_migration_0002_adds_the_estop_latch_and_its_downgrade_keeps_the_benches(
-    tmp_path: Path,
+    empty_database_url: str,
 ) -> None:
-    url = sqlite_url(tmp_path / "latch.db")
+    url = empty_database_url
     upgrade(url)
     latch = {"estop_reason", "estopped_at"}
     assert latch <= columns(url, "benches")
@@ -137,7 +134,8 @@ def test_migration_0002_adds_the_estop_latch_and_its_downgrade_keeps_the_benches
         with engine.connect() as connection:
             assert connection.execute(text("SELECT name FROM benches")).scalars().all() == ["rig"]
             assert connection.execute(text("SELECT count(*) FROM runs")).scalar() == 1
-            assert connection.exec_driver_sql("PRAGMA foreign_key_check").all() == []
+            if engine.dialect.name == "sqlite":  # PostgreSQL never lets a foreign key dangle
+                assert connection.exec_driver_sql("PRAGMA foreign_key_check").all() == []
         upgrade(url)
         with make_sessionmaker(engine)() as session:
             bench = session.scalar(select(BenchRow))
@@ -152,8 +150,8 @@ def test_migrated_schema_matches_the_models(engine: Engine) -> None:
     assert differences == []
 
 
-def test_alembic_command_line_from_the_repository_root(tmp_path: Path) -> None:
-    url = sqlite_url(tmp_path / "cli.db")
+def test_alembic_command_line_from_the_repository_root(empty_database_url: str) -> None:
+    url = empty_database_url
     alembic = Path(sys.executable).with_name("alembic")
     result = subprocess.run(
         [str(alembic), "-x", f"url={url}", "upgrade", "head"],
@@ -174,11 +172,17 @@ def test_migrations_render_for_postgresql_offline() -> None:
     assert "AUTOINCREMENT" not in sql and "PRAGMA" not in sql
 
 
-def test_sqlite_connections_use_wal_and_enforce_foreign_keys(engine: Engine) -> None:
-    with engine.connect() as connection:
-        assert connection.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
-        assert connection.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
-        assert connection.exec_driver_sql("PRAGMA synchronous").scalar() == 1  # NORMAL
+def test_sqlite_connections_use_wal(databases: Databases) -> None:
+    with databases.new("sqlite") as url:
+        engine = make_engine(url)
+        with engine.connect() as connection:
+            assert connection.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
+            assert connection.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
+            assert connection.exec_driver_sql("PRAGMA synchronous").scalar() == 1  # NORMAL
+        engine.dispose()
+
+
+def test_foreign_keys_are_enforced(engine: Engine) -> None:
     with pytest.raises(IntegrityError):
         with engine.begin() as connection:
             connection.execute(

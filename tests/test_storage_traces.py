@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -30,7 +31,6 @@ from app.storage import (
     read_trace,
     trace_info,
     transition,
-    upgrade,
 )
 from app.storage.engine import REPO_ROOT
 from app.storage.models import TraceChunk, TraceChunkChannel, TraceSummary
@@ -42,15 +42,14 @@ RATE = 1000.0
 SMALL = {"bucket_samples": 4, "fanout": 2, "block_buckets": 8}
 
 
-@pytest.fixture(scope="module")
-def url(tmp_path_factory: pytest.TempPathFactory) -> str:
-    url = f"sqlite:///{tmp_path_factory.mktemp('traces') / 'traces.db'}"
-    upgrade(url)
-    return url
+@pytest.fixture
+def url(database_url: str) -> str:
+    """A fresh migrated database, SQLite and PostgreSQL in turn (conftest.py)."""
+    return database_url
 
 
-@pytest.fixture(scope="module")
-def engine(url: str) -> Engine:
+@pytest.fixture
+def engine(url: str) -> Iterator[Engine]:
     engine = make_engine(url)
     yield engine
     engine.dispose()
@@ -322,14 +321,20 @@ def test_one_second_chunks_at_1khz(engine: Engine) -> None:
     assert sizes == [1000, 1000, 1000, 500]  # the last one written by close()
 
 
-def test_a_failed_flush_keeps_the_data_for_the_next_one(url: str) -> None:
-    engine = make_engine(url, connect_args={"timeout": 0.05})
+def test_a_failed_flush_keeps_the_data_for_the_next_one(url: str, backend: str) -> None:
+    # Another connection holds a lock the flush needs; the flush gives up after 50 ms.
+    if backend == "sqlite":
+        wait, hold, refusal = {"timeout": 0.05}, "BEGIN IMMEDIATE", "locked"
+    else:
+        wait = {"options": "-c lock_timeout=50"}
+        hold, refusal = "BEGIN; LOCK TABLE trace_chunks IN ACCESS EXCLUSIVE MODE", "lock timeout"
+    engine = make_engine(url, connect_args=wait)
     run_id = new_run(engine)
     writer = TraceWriter(engine, run_id, ["x"], flush_interval=100.0)
     writer.append(np.arange(10) / RATE, {"x": np.arange(10.0)})
     blocker = make_engine(url).raw_connection()
-    blocker.execute("BEGIN IMMEDIATE")  # another writer holds the database
-    with pytest.raises(OperationalError, match="locked"):
+    blocker.cursor().execute(hold)
+    with pytest.raises(OperationalError, match=refusal):
         writer.flush()
     blocker.rollback()
     blocker.close()
