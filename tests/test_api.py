@@ -35,9 +35,9 @@ from app.storage import (
     read_full_trace,
     session_scope,
     transition,
-    upgrade,
 )
 from core.profiles import preset, preset_names
+from tests.conftest import BACKENDS, Databases
 
 pytestmark = pytest.mark.integration
 
@@ -96,10 +96,16 @@ class Api:
         return detail
 
 
+@pytest.fixture(scope="module", params=BACKENDS)
+def api_database(request: pytest.FixtureRequest, databases: Databases) -> Iterator[str]:
+    """One fresh migrated database per backend for this module's server."""
+    with databases.new(request.param) as url:
+        yield url
+
+
 @pytest.fixture(scope="module")
-def api(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Api]:
-    url = f"sqlite:///{tmp_path_factory.mktemp('api')}/api.db"
-    upgrade(url)
+def api(api_database: str) -> Iterator[Api]:
+    url = api_database
     engine = make_engine(url)
     with session_scope(make_sessionmaker(engine)) as session:
         for role in ROLES:
