@@ -95,7 +95,9 @@ def _worker_key() -> bytes | None:
 def cmd_serve(args: argparse.Namespace) -> int:
     """Start the server (REST API, live WebSocket) and its bench workers."""
     from app.server import serve
+    from app.storage import check_connection, database_url
 
+    check_connection(database_url(args.database))  # a clear error (exit 2) before anything starts
     serve(args.host, args.port, args.database,
           worker_address=_address(args.worker_listen, "--worker-listen"),
           authkey=_worker_key(), spawn_local_workers=not args.no_local_workers)
@@ -134,9 +136,10 @@ def cmd_users_add(args: argparse.Namespace) -> int:
 
 def cmd_db_upgrade(args: argparse.Namespace) -> int:
     """Migrate the database to the newest schema (creates a fresh one)."""
-    from app.storage import current_revision, database_url, upgrade
+    from app.storage import check_connection, current_revision, database_url, upgrade
 
     url = database_url(args.database)
+    check_connection(url)
     upgrade(url)
     print(f"database at revision {current_revision(url)}")
     return 0

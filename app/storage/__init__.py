@@ -21,6 +21,7 @@ from app.storage.auth import (
 from app.storage.engine import (
     DATABASE_URL_ENV,
     DEFAULT_DATABASE_URL,
+    check_connection,
     current_revision,
     database_url,
     downgrade,
@@ -67,6 +68,7 @@ __all__ = [
     "DEFAULT_TOKEN_LIFETIME",
     "FINAL_STATES",
     "TRANSITIONS",
+    "check_connection",
     "ApiToken",
     "Base",
     "BenchRow",

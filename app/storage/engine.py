@@ -3,7 +3,9 @@
 ``make_engine`` gives every SQLite connection WAL mode (readers never block the writer: the API
 can query a trace while the bench worker's storage appends to it), enforced foreign keys and
 ``synchronous=NORMAL`` (in WAL mode a commit is still atomic and survives a process crash; only
-a power cut can lose the last commits). Other databases (PostgreSQL) need only their URL.
+a power cut can lose the last commits). PostgreSQL needs only its URL,
+``postgresql+psycopg://USER[:PASSWORD]@HOST[:PORT]/DB`` (psycopg 3; ``postgresql://`` means the
+same). ``check_connection`` turns a database that cannot be reached into one clear error.
 
 The schema is created and changed only by Alembic (``migrations/``): ``upgrade(url)`` here, or
 ``alembic upgrade head`` from the repository root.
@@ -23,12 +25,14 @@ from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
 from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.engine import make_url
+from sqlalchemy.exc import ArgumentError, DBAPIError
 from sqlalchemy.orm import Session, sessionmaker
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 MIGRATIONS_DIR = REPO_ROOT / "migrations"
 DEFAULT_DATABASE_URL = "sqlite:///var/trackbench.db"  # relative to the working directory
 DATABASE_URL_ENV = "TRACKBENCH_DATABASE"  # read by migrations/env.py when no URL is given
+CONNECT_TIMEOUT = 5  # seconds check_connection waits for a database server
 
 
 def _sqlite_pragmas(dbapi_connection: Any, _record: Any) -> None:
@@ -54,6 +58,36 @@ def make_engine(url: str, **options: Any) -> Engine:
     if engine.dialect.name == "sqlite":
         event.listen(engine, "connect", _sqlite_pragmas)
     return engine
+
+
+def describe(url: str) -> str:
+    """Where ``url`` points, for messages: the file of SQLite, else the host and database."""
+    parsed = make_url(url)
+    if parsed.get_backend_name() == "sqlite":
+        return f"SQLite database {parsed.database or ':memory:'!r}"
+    host = parsed.host or "localhost"
+    if parsed.port:
+        host = f"{host}:{parsed.port}"
+    return f"database {parsed.database!r} on host {host!r}"
+
+
+def check_connection(url: str) -> None:
+    """Connect once to ``url``; a ValueError naming the host and database if that fails."""
+    try:
+        parsed = make_url(url)
+        options = {} if parsed.get_backend_name() == "sqlite" else {
+            "connect_args": {"connect_timeout": CONNECT_TIMEOUT}}
+        engine = make_engine(url, **options)
+    except (ArgumentError, ImportError) as exc:
+        raise ValueError(f"database URL {url!r}: {exc}") from None
+    try:
+        with engine.connect():
+            pass
+    except DBAPIError as exc:
+        reason = str(exc.orig).strip().splitlines()[0] if exc.orig else str(exc)
+        raise ValueError(f"cannot connect to the {describe(url)}: {reason}") from None
+    finally:
+        engine.dispose()
 
 
 def make_sessionmaker(engine: Engine) -> sessionmaker[Session]:
