@@ -321,6 +321,23 @@ def test_one_second_chunks_at_1khz(engine: Engine) -> None:
     assert sizes == [1000, 1000, 1000, 500]  # the last one written by close()
 
 
+def test_chunks_are_stored_as_raw_binary(engine: Engine) -> None:
+    # One BLOB / bytea per chunk and channel: 8 bytes a float64 sample, 4 a float32 one.
+    run_id = write(engine, np.arange(2000) / RATE, np.ones((2000, 2)), frame=100, dtype="float32")
+    trace_id = trace_info(engine, run_id).trace_id
+    with engine.connect() as connection:
+        times = connection.scalars(select(func.sum(func.length(TraceChunk.time))).where(
+            TraceChunk.trace_id == trace_id)).one()
+        values = connection.scalars(select(func.sum(func.length(TraceChunkChannel.data))).where(
+            TraceChunkChannel.trace_id == trace_id)).one()
+        if engine.dialect.name == "postgresql":
+            kind = connection.exec_driver_sql(
+                "SELECT data_type FROM information_schema.columns "
+                "WHERE table_name = 'trace_chunk_channels' AND column_name = 'data'").scalar()
+            assert kind == "bytea"
+    assert (times, values) == (2000 * 8, 2000 * 2 * 4)
+
+
 def test_a_failed_flush_keeps_the_data_for_the_next_one(url: str, backend: str) -> None:
     # Another connection holds a lock the flush needs; the flush gives up after 50 ms.
     if backend == "sqlite":
