@@ -205,6 +205,18 @@ def cmd_campaign_run(args: argparse.Namespace) -> int:
     return 0 if ok else 1
 
 
+def cmd_sweep(args: argparse.Namespace) -> int:
+    """Run a campaign spec's simulations in parallel on Dask; write DIR/results.parquet.
+
+    Exit 0 when every point ran (whatever the verdicts), 1 if a point raised, 2 for bad input."""
+    from app.sweep import run_sweep
+
+    path, code = run_sweep(args.spec, Path(args.out), workers=args.workers,
+                           scheduler=args.scheduler, progress=not args.no_progress)
+    print(path)
+    return code
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="trackbench",
@@ -291,6 +303,15 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--poll", type=float, default=0.5, help="seconds between status polls")
     q.add_argument("--no-progress", action="store_true", help="do not show a progress bar")
     q.set_defaults(handler=cmd_campaign_run)
+
+    p = commands.add_parser("sweep", help="run a campaign spec's simulations in parallel on Dask")
+    p.add_argument("spec", metavar="SPEC.yaml", help="the campaign (see docs/sweeps.md)")
+    p.add_argument("--workers", type=int, default=2, help="local worker processes (default 2)")
+    p.add_argument("--scheduler", metavar="ADDR",
+                   help="an existing Dask cluster, e.g. tcp://HOST:8786 (then --workers is unused)")
+    p.add_argument("--out", required=True, metavar="DIR", help="writes DIR/results.parquet")
+    p.add_argument("--no-progress", action="store_true", help="do not show a progress bar")
+    p.set_defaults(handler=cmd_sweep)
 
     return parser
 
