@@ -209,10 +209,12 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     """Run a campaign spec's simulations in parallel on Dask; write DIR/results.parquet.
 
     Exit 0 when every point ran (whatever the verdicts), 1 if a point raised, 2 for bad input."""
-    from app.sweep import run_sweep
+    from app.sweep import INTERRUPTED, run_sweep
 
     path, code = run_sweep(args.spec, Path(args.out), workers=args.workers,
                            scheduler=args.scheduler, progress=not args.no_progress)
+    if code == INTERRUPTED:
+        print("interrupted: the points that finished are written", file=sys.stderr)
     print(path)
     return code
 

@@ -4,7 +4,12 @@ point; invalid points listed before anything runs; a point that raises is an err
 from __future__ import annotations
 
 import json
+import os
 import re
+import signal
+import subprocess
+import sys
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -12,7 +17,9 @@ import pyarrow.parquet as pq
 import pytest
 import yaml
 
+from app.storage.engine import REPO_ROOT
 from app.sweep import plan_sweep, run_sweep, simulate_point
+from tests.helpers import eventually
 
 pytestmark = pytest.mark.integration
 
@@ -112,3 +119,39 @@ def test_monte_carlo_draws_per_sweep_point() -> None:
 def test_bad_monte_carlo_sections_are_named(monte_carlo: dict, message: str) -> None:
     with pytest.raises(ValueError, match=re.escape(message)):
         plan_sweep({"name": "mc", "profile": SHORT, "monte_carlo": monte_carlo})
+
+
+CTRL_C_CHILD = (
+    "import signal, sys\n"
+    "signal.signal(signal.SIGINT, signal.default_int_handler)  # even if started in background\n"
+    "from app.cli import main\n"
+    "sys.exit(main(sys.argv[1:]))\n"
+)
+
+
+def test_ctrl_c_stops_cleanly_and_keeps_the_finished_points(tmp_path: Path) -> None:
+    speeds = [1.0 + 0.1 * i for i in range(40)]
+    spec = spec_file(tmp_path, sweep={"segments.0.speed": speeds})
+    env = {**os.environ, "PYTHONPATH": str(REPO_ROOT)}
+    child = subprocess.Popen(
+        [sys.executable, "-c", CTRL_C_CHILD, "sweep", str(spec), "--workers", "1",
+         "--out", str(tmp_path / "out")],
+        cwd=tmp_path, env=env, stderr=subprocess.PIPE, text=True, start_new_session=True,
+    )  # fmt: skip
+    err: list[str] = []
+    threading.Thread(target=lambda: err.extend(iter(lambda: child.stderr.read(1), "")),
+                     daemon=True).start()
+    try:
+        eventually(lambda: re.search(r" [1-9]\d*/40 ", "".join(err)), 120,
+                   message=lambda: "no point finished: " + "".join(err))
+        os.killpg(child.pid, signal.SIGINT)  # Ctrl-C reaches the whole process group
+        assert child.wait(60) == 130
+    finally:
+        if child.poll() is None:
+            os.killpg(child.pid, signal.SIGKILL)
+    text = "".join(err)
+    assert "interrupted: the points that finished are written" in text
+    assert "Traceback" not in text
+    rows = pq.read_table(tmp_path / "out" / "results.parquet").to_pylist()
+    assert 1 <= len(rows) < 40 and all(row["error"] is None for row in rows)
+    assert [row["segments.0.speed"] for row in rows] == [speeds[row["point"]] for row in rows]
