@@ -5,11 +5,16 @@ Run from the repository root::
     .venv/bin/python -m bench.bench_trace_query              # 1 h x 40 channels (built once)
     .venv/bin/python -m bench.bench_trace_query --duration 300   # a quick run: 5 min
     .venv/bin/python -m bench.bench_trace_query --check      # exit 1 if the target is missed
+    .venv/bin/python -m bench.bench_trace_query --database sqlite   # one backend only
 
-The run is written once into ``out/bench_trace_query/`` (SQLite, ~0.7 GB for 1 h x 40 channels
-as float32) and reused by later invocations; ``--rebuild`` writes it again. The building pass
-reports its ingest rate; every invocation also measures ingest afresh on a short run
-(``--ingest-duration``) in a temporary database.
+Both backends by default, side by side: SQLite and PostgreSQL (``--postgres URL``: a role that
+may CREATE DATABASE; default $TRACKBENCH_BENCH_POSTGRES, else postgres@127.0.0.1:5432). The run
+is written once per backend, into ``out/bench_trace_query/`` (SQLite, ~0.7 GB for 1 h x 40
+channels as float32) or into the database ``bench_trace_<duration>s_<channels>ch``, and reused
+by later invocations; ``--rebuild`` writes it again. The building pass reports its ingest rate;
+every invocation also measures ingest afresh on a short run (``--ingest-duration``) in a
+temporary database. The size is the SQLite file, or the trace tables with their indexes and
+TOAST on PostgreSQL; "per hour" scales it to a 1 h run at 1 kHz.
 
 Target: a whole-run query of all channels downsampled to 2000 points per channel takes under
 100 ms median. Window queries (random positions, all or a few channels) and a full-rate export
@@ -23,6 +28,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import secrets
 import sys
 import tempfile
 import time
@@ -30,6 +37,8 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+from sqlalchemy import create_engine, text
+from sqlalchemy.engine import make_url
 from tqdm import tqdm
 
 from app.storage import (
@@ -48,6 +57,9 @@ RATE = 1000  # Hz
 FRAME = 100  # samples per append: the worker sends a batch every 0.1 s
 TARGET_MS = 100.0
 POINTS = 2000
+POSTGRES_ENV = "TRACKBENCH_BENCH_POSTGRES"
+DEFAULT_POSTGRES = "postgresql+psycopg://postgres@127.0.0.1:5432/postgres"
+TRACE_TABLES = ("traces", "trace_chunks", "trace_chunk_channels", "trace_summaries")
 
 
 def signal_second(second: int, channels: int, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
@@ -103,18 +115,76 @@ def ingest(url: str, duration: int, channels: int, progress: bool) -> dict[str, 
     return {"seconds": spent, "values_per_s": values / spent, "run_id": run_id}
 
 
-def cached_run(cache: Path, duration: int, channels: int, rebuild: bool) -> tuple[Path, dict]:
-    """The benchmark database (built if missing) and the stats of the build."""
-    path = cache / f"trace_{duration}s_{channels}ch.db"
-    stats_path = path.with_suffix(".json")
-    if rebuild or not stats_path.exists():
-        for stale in (path, Path(f"{path}-wal"), Path(f"{path}-shm"), stats_path):
-            stale.unlink(missing_ok=True)
-        print(f"building {duration} s x {channels} channels at {RATE} Hz into {path} ...")
-        stats = ingest(f"sqlite:///{path}", duration, channels, progress=True)
+def _admin(admin_url: str, statement: str) -> None:
+    engine = create_engine(admin_url, isolation_level="AUTOCOMMIT")
+    with engine.connect() as connection:
+        connection.execute(text(statement))
+    engine.dispose()
+
+
+def postgres_database(admin_url: str, name: str, fresh: bool) -> str:
+    """The URL of database ``name`` on the server of ``admin_url`` (dropped first if fresh)."""
+    engine = create_engine(admin_url)
+    with engine.connect() as connection:
+        exists = connection.scalar(text("SELECT 1 FROM pg_database WHERE datname = :n"),
+                                   {"n": name})
+    engine.dispose()
+    if exists and fresh:
+        _admin(admin_url, f"DROP DATABASE {name} WITH (FORCE)")
+    if fresh or not exists:
+        _admin(admin_url, f"CREATE DATABASE {name}")
+    return make_url(admin_url).set(database=name).render_as_string(hide_password=False)
+
+
+def stored_bytes(url: str) -> int:
+    """Bytes the traces take: the SQLite file (+ WAL), or the trace tables on PostgreSQL."""
+    parsed = make_url(url)
+    if parsed.get_backend_name() == "sqlite":
+        return sum(Path(f"{parsed.database}{s}").stat().st_size
+                   for s in ("", "-wal") if Path(f"{parsed.database}{s}").exists())
+    engine = make_engine(url)
+    with engine.connect() as connection:
+        size = sum(connection.scalar(text(f"SELECT pg_total_relation_size('{table}')"))
+                   for table in TRACE_TABLES)
+    engine.dispose()
+    return size
+
+
+def cached_run(backend: str, args: argparse.Namespace) -> tuple[str, dict]:
+    """The benchmark database's URL (the run built if missing) and the stats of the build."""
+    duration, channels, cache = args.duration, args.channels, args.cache_dir
+    stem = f"trace_{duration}s_{channels}ch"
+    stats_path = cache / (f"{stem}.json" if backend == "sqlite" else f"postgres_{stem}.json")
+    build = args.rebuild or not stats_path.exists()
+    if backend == "sqlite":
+        path = cache / f"{stem}.db"
+        if build:
+            for stale in (path, Path(f"{path}-wal"), Path(f"{path}-shm")):
+                stale.unlink(missing_ok=True)
+        url = f"sqlite:///{path}"
+    else:
+        url = postgres_database(args.postgres, f"bench_{stem}", fresh=build)
+    if build:
+        stats_path.unlink(missing_ok=True)
+        print(f"building {duration} s x {channels} channels at {RATE} Hz on {backend} ...")
+        stats = ingest(url, duration, channels, progress=True)
         stats["built"] = time.strftime("%Y-%m-%d %H:%M")
         stats_path.write_text(json.dumps(stats))
-    return path, json.loads(stats_path.read_text())
+    return url, json.loads(stats_path.read_text())
+
+
+def fresh_ingest(backend: str, args: argparse.Namespace) -> dict[str, float]:
+    """Ingest measured now, on a short run in a temporary database."""
+    if backend == "sqlite":
+        with tempfile.TemporaryDirectory(dir=args.cache_dir) as scratch:
+            return ingest(f"sqlite:///{scratch}/ingest.db", args.ingest_duration, args.channels,
+                          progress=False)
+    name = f"bench_ingest_{secrets.token_hex(4)}"
+    url = postgres_database(args.postgres, name, fresh=True)
+    try:
+        return ingest(url, args.ingest_duration, args.channels, progress=False)
+    finally:
+        _admin(args.postgres, f"DROP DATABASE {name} WITH (FORCE)")
 
 
 def timed(query: Callable[[], object], repeats: int) -> np.ndarray:
@@ -149,35 +219,62 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cache-dir", type=Path, default=Path("out/bench_trace_query"))
     parser.add_argument("--rebuild", action="store_true", help="write the cached run again")
     parser.add_argument("--check", action="store_true", help="exit 1 if the target is missed")
+    parser.add_argument("--database", choices=("sqlite", "postgresql", "both"), default="both",
+                        help="which backend(s) (both)")
+    parser.add_argument("--postgres", metavar="URL",
+                        default=os.environ.get(POSTGRES_ENV, DEFAULT_POSTGRES),
+                        help=f"PostgreSQL admin URL (${POSTGRES_ENV}, else {DEFAULT_POSTGRES})")
     args = parser.parse_args(argv)
     if args.duration < 10 or args.channels < 4:
         parser.error("--duration must be ≥ 10 and --channels ≥ 4")
     args.cache_dir.mkdir(parents=True, exist_ok=True)
+    backends = ["sqlite", "postgresql"] if args.database == "both" else [args.database]
+    results = {backend: measure(backend, args) for backend in backends}
 
-    path, stats = cached_run(args.cache_dir, args.duration, args.channels, args.rebuild)
+    names = list(next(iter(results.values()))["medians"])
+    print("\nside by side (medians, ms)" + "".join(f"{b:>13}" for b in backends))
+    for name in names:
+        print(f"  {name:<42}" + "".join(f"{results[b]['medians'][name]:11.1f}   "
+                                        for b in backends))
+    for label, key, scale in (("MB per hour at 1 kHz", "bytes_per_hour", 1e-6),
+                              ("ingest, M values/s", "ingest", 1e-6)):
+        print(f"  {label:<42}" + "".join(f"{results[b][key] * scale:11.1f}   "
+                                         for b in backends))
+    failed = False
+    for backend, result in results.items():
+        whole = result["medians"][names[0]]
+        verdict = "PASS" if whole < TARGET_MS else "FAIL"
+        failed |= verdict == "FAIL"
+        print(f"{backend}: whole-run query median {whole:.1f} ms, target < {TARGET_MS:.0f} ms: "
+              f"{verdict}")
+    return 1 if args.check and failed else 0
+
+
+def measure(backend: str, args: argparse.Namespace) -> dict:
+    """Build (or reuse) the run on ``backend``, time the queries; print as it goes."""
+    print(f"\n=== {backend}")
+    url, stats = cached_run(backend, args)
+    size = stored_bytes(url)
+    values = args.duration * RATE * args.channels
     print(
         f"run: {args.duration} s x {args.channels} channels at {RATE} Hz, float32, "
-        f"{path.stat().st_size / 1e6:.0f} MB on disk "
-        f"({path.stat().st_size / (args.duration * RATE * args.channels):.2f} B per value)"
+        f"{size / 1e6:.0f} MB stored ({size / values:.2f} B per value, "
+        f"{size / args.duration * 3600 / 1e9:.2f} GB per hour)"
     )
     print(
         f"ingest while building ({stats['built']}): {stats['values_per_s'] / 1e6:.2f} M "
         f"values/s ({stats['seconds']:.1f} s of writer time)"
     )
+    ingest_rate = stats["values_per_s"]
     if args.ingest_duration:
-        with tempfile.TemporaryDirectory(dir=args.cache_dir) as scratch:
-            fresh = ingest(
-                f"sqlite:///{scratch}/ingest.db",
-                args.ingest_duration,
-                args.channels,
-                progress=False,
-            )
+        fresh = fresh_ingest(backend, args)
+        ingest_rate = fresh["values_per_s"]
         print(
             f"ingest now, {args.ingest_duration} s run: {fresh['values_per_s'] / 1e6:.2f} M "
             f"values/s = {fresh['values_per_s'] / args.channels / RATE:.0f}x real time"
         )
 
-    engine = make_engine(f"sqlite:///{path}")
+    engine = make_engine(url)
     run_id = int(stats["run_id"])
     all_names = [f"channel_{j:02d}" for j in range(args.channels)]
     few = all_names[:4]
@@ -197,7 +294,7 @@ def main(argv: list[str] | None = None) -> int:
         ("1 s window, all channels, full rate",
          window_query(engine, run_id, all_names, 1.0, POINTS, d, rng)),
     ]  # fmt: skip
-    print(f"\nqueries ({args.repeats} each after a warm-up)       median     p90      max")
+    print(f"queries ({args.repeats} each after a warm-up)         median     p90      max")
     medians = {}
     for name, query in cases:
         ms = timed(query, args.repeats)
@@ -214,11 +311,7 @@ def main(argv: list[str] | None = None) -> int:
     export_rate = exported / (time.perf_counter() - begin)
     print(f"  full-rate export (iter_trace), all channels: {export_rate / 1e6:.1f} M values/s")
     engine.dispose()
-
-    whole = medians[cases[0][0]]
-    verdict = "PASS" if whole < TARGET_MS else "FAIL"
-    print(f"\nwhole-run query median {whole:.1f} ms, target < {TARGET_MS:.0f} ms: {verdict}")
-    return 1 if args.check and verdict == "FAIL" else 0
+    return {"medians": medians, "bytes_per_hour": size / d * 3600, "ingest": ingest_rate}
 
 
 if __name__ == "__main__":
