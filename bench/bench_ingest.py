@@ -6,11 +6,13 @@ Run from the repository root::
     .venv/bin/python -m bench.bench_ingest                     # 20 clients, 20 s run, 1 h trace
     .venv/bin/python -m bench.bench_ingest --duration 10 --long-duration 600   # quicker
     .venv/bin/python -m bench.bench_ingest --check             # exit 1 if a target is missed
+    .venv/bin/python -m bench.bench_ingest --database postgresql+psycopg://postgres@127.0.0.1/bi
 
 ``trackbench serve`` runs in a subprocess (its own interpreter, as in production) on
-127.0.0.1 with a SQLite database in ``out/bench_ingest/`` and one emulated bench (a spawned
-worker). The long run for the trace queries is written into that database once (synthetic
-1 kHz data on the loop's channels) and reused; ``--rebuild`` writes it again.
+127.0.0.1 with a SQLite database in ``out/bench_ingest/`` (or ``--database URL``, e.g. a
+PostgreSQL one: run it once per backend to compare) and one emulated bench (a spawned
+worker). The long run for the trace queries is written into that database once (synthetic 1 kHz
+data on the loop's channels) and reused; ``--rebuild`` writes it again.
 
 1. *live latency*: a real-time run of ``--duration`` s with ``--clients`` WebSocket clients
    (the ``websockets`` library, one asyncio loop in this process) subscribed at full rate from
@@ -262,9 +264,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cache-dir", type=Path, default=REPO / "out" / "bench_ingest")
     parser.add_argument("--rebuild", action="store_true", help="write the long run again")
     parser.add_argument("--check", action="store_true", help="exit 1 if a target is missed")
+    parser.add_argument("--database", metavar="URL",
+                        help="the server's database (default: SQLite in --cache-dir), e.g. "
+                             "postgresql+psycopg://postgres@127.0.0.1/bench_ingest")
     args = parser.parse_args(argv)
     args.cache_dir.mkdir(parents=True, exist_ok=True)
-    url = f"sqlite:///{args.cache_dir}/bench.db"
+    url = args.database or f"sqlite:///{args.cache_dir}/bench.db"
+    print(f"database: {url}")
     upgrade(url)
     long_id = long_run(url, args.long_duration, args.rebuild)
     password = ensure_user(url)
