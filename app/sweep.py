@@ -255,6 +255,8 @@ def run_sweep(spec_path: str | Path, out_dir: Path, *, workers: int = 2,
     """
     if workers < 1:
         raise ValueError(f"--workers: must be >= 1, got {workers}")
+    if not Path(spec_path).is_file():
+        raise ValueError(f"{spec_path}: no such file (the sweep's campaign spec)")
     spec = load_campaign_spec(spec_path)
     points = plan_sweep(spec)
     rows: list[dict[str, Any]] = []

@@ -66,6 +66,10 @@ def test_every_invalid_point_is_listed_and_nothing_runs(tmp_path: Path, run_cli:
     assert "point 0 (" not in result.err
     assert "vehicle.mass: Input should be greater than 0" in result.err
     assert not (tmp_path / "out").exists()
+    missing = run_cli("sweep", str(tmp_path / "nope.yaml"), "--out", str(tmp_path / "out"))
+    assert missing.code == 2 and "nope.yaml: no such file" in missing.err
+    workers = run_cli("sweep", str(spec), "--workers", "0", "--out", str(tmp_path / "out"))
+    assert workers.code == 2 and "--workers: must be >= 1, got 0" in workers.err
 
 
 def fails_above_two_metres_per_second(profile: dict[str, Any]) -> dict[str, Any]:
