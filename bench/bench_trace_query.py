@@ -14,7 +14,8 @@ channels as float32) or into the database ``bench_trace_<duration>s_<channels>ch
 by later invocations; ``--rebuild`` writes it again. The building pass reports its ingest rate;
 every invocation also measures ingest afresh on a short run (``--ingest-duration``) in a
 temporary database. The size is the SQLite file, or the trace tables with their indexes and
-TOAST on PostgreSQL; "per hour" scales it to a 1 h run at 1 kHz.
+TOAST on PostgreSQL (after a VACUUM FULL of the pyramid, whose open blocks are rewritten at each
+flush: what autovacuum keeps it at); "per hour" scales it to a 1 h run at 1 kHz.
 
 Target: a whole-run query of all channels downsampled to 2000 points per channel takes under
 100 ms median. Window queries (random positions, all or a few channels) and a full-rate export
@@ -142,6 +143,9 @@ def stored_bytes(url: str) -> int:
     if parsed.get_backend_name() == "sqlite":
         return sum(Path(f"{parsed.database}{s}").stat().st_size
                    for s in ("", "-wal") if Path(f"{parsed.database}{s}").exists())
+    # The writer rewrites the open blocks of the min/max pyramid at each flush; autovacuum
+    # reclaims the old versions on a production server (this one may run without it).
+    _admin(url, "VACUUM FULL traces, trace_summaries")
     engine = make_engine(url)
     with engine.connect() as connection:
         size = sum(connection.scalar(text(f"SELECT pg_total_relation_size('{table}')"))
