@@ -37,8 +37,9 @@ def points(count: int, duration: float) -> list[SweepPoint]:
     return plan_sweep({"name": "bench", "profile": profile, "sweep": {"segments.1.speed": speeds}})
 
 
-def throughput(workers: int, planned: list[SweepPoint]) -> float:
-    """Points per second on a local cluster of ``workers`` processes, after a warm-up."""
+def throughput(workers: int, planned: list[SweepPoint]) -> tuple[float, float]:
+    """Points per second on a local cluster of ``workers`` processes, after a warm-up, and the
+    mean wall time of one simulation in its worker (it grows when the cores are shared)."""
     with dask_client(workers, None) as client:
         warm = [client.submit(run_point, planned[0], pure=False) for _ in range(workers)]
         client.gather(warm)
@@ -48,7 +49,7 @@ def throughput(workers: int, planned: list[SweepPoint]) -> float:
     errors = [row["error"] for row in rows if row["error"]]
     if errors:
         raise RuntimeError(f"{len(errors)} point(s) failed: {errors[0]}")
-    return len(planned) / spent
+    return len(planned) / spent, sum(row["wall_time_s"] for row in rows) / len(rows)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -61,9 +62,10 @@ def main(argv: list[str] | None = None) -> int:
     planned = points(args.points, args.duration)
     rates = {}
     for workers in (1, 2):
-        rates[workers] = throughput(workers, planned)
+        rates[workers], per_point = throughput(workers, planned)
         print(f"{workers} worker(s): {rates[workers]:.2f} points/s "
-              f"({rates[workers] * args.duration:.0f} s of virtual time per wall second)")
+              f"({rates[workers] * args.duration:.0f} s of virtual time per wall second), "
+              f"{per_point:.2f} s per simulation in its worker")
     ratio = rates[2] / rates[1]
     verdict = "PASS" if ratio >= TARGET_RATIO else "FAIL"
     print(f"2 workers / 1 worker: {ratio:.2f}x, target >= {TARGET_RATIO}x: {verdict}")
