@@ -10,9 +10,18 @@ import sys
 import httpx
 import pytest
 from sqlalchemy import select
+from sqlalchemy.engine import make_url
 
-from app.storage import BenchRow, current_revision, head_revision, make_engine, make_sessionmaker
+from app.storage import (
+    BenchRow,
+    current_revision,
+    head_revision,
+    make_engine,
+    make_sessionmaker,
+    upgrade,
+)
 from tests.conftest import Databases
+from tests.postgres import answers, fresh_database, private_server
 from tests.server_process import REPO, Server, free_port
 
 pytestmark = pytest.mark.integration
@@ -67,3 +76,16 @@ def test_a_database_url_without_a_driver_is_named() -> None:
     result = trackbench("db", "upgrade", "--database", "nosuchdb://host/db")
     assert result.returncode == 2
     assert "database URL 'nosuchdb://host/db'" in result.stderr
+
+
+def test_a_private_server_starts_from_the_debian_binaries() -> None:
+    # What the fixtures fall back to on a machine with no server: initdb + pg_ctl, then gone.
+    with private_server() as admin:
+        with fresh_database(admin) as url:
+            assert answers(url) and url != admin
+            upgrade(url)
+            assert current_revision(url) == head_revision()
+        assert not answers(url)  # dropped
+        port = make_url(admin).port
+    with pytest.raises(httpx.ConnectError):  # stopped: nothing listens on its port any more
+        httpx.get(f"http://127.0.0.1:{port}/", timeout=2)
