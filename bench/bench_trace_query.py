@@ -123,8 +123,9 @@ def _admin(admin_url: str, statement: str) -> None:
     engine.dispose()
 
 
-def postgres_database(admin_url: str, name: str, fresh: bool) -> str:
-    """The URL of database ``name`` on the server of ``admin_url`` (dropped first if fresh)."""
+def postgres_database(admin_url: str, name: str, fresh: bool) -> tuple[str, bool]:
+    """The URL of database ``name`` on the server of ``admin_url`` (dropped first if fresh),
+    and whether it is new."""
     engine = create_engine(admin_url)
     with engine.connect() as connection:
         exists = connection.scalar(text("SELECT 1 FROM pg_database WHERE datname = :n"),
@@ -134,7 +135,8 @@ def postgres_database(admin_url: str, name: str, fresh: bool) -> str:
         _admin(admin_url, f"DROP DATABASE {name} WITH (FORCE)")
     if fresh or not exists:
         _admin(admin_url, f"CREATE DATABASE {name}")
-    return make_url(admin_url).set(database=name).render_as_string(hide_password=False)
+    url = make_url(admin_url).set(database=name).render_as_string(hide_password=False)
+    return url, fresh or not exists
 
 
 def stored_bytes(url: str) -> int:
@@ -167,7 +169,8 @@ def cached_run(backend: str, args: argparse.Namespace) -> tuple[str, dict]:
                 stale.unlink(missing_ok=True)
         url = f"sqlite:///{path}"
     else:
-        url = postgres_database(args.postgres, f"bench_{stem}", fresh=build)
+        url, new = postgres_database(args.postgres, f"bench_{stem}", fresh=build)
+        build = build or new  # the stats of a database since dropped
     if build:
         stats_path.unlink(missing_ok=True)
         print(f"building {duration} s x {channels} channels at {RATE} Hz on {backend} ...")
@@ -184,7 +187,7 @@ def fresh_ingest(backend: str, args: argparse.Namespace) -> dict[str, float]:
             return ingest(f"sqlite:///{scratch}/ingest.db", args.ingest_duration, args.channels,
                           progress=False)
     name = f"bench_ingest_{secrets.token_hex(4)}"
-    url = postgres_database(args.postgres, name, fresh=True)
+    url, _ = postgres_database(args.postgres, name, fresh=True)
     try:
         return ingest(url, args.ingest_duration, args.channels, progress=False)
     finally:
