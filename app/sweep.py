@@ -178,11 +178,8 @@ def result_row(point: SweepPoint, metrics: Mapping[str, Any], error: str | None,
                wall: float) -> dict[str, Any]:
     row: dict[str, Any] = {"point": point.index, **point.parameters}
     row.update(flatten(metrics))
-    verdict = metrics.get("verdict")
-    if not isinstance(verdict, str):
-        passed = metrics.get("passed")
-        verdict = "error" if error else ("passed" if passed else "failed")
-    row["verdict"] = verdict
+    # simulate's verdict (pass, fail, not judged); a point that raised has none
+    row["verdict"] = "error" if error else metrics.get("verdict")
     row["error"] = error
     row.setdefault("wall_time_s", wall)
     return row

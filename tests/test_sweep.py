@@ -23,6 +23,8 @@ from tests.helpers import eventually
 
 pytestmark = pytest.mark.integration
 
+VERDICTS = ("pass", "fail", "not judged")
+
 # Two seconds of virtual time: a point takes well under a second once compiled.
 SHORT = {"name": "short", "duration": 2.0, "segments": [{"start": 0.0, "end": 2.0, "speed": 2.0}],
          "stable_phase": {"start": 1.0, "end": 2.0}}
@@ -51,7 +53,8 @@ def test_a_four_point_sweep_on_two_workers(tmp_path: Path, run_cli: Any) -> None
     assert row["speed_error_pct.left"] == alone["speed_error_pct"]["left"]
     assert json.loads(row["failures"]) == alone["failures"]
     for row in table:
-        assert row["error"] is None and row["verdict"] == ("passed" if row["passed"] else "failed")
+        assert row["error"] is None and row["verdict"] in VERDICTS
+        assert row["passed"] == (row["verdict"] == "pass")
         assert row["wall_time_s"] > 0 and row["simulated_time_s"] == pytest.approx(2.0, abs=0.01)
 
 
@@ -64,7 +67,7 @@ def test_every_invalid_point_is_listed_and_nothing_runs(tmp_path: Path, run_cli:
     for index in (1, 2, 3):
         assert f"point {index} (" in result.err
     assert "point 0 (" not in result.err
-    assert "vehicle.mass: Input should be greater than 0" in result.err
+    assert "vehicle.mass: Input should be greater than or equal to 100" in result.err
     assert not (tmp_path / "out").exists()
     missing = run_cli("sweep", str(tmp_path / "nope.yaml"), "--out", str(tmp_path / "out"))
     assert missing.code == 2 and "nope.yaml: no such file" in missing.err
@@ -90,7 +93,7 @@ def test_a_failing_point_is_an_error_row(tmp_path: Path) -> None:
     assert rows[1]["error"] == "RuntimeError: the emulated bench fell over"
     assert rows[1]["sync_deviation_max"] is None
     assert rows[0]["error"] is rows[2]["error"] is None
-    assert {rows[0]["verdict"], rows[2]["verdict"]} <= {"passed", "failed"}
+    assert {rows[0]["verdict"], rows[2]["verdict"]} <= set(VERDICTS)
 
 
 def test_monte_carlo_draws_per_sweep_point() -> None:

@@ -99,7 +99,12 @@ def resolve_version(
         name = PRESET_PREFIX + preset_name
         profile = session.scalar(select(Profile).where(Profile.name == name))
         if profile is None:
-            return create_profile(session, name, spec, description=spec.description)
+            try:
+                return create_profile(session, name, spec, description=spec.description)
+            except ValueError:  # a parallel request stored the preset's copy since the look-up
+                profile = session.scalar(select(Profile).where(Profile.name == name))
+                if profile is None:
+                    raise
         return profile_version(session, profile, spec)
     assert profile_id is not None  # the request model asks for exactly one
     return get_version(session, get_profile(session, profile_id), version)
