@@ -78,6 +78,12 @@ CHANNEL_SPECS: tuple[tuple[str, str], ...] = (
     ("delay_l", "s"),  # reference-path delay in force
     ("delay_r", "s"),
     ("flags", "bits"),  # FLAG_BITS
+    # the environmental chamber, read every chamber poll (NaN: no chamber), ENVIRONMENT_CHANNELS
+    ("chamber_temperature", "°C"),  # the chamber's air
+    ("chamber_humidity", "%"),  # relative humidity
+    ("chamber_temperature_setpoint", "°C"),
+    ("chamber_humidity_setpoint", "%"),
+    ("chamber_state", "1"),  # CHAMBER_STATE_CODES
 )
 # the order of the values in a recorded row, "time" first (the keys of a TraceArrays alike)
 TRACE_COLUMNS = tuple(name for name, _ in CHANNEL_SPECS)
@@ -85,10 +91,17 @@ TRACE_COLUMNS = tuple(name for name, _ in CHANNEL_SPECS)
 assert TRACE_COLUMNS[6 : 6 + len(CYCLE_OUTPUTS)] == CYCLE_OUTPUTS
 CHANNEL_UNITS = dict(CHANNEL_SPECS)  # name -> unit
 FLAG_BITS = {FLAG_BAD_SAMPLE: 1, FLAG_NO_STEADY_STATE: 2}
+ENVIRONMENT_CHANNELS = TRACE_COLUMNS[-5:]
+NO_ENVIRONMENT = (math.nan,) * len(ENVIRONMENT_CHANNELS)
+# chamber_state's values: the chamber's state as a number (an unknown state is NaN)
+CHAMBER_STATE_CODES = {"stopped": 0.0, "running": 1.0, "alarm": 2.0, "fault": 3.0}
+Environment = Callable[[float], tuple[float, ...]]
+"""Called every upper step with the run time: the ENVIRONMENT_CHANNELS values (held)."""
 
 TraceArrays = dict[str, np.ndarray]  # a recorded run: one float array per column
 StopRequest = Callable[[], str | None]
-"""Polled every upper step: None to go on, or why to stop ("abort: ..." or "estop: ...")."""
+"""Polled every upper step: None to go on, or why to stop ("abort: ...", "estop: ..." end the
+run aborted, "fault: ..." failed)."""
 
 
 @dataclass(frozen=True)
@@ -188,6 +201,7 @@ def run_loop(
     progress: Callable[[float], None] | None = None,
     keep_trace: bool = True,
     on_start: Callable[[], None] | None = None,
+    environment: Environment | None = None,
 ) -> LoopResult:
     """Run ``profile`` on ``bench`` from clock time 0 to the profile's duration.
 
@@ -196,13 +210,14 @@ def run_loop(
     order) reach ``on_block`` every ``block_steps`` periods and at the end; events reach
     ``on_event`` as they happen; ``progress`` gets the simulated time once per upper step;
     ``on_start`` is called once just before the first wait (a real-time clock's run starts
-    there, so the loop's own set-up is not counted as lateness).
+    there, so the loop's own set-up is not counted as lateness). ``environment`` gives the
+    chamber channels at each upper step (None: NaN, no chamber).
     Any safety trip, bench fault or stop request stops the bench (torque ramps to zero) and
     ends the run with an event; the data up to that moment is kept. An exception inside the
     loop also stops the bench first.
     """
     lower = lower_config or lower_layer_config(profile, cross_coupling)
-    run = _Run(profile, bench, clock, lower, safety or SafetyLimits(), on_event)
+    run = _Run(profile, bench, clock, lower, safety or SafetyLimits(), on_event, environment)
     rows: list[tuple] = []
     block: list[tuple] = []
     try:
@@ -244,8 +259,10 @@ def rows_to_trace(rows: list[tuple]) -> TraceArrays:
 class _Run:
     """The state of one run; ``execute`` is the loop itself."""
 
-    def __init__(self, profile, bench, clock, lower_config, safety, on_event) -> None:
+    def __init__(self, profile, bench, clock, lower_config, safety, on_event,
+                 environment=None) -> None:
         self.profile, self.bench, self.clock, self.safety = profile, bench, clock, safety
+        self.environment = environment
         self.on_event = on_event
         self.events: list[LoopEvent] = []
         self.last_time = 0.0
@@ -332,6 +349,7 @@ class _Run:
             *out.target_speed, *out.road_load, *out.inertia, out.speed, state.speed,
             out.curvature, out.yaw_rate, out.heading, state.slope, *out.slip_ratio,
             *out.normal_load, out.transfer_force, delay_steps[0] * dt, delay_steps[1] * dt, flags,
+            *(NO_ENVIRONMENT if self.environment is None else self.environment(t)),
         )  # fmt: skip
         return out.target_speed, held, delay_steps
 
@@ -344,5 +362,7 @@ class _Run:
 
 
 def _stop_kind(reason: str) -> tuple[str, str, str]:
+    if reason.startswith("fault"):
+        return "failed", "fault", reason
     kind = "estop" if reason.startswith("estop") else "abort"
     return "aborted", kind, reason

@@ -57,6 +57,8 @@ def test_all_preset_names_are_available() -> None:
         "delay-disturbance",
         "ramp-steering",
         "load-steering-test",
+        "cold-start",
+        "load-steering-hot",
     }
     with pytest.raises(ValueError, match="preset: must be one of"):
         preset("no-such-test")

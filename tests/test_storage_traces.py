@@ -273,7 +273,7 @@ def test_writer_rejects_bad_frames(engine: Engine) -> None:
         ([0.003], {"a": [1]}, r"missing \['b'\]"),
         ([0.003], {"a": [1], "b": [2], "c": [3]}, r"unknown \['c'\]"),
         ([0.003], {"a": [1, 2], "b": [2]}, "channel 'a': expected 1 values"),
-        ([0.003], {"a": [np.nan], "b": [2]}, "channel 'a': values must be finite"),
+        ([0.003], {"a": [-np.inf], "b": [2]}, "channel 'a': values must be finite"),
         ([0.003], {"a": [1e39], "b": [2]}, "finite for float32"),
         ([[0.003]], {"a": [1], "b": [2]}, "1-D"),
         ([np.inf], {"a": [1], "b": [2]}, "time: values must be finite"),
@@ -285,6 +285,17 @@ def test_writer_rejects_bad_frames(engine: Engine) -> None:
     assert read_full_trace(engine, run_id).channels["a"].tolist() == [1, 2]  # bad frames left out
     with pytest.raises(ValueError, match="closed"):
         writer.append([1.0], {"a": [1], "b": [2]})
+
+
+def test_nan_is_stored_as_no_value(engine: Engine) -> None:
+    # a bench without a chamber records its chamber channels as NaN; the rest stays readable
+    run_id = new_run(engine)
+    writer = TraceWriter(engine, run_id, ["speed", "chamber_temperature"])
+    writer.append([0.0, 0.001, 0.002], {"speed": [1, 2, 3], "chamber_temperature": [np.nan] * 3})
+    writer.close()
+    full = read_full_trace(engine, run_id)
+    assert full.channels["speed"].tolist() == [1, 2, 3]
+    assert np.isnan(full.channels["chamber_temperature"]).all()
 
 
 # --- flushing and concurrency ---------------------------------------------------------------

@@ -273,7 +273,8 @@ class TraceWriter:
         """Add a frame: increasing times (s) and an equally long array for every channel.
 
         Flushes when the unflushed data spans ``flush_interval``. ValueError for a frame that
-        does not fit (wrong channels or lengths, non-finite numbers, time not increasing).
+        does not fit (wrong channels or lengths, infinite numbers, time not increasing); NaN is
+        stored as NaN (no value).
         """
         if self.closed:
             raise ValueError(f"trace of run {self.run_id} is closed")
@@ -309,10 +310,11 @@ class TraceWriter:
             data[:, j] = column
         with np.errstate(over="ignore"):  # too large for float32 becomes inf: caught below
             data = data.astype(self.dtype, copy=False)
-        finite = np.isfinite(data).all(axis=0)
-        if not finite.all():
-            name = self.channels[int(np.argmin(finite))]
-            raise ValueError(f"channel {name!r}: values must be finite for {self.dtype.name}")
+        infinite = np.isinf(data).any(axis=0)  # NaN is "no value" (a bench without a chamber)
+        if infinite.any():
+            name = self.channels[int(np.argmax(infinite))]
+            raise ValueError(f"channel {name!r}: values must be finite for {self.dtype.name} "
+                             "(or NaN: no value)")
         return data
 
     def flush(self) -> None:

@@ -5,13 +5,18 @@ from core.profiles.loading import ProfileError, field_path, load_profile, profil
 from core.profiles.presets import PRESETS, VEHICLE_30T, preset, preset_names
 from core.profiles.schedule import DisturbanceState, ProfileState
 from core.profiles.schema import (
+    CHAMBER_HUMIDITY_PCT,
+    CHAMBER_TEMPERATURE_C,
     DEFAULT_ADHESION,
     MAX_DELAY_SAMPLES,
     Adhesion,
     AdhesionChange,
     CommandDelay,
+    Conditioning,
     ControlConfig,
     Disturbance,
+    Environment,
+    EnvironmentSegment,
     Limits,
     Segment,
     SensorBias,
@@ -24,6 +29,8 @@ from core.profiles.schema import (
 )
 
 __all__ = [
+    "CHAMBER_HUMIDITY_PCT",
+    "CHAMBER_TEMPERATURE_C",
     "DEFAULT_ADHESION",
     "MAX_DELAY_SAMPLES",
     "PRESETS",
@@ -31,9 +38,12 @@ __all__ = [
     "Adhesion",
     "AdhesionChange",
     "CommandDelay",
+    "Conditioning",
     "ControlConfig",
     "Disturbance",
     "DisturbanceState",
+    "Environment",
+    "EnvironmentSegment",
     "Limits",
     "ProfileError",
     "ProfileState",

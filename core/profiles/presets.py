@@ -14,6 +14,10 @@ Timings the paper does not print are chosen so that what it does print happens i
 - ``load-steering-test`` (Figure 14, Table 1): ``VEHICLE_30T`` turning left on a 50 m radius
   on level ground at 18.5 km/h (the measured stable speed), after a 10 s start-up from rest;
   the stable phase for Table 1 metrics is 20-40 s, once the start-up transient has settled.
+- ``cold-start`` (the chamber, paper §6): the paper vehicle soaked at −30 °C (the chamber air
+  within 2 K for 30 min), then a straight drive-away to 5 m/s and a cruise.
+- ``load-steering-hot``: ``load-steering-test`` in a hot, humid chamber, 40 °C and 60 % RH
+  (within 1 K and 5 % for 10 min before the drive, held during it).
 """
 
 from __future__ import annotations
@@ -132,12 +136,48 @@ def _load_steering_test() -> dict[str, Any]:
     }
 
 
+def _cold_start() -> dict[str, Any]:
+    return {
+        "name": "cold-start",
+        "description": (
+            "Chamber soak at −30 °C (within 2 K for 30 min), then a straight drive-away: "
+            "start-up to 5 m/s in 10 s and a cruise."
+        ),
+        "duration": 30.0,
+        "segments": [_segment(0.0, 10.0, speed=5.0), _segment(10.0, 30.0, speed=5.0)],
+        "environment": {
+            "conditioning": {"temperature_c": -30.0, "temperature_tolerance_c": 2.0,
+                             "hold_time": 1800.0, "timeout": 10_800.0},
+        },
+        "stable_phase": {"start": 15.0, "end": 30.0},
+    }
+
+
+def _load_steering_hot() -> dict[str, Any]:
+    hot = {"temperature_c": 40.0, "humidity_pct": 60.0}
+    return {
+        **_load_steering_test(),
+        "name": "load-steering-hot",
+        "description": (
+            "Figure 14 / Table 1 in a hot, humid chamber: 40 °C and 60 % RH (within 1 K and 5 % "
+            "for 10 min before the drive); 30 t vehicle, left turn on a 50 m radius at "
+            "18.5 km/h; stable phase 20-40 s."
+        ),
+        "environment": {
+            "conditioning": {**hot, "hold_time": 600.0, "timeout": 3600.0},
+            "segments": [{"start": 0.0, **hot}],
+        },
+    }
+
+
 _BUILDERS = {
     "straight": _straight,
     "pulse-disturbance": _pulse_disturbance,
     "delay-disturbance": _delay_disturbance,
     "ramp-steering": _ramp_steering,
     "load-steering-test": _load_steering_test,
+    "cold-start": _cold_start,
+    "load-steering-hot": _load_steering_hot,
 }
 
 PRESETS: Mapping[str, TestProfile] = MappingProxyType(

@@ -14,6 +14,7 @@ fail still has its valid items cross-checked, so independent mistakes are all re
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 from collections.abc import Sequence
@@ -483,6 +484,81 @@ class AdhesionChange(_Frozen):
 Disturbance = Annotated[
     TorquePulse | CommandDelay | SensorBias | AdhesionChange, Field(discriminator="type")
 ]
+# ---------------------------------------------------------------------------------------------
+# the environmental chamber (set-points go to the chamber's PLC, drivers/chamber)
+
+# The set-points a profile may ask for: the default register map's ranges (core cannot read the
+# map; drivers/chamber/session.py refuses a map whose ranges do not cover these).
+CHAMBER_TEMPERATURE_C: Bounds = (-70.0, 180.0)
+CHAMBER_HUMIDITY_PCT: Bounds = (0.0, 98.0)
+ChamberTemperature = Annotated[float, _within(CHAMBER_TEMPERATURE_C)]  # °C
+ChamberHumidity = Annotated[float, _within(CHAMBER_HUMIDITY_PCT)]  # % RH
+
+
+class Conditioning(_Frozen):
+    """Bring the chamber to ``temperature_c`` (and ``humidity_pct``; None: not regulated, the
+    air is dried) before the drive test: the test starts once the chamber has stayed within the
+    tolerances for ``hold_time`` s; not within ``timeout`` s of the start, the run fails."""
+
+    temperature_c: ChamberTemperature
+    humidity_pct: ChamberHumidity | None = None
+    temperature_tolerance_c: Annotated[float, _up_to(20.0, positive=True)] = 1.0
+    humidity_tolerance_pct: Annotated[float, _up_to(50.0, positive=True)] = 5.0
+    hold_time: Annotated[float, _up_to(MAX_DURATION)] = 600.0  # s inside the tolerances
+    timeout: Span = 7200.0  # s from the start of conditioning
+
+    @model_validator(mode="after")
+    def _check_timeout(self) -> Self:
+        if self.timeout <= self.hold_time:
+            message = f"must be longer than hold_time ({self.hold_time} s)"
+            _raise([_line_error(("timeout",), message, self.timeout)])
+        return self
+
+
+class EnvironmentSegment(_Frozen):
+    """The chamber's set-points from ``start`` (s of the test) until the next segment's."""
+
+    start: Time
+    temperature_c: ChamberTemperature
+    humidity_pct: ChamberHumidity | None = None  # None: not regulated (dried)
+    salt_spray: bool = False
+    sand_dust: bool = False
+
+
+class Environment(_Frozen):
+    """The chamber's part of a test: conditioning before it, set-point segments during it
+    (before the first segment the conditioning set-points hold)."""
+
+    conditioning: Conditioning | None = None
+    segments: tuple[EnvironmentSegment, ...] = ()
+
+    @model_validator(mode="after")
+    def _check_order(self) -> Self:
+        errors = [
+            _line_error(("segments", i, "start"),
+                        f"must be after the previous segment's start ({before.start} s)",
+                        after.start)
+            for i, (before, after) in enumerate(itertools.pairwise(self.segments), 1)
+            if after.start <= before.start
+        ]
+        if errors:
+            _raise(errors)
+        return self
+
+    def setpoints_at(self, t: float) -> EnvironmentSegment | None:
+        """The set-points in force at test time ``t`` (None: the chamber is not told)."""
+        current = None
+        if self.conditioning is not None:
+            c = self.conditioning
+            current = EnvironmentSegment(start=0.0, temperature_c=c.temperature_c,
+                                         humidity_pct=c.humidity_pct)
+        for segment in self.segments:
+            if segment.start > t + TIME_TOLERANCE:
+                break
+            current = segment
+        return current
+
+
 DISTURBANCE_TYPES = ("torque-pulse", "delay", "sensor-bias", "adhesion-change")
 _SEGMENT = TypeAdapter(Segment)
 _DISTURBANCE: TypeAdapter[Any] = TypeAdapter(Disturbance)
@@ -507,6 +583,7 @@ class TestProfile(_Frozen):
     initial_speed: Speed = 0.0  # m/s at t = 0
     segments: Annotated[tuple[Segment, ...], Field(min_length=1)]
     disturbances: tuple[Disturbance, ...] = ()
+    environment: Environment | None = None  # the chamber; None: not used
     limits: Limits = Field(default_factory=Limits)
     stable_phase: TimeWindow | None = None  # None → the last segment
     seed: Annotated[int, Field(ge=0, le=2**63 - 1)] = 0  # sensor noise (fits a 64-bit integer)
@@ -551,6 +628,20 @@ class TestProfile(_Frozen):
         if errors:
             _raise(errors)
         return disturbances
+
+    @field_validator("environment")
+    @classmethod
+    def _check_environment(cls, environment: Environment | None, info: ValidationInfo) -> Any:
+        duration = info.data.get("duration")
+        if environment is None or duration is None:
+            return environment
+        errors = [_line_error(("segments", i, "start"),
+                              f"must be before the test's end ({duration} s)", segment.start)
+                  for i, segment in enumerate(environment.segments)
+                  if segment.start >= duration]
+        if errors:
+            _raise(errors)
+        return environment
 
     @field_validator("stable_phase")
     @classmethod
