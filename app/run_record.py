@@ -7,6 +7,8 @@ A record is a plain JSON dict:
 - ``bench``: ``{"name", "kind", "config", "files"}``, ``files`` the SHA-256 of each EDS/DBC file
   the bench uses (``{"eds": {"path", "sha256"}, ...}``),
 - ``profile``: ``{"name", "version", "spec_sha256"}`` (the hash of the exact spec that ran),
+- ``chamber``: the environmental chamber, ``{"emulated", "map", "map_sha256"}`` and for a real
+  one ``host``, ``port``, ``unit`` (None: the run had none; app/chamber_run.py),
 - ``operator``, ``queued_at``, ``started_at``, ``finished_at`` (ISO 8601, UTC), ``clock``
   (``"real time"`` or ``"virtual"``) and ``seed``.
 
@@ -26,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 import app
+from app.chamber_run import chamber_record
 
 REPOSITORY = Path(__file__).resolve().parent.parent
 CAN_KINDS = ("can", "emulated-can")
@@ -101,6 +104,7 @@ def build(
         "worker": dict(worker) if worker else this_worker(),
         "bench": {"name": bench.get("name"), "kind": kind, "config": config,
                   "files": bench_files(kind, config)},
+        "chamber": chamber_record(config, profile_spec, realtime),
         "profile": {"name": profile_spec.get("name"), "version": profile_version,
                     "spec_sha256": spec_sha256(profile_spec)},
         "operator": operator,

@@ -30,9 +30,18 @@ from matplotlib.figure import Figure
 from tqdm import tqdm
 
 from app import run_record
+from app.chamber_run import chamber_for_run
 from app.report import RunReport, run_html, run_pdf
 from core.bench_interface import VirtualClock
-from core.loop import CHANNEL_UNITS, TRACE_COLUMNS, LoopResult, TraceArrays, run_loop
+from core.loop import (
+    CHANNEL_UNITS,
+    TRACE_COLUMNS,
+    LoopEvent,
+    LoopResult,
+    TraceArrays,
+    rows_to_trace,
+    run_loop,
+)
 from core.metrics import json_safe, run_metrics, table1_rows
 from core.profiles import TestProfile, load_profile, preset, preset_names
 from drivers.profile_bench import emulated_bench_for
@@ -77,7 +86,7 @@ def run_headless(
     bench = emulated_bench_for(profile, clock)
     started_at = datetime.now(UTC)
     started = time.perf_counter()
-    result = run_loop(profile, bench, clock, progress=progress)
+    result = _run_with_chamber(profile, bench, clock, progress)
     wall = time.perf_counter() - started
     metrics = run_metrics(result.trace, profile, result.status)
     metrics["wall_time_s"] = wall
@@ -88,6 +97,25 @@ def run_headless(
         realtime=False, queued_at=started_at, started_at=started_at,
         finished_at=datetime.now(UTC))
     return HeadlessRun(profile, result, metrics, record)
+
+
+def _run_with_chamber(profile: TestProfile, bench: Any, clock: VirtualClock,
+                      progress: Callable[[float], None] | None) -> LoopResult:
+    """The loop, after conditioning an emulated chamber in virtual time if the profile has an
+    ``environment`` (app/chamber_run.py)."""
+    events: list[LoopEvent] = []
+
+    def emit(kind: str, message: str) -> None:
+        events.append(LoopEvent(0.0, kind, message))
+
+    with chamber_for_run(None, profile, False, None, emit) as chamber:
+        if chamber.ended is not None:
+            return LoopResult(chamber.ended[0], 0.0, events, rows_to_trace([]))
+        chamber.start()
+        result = run_loop(profile, bench, clock, progress=progress,
+                          stop_request=chamber.stop_request, environment=chamber.environment)
+    result.events[:0] = events
+    return result
 
 
 def _operator() -> str | None:

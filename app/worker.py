@@ -48,6 +48,7 @@ from pathlib import Path
 from typing import Any
 
 from app import protocol
+from app.chamber_run import chamber_for_run
 from app.protocol import (
     Abort,
     Done,
@@ -253,7 +254,12 @@ def run_test(
     def event(e: LoopEvent) -> None:
         send(("event", e.time, e.kind, e.message))
 
-    with ExitStack() as stack:
+    with ExitStack() as stack:  # the chamber first: conditioning may take hours
+        chamber = stack.enter_context(chamber_for_run(
+            spec.chamber, profile, realtime, stop_request,
+            lambda kind, message: send(("event", 0.0, kind, message))))
+        if chamber.ended is not None:
+            return chamber.ended[0], None
         try:  # configure, then activate (a CAN bench's bring-up): not counted as lateness
             device = stack.enter_context(spec.open(profile, clock))
             device.activate()
@@ -270,8 +276,10 @@ def run_test(
             send(("started", time.time() - clock.now()))
 
         try:
+            chamber.start()
             result = run_loop(
-                profile, device, clock, stop_request=stop_request,
+                profile, device, clock, stop_request=chamber.stop_request,
+                environment=chamber.environment,
                 on_block=lambda rows: send(("frames", rows)), block_steps=block_steps,
                 on_event=event, keep_trace=False,
                 on_start=start_clock if isinstance(clock, RealTimeClock) else None,

@@ -10,6 +10,9 @@ worker's construction all read this table, so adding a kind is one entry in ``KI
     with spec.open(profile, clock) as bench:  # configured
         bench.activate()  # brought up
         run_loop(profile, bench, clock)
+
+Any kind's config may name the bench's environmental chamber, ``"chamber": {"host", "port",
+"unit", "map"}`` (drivers/chamber/session.py checks it); the kind's own model sees the rest.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ from core.profiles import TestProfile
 from drivers.can.bench import CanBench, can_metrics
 from drivers.can.config import CanBenchConfig, config_from_dict, loop_config
 from drivers.can.rehearsal import can_bench_for
+from drivers.chamber.session import ChamberConfig, chamber_config
 from drivers.profile_bench import PLANT_DISTURBANCES, emulated_bench_for
 
 Opener = Callable[[Any, TestProfile, Clock], AbstractContextManager[Bench]]
@@ -139,7 +143,14 @@ class BenchSpec:
         if not isinstance(self.config, Mapping):
             raise ValueError(f"bench config: must be a JSON object, got "
                              f"{type(self.config).__name__}")
-        self.settings()  # fail now, not when a run starts
+        problems = []
+        for check in (self.settings, self._chamber):  # fail now, not when a run starts
+            try:
+                check()
+            except ValueError as exc:
+                problems.append(str(exc))
+        if problems:
+            raise ValueError("; ".join(problems))
 
     @property
     def entry(self) -> BenchKind:
@@ -148,7 +159,16 @@ class BenchSpec:
     def settings(self) -> Any:
         """The config model of the kind (a CanBenchConfig for a CAN kind, whose loop rate is a
         run's to set; None for ``emulated``)."""
-        return self.entry.parse(self.config)
+        return self.entry.parse({k: v for k, v in self.config.items() if k != "chamber"})
+
+    @property
+    def chamber(self) -> ChamberConfig | None:
+        """The bench's environmental chamber (None: it has none)."""
+        return self._chamber()
+
+    def _chamber(self) -> ChamberConfig | None:
+        data = self.config.get("chamber")
+        return None if data is None else chamber_config(data)
 
     def open(self, profile: TestProfile, clock: Clock) -> AbstractContextManager[Bench]:
         """A context of the bench set up for ``profile`` on ``clock``: configured, not
