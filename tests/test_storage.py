@@ -172,6 +172,40 @@ def test_migration_0003_adds_verdict_record_and_notes_and_its_downgrade_keeps_th
         engine.dispose()
 
 
+def test_migration_0005_adds_the_conditioning_state_and_keeps_runs_and_events(
+    tmp_path: Path,
+) -> None:
+    url = sqlite_url(tmp_path / "conditioning.db")
+    upgrade(url, "0003")
+    engine = make_engine(url)
+    try:
+        with make_sessionmaker(engine)() as session, session.begin():
+            run = Run(bench=BenchRow(name="rig"), profile_version=create_profile(
+                session, "cold", preset("cold-start")))
+            session.add(run)
+            session.flush()
+            transition(run, RunState.RUNNING)  # an event that references the run
+        upgrade(url, "0005")
+        with make_sessionmaker(engine)() as session, session.begin():
+            fresh = Run(bench=session.scalar(select(BenchRow)),
+                        profile_version=session.scalar(select(Run)).profile_version)
+            session.add(fresh)
+            session.flush()
+            transition(fresh, RunState.CONDITIONING)
+        with engine.connect() as connection:  # nothing copied away, the CHECK still holds
+            assert connection.execute(text("SELECT count(*) FROM events")).scalar() == 2
+            assert connection.exec_driver_sql("PRAGMA integrity_check").scalar() == "ok"
+            with pytest.raises(IntegrityError):
+                connection.execute(text("UPDATE runs SET state = 'paused'"))
+        downgrade(url, "0003")
+        with engine.connect() as connection:
+            states = connection.execute(text("SELECT state FROM runs ORDER BY id")).scalars()
+            assert states.all() == ["running", "interrupted"]
+            assert connection.execute(text("SELECT count(*) FROM events")).scalar() == 2
+    finally:
+        engine.dispose()
+
+
 def test_migrated_schema_matches_the_models(engine: Engine) -> None:
     with engine.connect() as connection:
         differences = compare_metadata(MigrationContext.configure(connection), Base.metadata)

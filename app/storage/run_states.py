@@ -1,7 +1,12 @@
 """The run state machine: the states and the legal moves between them.
 
     queued ──► running ──► completed | aborted | failed | interrupted
+       │          ▲
+       ├─► conditioning ──► aborted | failed | interrupted
        └─────► aborted
+
+``conditioning``: the environmental chamber is brought to the profile's conditions before the
+drive test (app/chamber_run.py); the run is running once the chamber is conditioned.
 
 The end states are final. ``Run.state`` (``app.storage.models``) checks every assignment
 against this table, so no code path can skip it. This module imports no ORM model, so the
@@ -20,10 +25,14 @@ class RunState(enum.StrEnum):
     ABORTED = "aborted"
     FAILED = "failed"
     INTERRUPTED = "interrupted"
+    CONDITIONING = "conditioning"  # last: the order of the CHECK constraint (migration 0005)
 
 
 TRANSITIONS: dict[RunState, frozenset[RunState]] = {
-    RunState.QUEUED: frozenset({RunState.RUNNING, RunState.ABORTED}),
+    RunState.QUEUED: frozenset({RunState.CONDITIONING, RunState.RUNNING, RunState.ABORTED}),
+    RunState.CONDITIONING: frozenset(
+        {RunState.RUNNING, RunState.ABORTED, RunState.FAILED, RunState.INTERRUPTED}
+    ),
     RunState.RUNNING: frozenset(
         {RunState.COMPLETED, RunState.ABORTED, RunState.FAILED, RunState.INTERRUPTED}
     ),
