@@ -28,7 +28,9 @@ from drivers.chamber.session import (
     ChamberConfig,
     ChamberRunError,
     ChamberSession,
+    alarm_reason,
     chamber_config,
+    check_connection,
 )
 
 logger = logging.getLogger(__name__)
@@ -72,6 +74,29 @@ def chamber_record(config: dict[str, Any], profile_spec: dict[str, Any],
         return {"emulated": True, "map": register_map.source, "map_sha256": register_map.sha256}
     if realtime and chamber is not None:
         return {**chamber.describe(), "emulated": False}
+    return None
+
+
+def chamber_alarm(config: dict[str, Any], timeout: float = 1.0) -> str | None:
+    """The alarm of a bench's chamber if it answers with one (None: no chamber, no alarm, or
+    no answer: a run then fails with the reason when it starts)."""
+    try:
+        chamber = chamber_config(config["chamber"]) if config.get("chamber") else None
+        if chamber is None:
+            return None
+        return alarm_reason(check_connection(chamber, timeout))
+    except (ValueError, ChamberError):
+        return None
+
+
+def connection_problem(config: dict[str, Any], timeout: float = 1.0) -> str | None:
+    """Why a bench's chamber cannot be read (None: it can, or there is none)."""
+    try:
+        chamber = chamber_config(config["chamber"]) if config.get("chamber") else None
+        if chamber is not None:
+            check_connection(chamber, timeout)
+    except ChamberError as exc:
+        return f"chamber: {exc}"
     return None
 
 

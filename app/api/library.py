@@ -31,6 +31,7 @@ from app.api.schemas import (
     SoilIn,
     VehicleIn,
 )
+from app.chamber_run import connection_problem
 from app.storage import BenchRow, EventRow, Run, Soil, Vehicle
 from core.profiles import SoilSpec, VehicleSpec
 from drivers.registry import BenchSpec
@@ -180,8 +181,12 @@ def _check_bench_config(kind: str, config: Any) -> None:
     """422 at body.config unless the worker could drive this kind with this config."""
     try:
         BenchSpec(kind, config)
-    except ValueError as exc:
-        invalid(("body", "config"), str(exc), config)
+    except ValueError as exc:  # every problem its own item (BenchSpec joins them with "; ")
+        invalid_many([error_item(("body", "config"), problem, config)
+                      for problem in str(exc).split("; ")])
+    problem = connection_problem(config)  # the chamber it names answers
+    if problem is not None:
+        invalid(("body", "config", "chamber"), problem, config.get("chamber"))
 
 
 @router.get("/benches/{name}", response_model=BenchOut, tags=bench_tag,

@@ -25,6 +25,7 @@ from app.api.schemas import (
     Verdict,
 )
 from app.api.schemas import TraceSummaryOut as TraceSummary
+from app.chamber_run import chamber_alarm
 from app.storage import (
     FINAL_STATES,
     BenchRow,
@@ -112,9 +113,13 @@ def refreshed(session: Session, run: Run) -> Run:
 def create_run(body: RunCreate, user: Operator, session: SessionDep,
                scheduler: SchedulerDep) -> RunOut:
     """The run keeps the exact profile version. It starts when its bench is free, in queue
-    order, unless ``hold`` (then ``POST /api/runs/{id}/start`` starts it)."""
+    order, unless ``hold`` (then ``POST /api/runs/{id}/start`` starts it). 409 for a real-time
+    run on a bench whose chamber answers with an alarm."""
     def store() -> Run:
         bench = choose_bench(session, body.bench)
+        alarm = chamber_alarm(dict(bench.config or {})) if body.realtime else None
+        if alarm is not None:  # a virtual-time run uses an emulated chamber of its own
+            conflict(f"bench {bench.name!r}: {alarm}")
         version = resolve_version(session, body.preset, body.profile_id, body.version)
         run = new_run(version, bench, user, realtime=body.realtime, hold=body.hold)
         session.add(run)

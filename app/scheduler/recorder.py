@@ -150,6 +150,16 @@ class Recorder:
         metrics["wall_time_s"] = wall_time
         return json_safe(metrics)
 
+    def conditioned(self, active: ActiveRun) -> bool:
+        """conditioning → running (the chamber is ready, the drive test starts); False if the
+        run was not conditioning."""
+        with session_scope(self.sessions) as session:
+            run = session.get(Run, active.run_id)
+            if run.state is not RunState.CONDITIONING:
+                return False
+            transition(run, RunState.RUNNING)
+        return True
+
     def interrupt(self, active: ActiveRun, why: str) -> None:
         """The run ends interrupted (the server stops), the frames that came kept."""
         try:
@@ -167,10 +177,11 @@ class Recorder:
     def interrupt_orphans(self) -> None:
         """Runs left ``running`` by a server that went away: interrupted, data kept."""
         with session_scope(self.sessions) as session:
-            for run in session.scalars(select(Run).where(Run.state == RunState.RUNNING)).all():
+            left = select(Run).where(Run.state.in_([RunState.RUNNING, RunState.CONDITIONING]))
+            for run in session.scalars(left).all():
                 kept = samples(session, run.id)
                 transition(run, RunState.INTERRUPTED,
-                           message=f"the server restarted while the run was running; "
+                           message=f"the server restarted while the run was {run.state.value}; "
                                    f"{kept} samples kept")
                 logger.info("run %d: interrupted (found running at start-up)", run.id)
 

@@ -78,6 +78,13 @@ logger = logging.getLogger(__name__)
 DEFAULT_BENCH = "emulated"
 
 
+def conditioning_state(spec: dict[str, Any]) -> RunState:
+    """A run's first state once started: ``conditioning`` if its profile conditions the
+    chamber first (the worker's "conditioned" event then makes it ``running``)."""
+    environment = spec.get("environment") or {}
+    return RunState.CONDITIONING if environment.get("conditioning") else RunState.RUNNING
+
+
 class BenchBusy(Exception):
     """The bench cannot start that run now: it is running another, e-stopped or offline."""
 
@@ -399,9 +406,9 @@ class Scheduler:
             uid, name = user_id(session, user)
             spec, realtime = dict(run.profile_version.spec), bool(run.realtime)
             how = f"started by {name}" if user is not None else "started from the queue"
-            event = transition(run, RunState.RUNNING,
-                               user=session.get(User, uid) if uid else None)
-            event.message = f"queued → running ({how})"
+            first = conditioning_state(spec)  # the chamber first, if the profile says
+            event = transition(run, first, user=session.get(User, uid) if uid else None)
+            event.message = f"queued → {first.value} ({how})"
             run.record = run_record.at_start(run, slot.link.info if slot.link else None)
         try:
             profile = profile_from_dict(spec)
@@ -410,7 +417,7 @@ class Scheduler:
             self._publish_end(run_id, "failed", f"invalid profile: {exc}", False)
             return
         slot.active = self.recorder.begin(run_id, profile)
-        self.hub.publish(run_id, {"type": "state", "run_id": run_id, "state": "running"})
+        self.hub.publish(run_id, {"type": "state", "run_id": run_id, "state": first.value})
         # a failed send: the link's reader reports the worker lost, which fails the run
         slot.link.send(Start(run_id, spec, realtime, frame_interval=self.frame_interval))
         logger.info("bench %s: run %d started (%s)", slot.name, run_id,
@@ -519,6 +526,9 @@ class Scheduler:
             self.recorder.store_frames(active, item.table)
         elif isinstance(message, RunEvent):
             self.recorder.store_event(active, message.time, message.kind, message.message)
+            if message.kind == "conditioned" and self.recorder.conditioned(active):
+                self.hub.publish(active.run_id, {"type": "state", "run_id": active.run_id,
+                                                 "state": "running"})
         elif isinstance(message, Done):
             self._finish(slot, message.status, message.metrics, "", complete=True)
 

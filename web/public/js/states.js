@@ -1,7 +1,7 @@
 // Run and bench states as the server names them (app/storage/models.py RunState, the bench
 // status of app/api/schemas.py).
 
-export const RUN_STATES = ["queued", "running", "completed", "aborted", "failed", "interrupted"];
+export const RUN_STATES = ["queued", "conditioning", "running", "completed", "aborted", "failed", "interrupted"];
 
 /** A run in one of these has ended: its state no longer changes. */
 export const FINAL_STATES = ["completed", "aborted", "failed", "interrupted"];
