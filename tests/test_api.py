@@ -437,6 +437,34 @@ def test_benches(api: Api) -> None:
     api.refused("DELETE", "/api/benches/used", 409, "disable it instead")
 
 
+def test_a_bench_chamber_is_checked_and_a_chamber_alarm_refuses_a_run(api: Api) -> None:
+    from drivers.chamber import EmulatedChamberPlc
+
+    problems = api.refused("POST", "/api/benches", 422, "chamber.port", loc=("body", "config"),
+                           json={"name": "climate", "config": {"chamber": {
+                               "port": 0, "map": "/no/such/map.yaml"}}})
+    messages = " | ".join(e["msg"] for e in problems)
+    assert "chamber.host" in messages and "cannot read the file" in messages
+    with EmulatedChamberPlc("127.0.0.1", 0) as plc:
+        chamber = {"host": "127.0.0.1", "port": plc.port}
+        plc.stop()  # nothing listens there now
+        api.refused("POST", "/api/benches", 422, "cannot connect", loc=("body", "config",
+                                                                         "chamber"),
+                    json={"name": "climate", "config": {"chamber": chamber}})
+    with EmulatedChamberPlc("127.0.0.1", 0) as plc:
+        chamber = {"host": "127.0.0.1", "port": plc.port}
+        api.ok("POST", "/api/benches", json={"name": "climate", "config": {"chamber": chamber}})
+        plc.inject_alarm("door_open")
+        run = {"preset": "straight", "bench": "climate", "hold": True, "realtime": True}
+        api.refused("POST", "/api/runs", 409,
+                    "bench 'climate': chamber alarm: door_open (state alarm)", role="operator",
+                    json=run)
+        plc.clear_alarm("door_open")
+        held = api.ok("POST", "/api/runs", "operator", json=run)
+        api.ok("POST", f"/api/runs/{held['id']}/abort", "operator")
+    api.ok("PATCH", "/api/benches/climate", json={"enabled": False})
+
+
 def test_estop_latches_until_reset(api: Api) -> None:
     status = api.ok("POST", "/api/benches/emulated/estop", "operator")["status"]
     assert status["state"] == "estopped"

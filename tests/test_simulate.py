@@ -163,6 +163,8 @@ PRESET_VERDICTS = {
     "delay-disturbance": ("pass", "fail", {"sync_deviation_max", "response_time_max"}),
     "ramp-steering": ("pass", "fail", {"sync_deviation_max"}),
     "load-steering-test": ("pass", "pass", set()),
+    "cold-start": ("pass", "pass", set()),  # conditioned in virtual time first
+    "load-steering-hot": ("pass", "pass", set()),
 }
 MARGIN = 0.15  # every judged measurement of a passing preset stays 15 % inside its limit
 
@@ -180,6 +182,21 @@ def test_every_preset_passes_its_limits_with_ccc_and_the_disturbed_ones_fail_wit
     code, off = simulate(capsys, name, "--no-ccc", "--out", str(tmp_path / "off"))
     assert (off["verdict"], code) == (without_ccc, 0 if without_ccc == "pass" else 1)
     assert {m["name"] for m in off["measurements"] if m["outcome"] == "fail"} == failing
+
+
+def test_simulate_cold_start_soaks_the_emulated_chamber_in_virtual_time(tmp_path, capsys) -> None:
+    code, metrics = simulate(capsys, "cold-start", "--out", str(tmp_path))
+    assert (code, metrics["verdict"]) == (0, "pass")
+    events = json.loads((tmp_path / "events.json").read_text())
+    conditioned = next(e for e in events if e["kind"] == "conditioned")
+    # 53 K down at 2 K/min (≈ 1600 s to within 2 K) and the 1800 s hold: about an hour of chamber
+    # time, which the virtual clock skips
+    took = float(re.search(r"after (\d+) s", conditioned["message"]).group(1))
+    assert 1500.0 + 1800.0 < took < 1800.0 + 2400.0
+    trace = read_parquet(tmp_path / "trace.parquet")
+    assert np.all(np.abs(trace["chamber_temperature"] + 30.0) <= 2.0)
+    assert np.all(trace["chamber_temperature_setpoint"] == -30.0)
+    assert json.loads((tmp_path / "record.json").read_text())["chamber"]["emulated"] is True
 
 
 def test_simulate_writes_a_test_report_whose_pdf_reads_back(short_file, tmp_path, capsys) -> None:
