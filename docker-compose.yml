@@ -1,5 +1,5 @@
-# The test-management server and one emulated bench worker, configured through environment
-# variables. Put the shared worker key in a .env file beside this one (never commit it):
+# The test-management server, one emulated bench worker and its emulated environmental chamber
+# PLC (Modbus TCP), configured through environment variables. Put the shared worker key in a .env file beside this one (never commit it):
 #
 #     echo "TRACKBENCH_WORKER_KEY=$(python3 -c 'import secrets; print(secrets.token_hex(32))')" > .env
 #     docker compose up --build
@@ -21,6 +21,7 @@ services:
       TRACKBENCH_WORKER_LISTEN: 0.0.0.0:7000
       TRACKBENCH_LOCAL_WORKERS: "0"  # the bench's worker is its own service below
       TRACKBENCH_WORKER_KEY: ${TRACKBENCH_WORKER_KEY:?set TRACKBENCH_WORKER_KEY in .env}
+      TRACKBENCH_CHAMBER: chamber:5020  # the default bench's chamber: the service below
     ports:
       - "${TRACKBENCH_PORT:-8000}:8000"
     volumes:
@@ -43,7 +44,15 @@ services:
     depends_on:
       server:
         condition: service_healthy
+      chamber:
+        condition: service_started
     # The worker exits when it loses the server; it reconnects by being restarted.
+    restart: unless-stopped
+
+  chamber:
+    image: trackbench
+    # the emulated chamber PLC (docs/chamber.md): a Modbus TCP server the bench's worker drives
+    command: ["trackbench", "chamber", "emulate", "--host", "0.0.0.0", "--port", "5020"]
     restart: unless-stopped
 
 volumes:

@@ -16,11 +16,14 @@ The run's chamber record (which chamber, the map file and its hash) is ``Chamber
 from __future__ import annotations
 
 import logging
+import subprocess
+import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
+from app.settings import parse_address
 from core.profiles import TestProfile
 from drivers.chamber.client import ChamberError
 from drivers.chamber.register_map import load_register_map
@@ -34,6 +37,7 @@ from drivers.chamber.session import (
 )
 
 logger = logging.getLogger(__name__)
+EMULATOR_PORT = 5020  # `trackbench chamber emulate`'s default
 
 StopRequest = Callable[[], str | None]
 Emit = Callable[[str, str], None]  # (event kind, message), at run time 0
@@ -98,6 +102,39 @@ def connection_problem(config: dict[str, Any], timeout: float = 1.0) -> str | No
     except ChamberError as exc:
         return f"chamber: {exc}"
     return None
+
+
+def default_chamber(setting: str | None) -> dict[str, Any] | None:
+    """The default bench's ``chamber`` config from $TRACKBENCH_CHAMBER (app/settings.py)."""
+    if not setting:
+        return None
+    if setting.startswith("emulate"):
+        _, _, port = setting.partition(":")
+        return {"host": "127.0.0.1", "port": int(port or EMULATOR_PORT)}
+    host, port = parse_address(setting, "TRACKBENCH_CHAMBER")
+    return {"host": host, "port": port}
+
+
+def start_emulator(setting: str | None) -> subprocess.Popen | None:
+    """``trackbench chamber emulate`` in a process of its own, for $TRACKBENCH_CHAMBER
+    ``emulate[:PORT]`` (None otherwise)."""
+    if not setting or not setting.startswith("emulate"):
+        return None
+    port = default_chamber(setting)["port"]
+    logger.info("starting the emulated chamber PLC on 127.0.0.1:%d", port)
+    return subprocess.Popen([sys.executable, "-m", "app.cli", "chamber", "emulate",
+                             "--port", str(port)], stdout=subprocess.DEVNULL)
+
+
+def stop_emulator(process: subprocess.Popen | None) -> None:
+    if process is None:
+        return
+    process.terminate()
+    try:
+        process.wait(timeout=5.0)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait()
 
 
 def _with_interlocks(stop_request: StopRequest | None, session: ChamberSession) -> StopRequest:

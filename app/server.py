@@ -37,7 +37,9 @@ from app.api.security import (
     script_hashes,
 )
 from app.api.throttle import LoginThrottle
+from app.chamber_run import start_emulator, stop_emulator
 from app.console import PUBLIC, WEB, mount_console
+from app.settings import load_settings
 from app.storage import (
     Role,
     User,
@@ -118,11 +120,13 @@ def create_app(
         bootstrap_admin(engine, login_url)
         app.state.scheduler = scheduler or _default_scheduler(
             engine, worker_address, authkey, spawn_local_workers)
+        emulator = start_emulator(load_settings().chamber) if spawn_local_workers else None
         app.state.scheduler.start()
         try:
             yield
         finally:
             app.state.scheduler.stop()
+            stop_emulator(emulator)  # the default bench's emulated chamber PLC, if it has one
             engine.dispose()
 
     app = FastAPI(

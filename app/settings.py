@@ -64,6 +64,18 @@ def _connect(text: str, name: str) -> Address:
     return parse_address(text, name)
 
 
+def _chamber(text: str, name: str) -> str:
+    """``emulate``, ``emulate:PORT`` or ``HOST:PORT`` (checked, kept as text)."""
+    text = text.strip()
+    if text == "emulate":
+        return text
+    if text.startswith("emulate:"):
+        _port(text.removeprefix("emulate:"), name)
+        return text
+    parse_address(text, name)
+    return text
+
+
 def _env(name: str, parse: Callable[[str, str], Any], default: Any, what: str,
          secret: bool = False) -> Any:
     return field(default=default, repr=not secret,
@@ -101,6 +113,10 @@ class Settings:
     view3d_host: str | None = _env("TRACKBENCH_VIEW3D_HOST", _text, None,
                                    "address the console's 3D view listens on (default: the "
                                    "address the console was reached on)")
+    chamber: str | None = _env("TRACKBENCH_CHAMBER", _chamber, None,
+                               "the default bench's chamber PLC: HOST:PORT, or `emulate` "
+                               "(`emulate:PORT`, default 5020): the server runs an emulated "
+                               "PLC in a process of its own")
     view3d_port: int = _env("TRACKBENCH_VIEW3D_PORT", _port, DEFAULT_VIEW3D_PORT,
                             "port of the 3D view (the next free one if taken; 0: any free "
                             "port)")

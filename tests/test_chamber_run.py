@@ -9,13 +9,19 @@ import math
 import numpy as np
 import pytest
 
-from app.chamber_run import chamber_record
+from app.chamber_run import chamber_record, default_chamber, start_emulator, stop_emulator
 from app.worker import run_test
 from core.bench_interface import VirtualClock
 from core.loop import CHAMBER_STATE_CODES, ENVIRONMENT_CHANNELS, TRACE_COLUMNS, run_loop
 from core.profiles import CHAMBER_HUMIDITY_PCT, CHAMBER_TEMPERATURE_C, preset, profile_from_dict
 from drivers.chamber import DEFAULT_MAP_PATH, EmulatedChamberPlc, load_register_map
-from drivers.chamber.session import ChamberRunError, ChamberSession, chamber_config
+from drivers.chamber.client import ChamberError
+from drivers.chamber.session import (
+    ChamberRunError,
+    ChamberSession,
+    chamber_config,
+    check_connection,
+)
 from drivers.profile_bench import emulated_bench_for
 from drivers.registry import BenchSpec
 
@@ -279,3 +285,43 @@ def test_the_run_record_names_the_chamber_and_its_map_hash(plc) -> None:
     assert virtual["emulated"] and virtual["map_sha256"] == default.sha256
     assert chamber_record({}, preset("straight").to_dict(), True) is None
     assert chamber_config(config["chamber"]).describe()["map_sha256"] == default.sha256
+
+
+# --- the server's emulated chamber (TRACKBENCH_CHAMBER) --------------------------------------
+
+
+def test_trackbench_chamber_names_the_default_benchs_chamber() -> None:
+    from app.settings import load_settings
+
+    assert default_chamber(None) is None
+    assert default_chamber("emulate") == {"host": "127.0.0.1", "port": 5020}
+    assert default_chamber("plc.lab:502") == {"host": "plc.lab", "port": 502}
+    assert load_settings({"TRACKBENCH_CHAMBER": "emulate:5021"}).chamber == "emulate:5021"
+    with pytest.raises(ValueError, match="TRACKBENCH_CHAMBER"):
+        load_settings({"TRACKBENCH_CHAMBER": "emulate:99999"})
+    with pytest.raises(ValueError, match="TRACKBENCH_CHAMBER: expected HOST:PORT"):
+        load_settings({"TRACKBENCH_CHAMBER": "plc.lab"})
+
+
+def test_the_emulated_plc_process_answers_modbus_until_stopped() -> None:
+    import socket
+    import time
+
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    process = start_emulator(f"emulate:{port}")
+    config = chamber_config(default_chamber(f"emulate:{port}"))
+    try:
+        for _ in range(100):  # the process imports pymodbus first
+            try:
+                reading = check_connection(config)
+                break
+            except ChamberError:
+                time.sleep(0.2)
+        assert reading.state == "stopped" and abs(reading.temperature_c - 23.0) < 0.5
+    finally:
+        stop_emulator(process)
+    assert process.poll() is not None
+    with pytest.raises(ChamberError, match="cannot connect"):
+        check_connection(config)

@@ -48,7 +48,7 @@ def parsed(service: dict[str, Any], monkeypatch: pytest.MonkeyPatch) -> Any:
 
 def test_services() -> None:
     services = COMPOSE["services"]
-    assert set(services) == {"server", "bench-emulated"}
+    assert set(services) == {"server", "bench-emulated", "chamber"}
     assert services["server"]["build"] == "."
     assert services["bench-emulated"]["image"] == services["server"]["image"]
     assert services["bench-emulated"]["depends_on"]["server"]["condition"] == "service_healthy"
@@ -84,6 +84,18 @@ def test_worker_command_reaches_the_server(monkeypatch: pytest.MonkeyPatch) -> N
     assert str(port) in DOCKERFILE.split("EXPOSE", 1)[1].splitlines()[0].split()
 
 
+def test_the_chamber_service_is_the_default_benchs_chamber(monkeypatch: pytest.MonkeyPatch) -> None:
+    from app.chamber_run import default_chamber
+
+    chamber = COMPOSE["services"]["chamber"]
+    assert chamber["image"] == COMPOSE["services"]["server"]["image"]
+    args = parsed(chamber, monkeypatch)
+    assert args.handler.__name__ == "cmd_chamber_emulate" and args.host == "0.0.0.0"
+    setting = COMPOSE["services"]["server"]["environment"]["TRACKBENCH_CHAMBER"]
+    assert default_chamber(setting) == {"host": "chamber", "port": args.port}
+    assert "chamber" in COMPOSE["services"]["bench-emulated"]["depends_on"]
+
+
 def test_environment_variables_exist_in_the_code() -> None:
     code = code_text()
     names = {name for service in COMPOSE["services"].values()
@@ -97,7 +109,7 @@ def test_environment_variables_exist_in_the_code() -> None:
 
 def test_no_secret_is_committed() -> None:
     for service in COMPOSE["services"].values():
-        key = service["environment"].get("TRACKBENCH_WORKER_KEY")
+        key = service.get("environment", {}).get("TRACKBENCH_WORKER_KEY")
         if key is not None:
             assert key.startswith("${TRACKBENCH_WORKER_KEY:?"), key  # from .env, required
     assert "TRACKBENCH_WORKER_KEY" not in DOCKERFILE

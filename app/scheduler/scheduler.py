@@ -21,6 +21,7 @@ from typing import Any
 from sqlalchemy import Engine, select, update
 
 from app import run_record
+from app.chamber_run import default_chamber
 from app.live import LiveHub
 from app.protocol import (
     Abort,
@@ -56,6 +57,7 @@ from app.scheduler.slot import (
     user_id,
 )
 from app.scheduler.supervisor import WorkerSupervisor, reap
+from app.settings import load_settings
 from app.storage import (
     FINAL_STATES,
     BenchRow,
@@ -178,7 +180,9 @@ class Scheduler:
     def _ensure_default_bench(self) -> None:
         with session_scope(self.sessions) as session:
             if session.scalar(select(BenchRow.id).limit(1)) is None:
+                chamber = default_chamber(load_settings().chamber)  # $TRACKBENCH_CHAMBER
                 session.add(BenchRow(name=DEFAULT_BENCH, kind="emulated",
+                                  config={"chamber": chamber} if chamber else {},
                                   description="emulated dual-side bench (created at start-up)"))
 
     def refresh_benches(self) -> None:
