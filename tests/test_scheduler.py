@@ -191,6 +191,40 @@ def test_runs_complete_in_queue_order_with_traces_metrics_and_live_frames(
     assert live[-1]["type"] == "end" and live[-1]["state"] == "completed"
 
 
+def conditioned(duration: float, timeout: float = 3600.0) -> TestProfile:
+    """A short run after conditioning an emulated chamber to −10 °C (virtual time)."""
+    return short(duration).replace(name=f"cold-{timeout:g}", environment={"conditioning": {
+        "temperature_c": -10.0, "hold_time": 300.0, "timeout": timeout}})
+
+
+def test_a_run_waits_conditioning_then_runs_with_the_chamber_recorded(
+    ready: Scheduler, engine: Engine
+) -> None:
+    done, timed_out = add_runs(engine, (conditioned(0.5), False, {}),
+                               (conditioned(0.5, 600.0), False, {}))
+    thread, live = collect_live(ready, done)
+    ready.queue(done)
+    assert ready.wait_for(done, TIMEOUT) is RunState.COMPLETED
+    thread.join(TIMEOUT)
+    states = [m["state"] for m in live if m["type"] == "state"]
+    assert states[-3:] == ["conditioning", "running", "completed"], states
+    run = get_run(engine, done)
+    moves = [e.message for e in run.events if e.kind is EventKind.STATE]
+    assert moves[0].startswith("queued → conditioning") and "conditioning → running" in moves
+    assert run.record["chamber"]["emulated"] is True
+    trace = read_full_trace(engine, done)
+    assert np.all(np.abs(trace.channels["chamber_temperature"] + 10.0) <= 1.0)
+    assert run.metrics["status"] == "completed"
+
+    ready.queue(timed_out)
+    assert ready.wait_for(timed_out, TIMEOUT) is RunState.FAILED
+    run = get_run(engine, timed_out)
+    assert any("conditioning timed out after 600 s" in e.message for e in run.events)
+    last = [e for e in run.events if e.kind is EventKind.STATE][-1]
+    assert last.data == {"from": "conditioning", "to": "failed"}
+    assert last.message.startswith("conditioning timed out after 600 s")
+
+
 def test_a_held_run_waits_for_start_and_start_checks_the_run_and_the_bench(
     ready: Scheduler, engine: Engine
 ) -> None:

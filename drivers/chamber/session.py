@@ -16,6 +16,7 @@ exception or garbage from the PLC is ``"fault: chamber ..."`` (the run ends fail
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
 import time
@@ -161,6 +162,7 @@ class ChamberSession:
                 config: ChamberConfig | None = None) -> ChamberSession:
         """An emulated PLC (the bench's map, else the default) advanced in virtual time."""
         register_map = config.register_map if config is not None else None
+        logging.getLogger("pymodbus").setLevel(logging.WARNING)  # not a line per run's server
         plc = EmulatedChamberPlc("127.0.0.1", 0, register_map, realtime=False).start()
         session = cls(None, environment, plc, config)  # type: ignore[arg-type]
         # the client's heartbeat supervision runs on the session's virtual time
