@@ -16,6 +16,10 @@ const BENCH_POLL_MS = 2000;
 const MARGIN_SPAN_S = 2; // limit margins over the last seconds
 const RATE_SPAN_MS = 2000; // frames come every 50 ms: count over a few dozen
 const FLAG_TEXT = {1: "bad sample", 2: "no steady state"};
+// the environmental chamber's channels (core/loop.py; null/NaN: the run has no chamber)
+const CHAMBER_CHANNELS = ["chamber_temperature", "chamber_humidity",
+  "chamber_temperature_setpoint", "chamber_humidity_setpoint", "chamber_state"];
+const CHAMBER_STATES = ["stopped", "running", "alarm", "fault"];
 
 export function render(main, runIdText) {
   const runId = Number(runIdText);
@@ -39,7 +43,8 @@ class LiveView {
     this.events = new Map();
     this.rate = {total: 0, at: performance.now(), hz: null};
     this.build(main);
-    this.buffer = new SampleBuffer([...CHART_CHANNELS, "flags"], Math.max(...WINDOWS) * 2);
+    this.buffer = new SampleBuffer([...CHART_CHANNELS, "flags", ...CHAMBER_CHANNELS],
+      Math.max(...WINDOWS) * 2);
     this.charts = new LiveCharts(this.chartsEl, this.buffer, {windowSeconds: 10});
     this.timers = [setInterval(() => this.showStatus(), STATUS_MS)];
     this.unsubscribe = onConnection(() => this.showState());
@@ -95,7 +100,7 @@ class LiveView {
     for (const event of events) this.addEvent(event);
     this.setState(run.state);
     this.stream = new LiveStream(this.runId, {
-      channels: [...CHART_CHANNELS, "flags"],
+      channels: [...CHART_CHANNELS, "flags", ...CHAMBER_CHANNELS],
       onMessage: (message) => this.receive(message),
       onStatus: (status) => {
         this.connected = status.connected;
@@ -200,6 +205,7 @@ class LiveView {
     this.events.set(key, event);
     const kind = event.kind;
     if (kind === "fault") this.faults.push(event);
+    if (/chamber/.test(event.message || "")) this.chamberEvent = event;
     this.eventsEl.prepend(h("tr", {class: kind},
       h("td", {class: "num"}, typeof t === "number" ? num(t, 3) : ""),
       h("td", {}, event.loop_kind ? `${kind} (${event.loop_kind})` : kind),
@@ -244,13 +250,13 @@ class LiveView {
     }
     const live = this.connected && !this.ended;
     if (!live && !this.ended) { // nothing shown may look current while the link is down
-      fill(this.strip, ["Loop lag", "Samples", "Drives", "Upper layer", "Limit margins"].map(
+      fill(this.strip, ["Loop lag", "Samples", "Drives", "Upper layer", "Chamber", "Limit margins"].map(
         (label) => indicator(label, "unknown", "unknown", "not connected")));
       return;
     }
     fill(this.strip,
       this.lagIndicator(live, t), this.rateIndicator(live),
-      this.driveIndicator(), this.flagIndicator(),
+      this.driveIndicator(), this.flagIndicator(), this.chamberIndicator(),
       ...this.marginIndicators());
   }
 
@@ -291,6 +297,26 @@ class LiveView {
     const set = Object.entries(FLAG_TEXT).filter(([bit]) => flags & Number(bit)).map(([, t]) => t);
     return indicator("Upper layer", set.length ? set.join(", ") : "ok", set.length ? "warn" : "ok",
       "holds the last good values while flagged");
+  }
+
+  /** The chamber panel: air temperature and humidity, their set-points, state, alarms. */
+  chamberIndicator() {
+    const value = (name) => {
+      const v = this.buffer.last(name);
+      return v === null || v === undefined || Number.isNaN(v) ? null : v;
+    };
+    const [t, rh, tSet, rhSet, code] = CHAMBER_CHANNELS.map(value);
+    const alarm = this.chamberEvent?.message || "";
+    if (t === null) {
+      return indicator("Chamber", alarm ? "stopped the run" : "none", alarm ? "bad" : "unknown",
+        alarm || (this.state === "conditioning" ? "conditioning (see the event log)" : "no chamber"));
+    }
+    const state = CHAMBER_STATES[code] ?? "unknown";
+    const level = state === "alarm" || state === "fault" || alarm ? "bad" : "ok";
+    const el = indicator("Chamber", `${num(t, 1)} °C · ${num(rh, 0)} %`, level,
+      `set ${num(tSet, 1)} °C · ${num(rhSet, 0)} %, ${state}${alarm ? `: ${alarm}` : ""}`);
+    el.id = "chamber-panel";
+    return el;
   }
 
   marginIndicators() {
