@@ -692,6 +692,9 @@ def test_exports_read_back(api: Api, tmp_path: Any) -> None:
     header = lines[len(comments)].split(",")
     assert header[0] == "time [s]" and "target_speed_l [rad/s]" in header and len(csv) == 2000
     assert len(header) == 1 + len(TRACE_CHANNELS)
+    assert "chamber_temperature [°C]" in header and "chamber_state [1]" in header
+    np.testing.assert_allclose(csv[:, header.index("chamber_humidity [%]")],
+                               stored.channels["chamber_humidity"], rtol=1e-6)
     np.testing.assert_allclose(csv[:, header.index("speed_l [rad/s]")],
                                stored.channels["speed_l"], rtol=1e-6)
 
@@ -699,6 +702,7 @@ def test_exports_read_back(api: Api, tmp_path: Any) -> None:
     np.testing.assert_array_equal(table.column("time").to_numpy(), stored.time)
     np.testing.assert_array_equal(table.column("torque_r").to_numpy(), stored.channels["torque_r"])
     assert table.schema.field("torque_r").metadata[b"unit"] == "N·m".encode()
+    assert table.schema.field("chamber_temperature").metadata[b"unit"] == "°C".encode()
 
     mat = scipy.io.loadmat(files["mat"], squeeze_me=True)
     np.testing.assert_array_equal(mat["time"], stored.time)
@@ -713,6 +717,7 @@ def test_exports_read_back(api: Api, tmp_path: Any) -> None:
         np.testing.assert_array_equal(signal.samples, stored.channels["sync_error"])
         np.testing.assert_allclose(signal.timestamps, stored.time)
         assert signal.unit == "rad/s"
+        assert mdf.get("chamber_temperature").unit == "°C"
         assert json.loads(mdf.header.description)["record"] == record
         started = datetime.fromisoformat(record["started_at"])
         assert mdf.header.start_time.timestamp() == pytest.approx(started.timestamp(), abs=1e-6)
