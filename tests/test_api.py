@@ -443,6 +443,34 @@ def test_benches(api: Api) -> None:
     api.refused("DELETE", "/api/benches/used", 409, "disable it instead")
 
 
+def test_a_bench_chamber_is_checked_and_a_chamber_alarm_refuses_a_run(api: Api) -> None:
+    from drivers.chamber import EmulatedChamberPlc
+
+    problems = api.refused("POST", "/api/benches", 422, "chamber.port", loc=("body", "config"),
+                           json={"name": "climate", "config": {"chamber": {
+                               "port": 0, "map": "/no/such/map.yaml"}}})
+    messages = " | ".join(e["msg"] for e in problems)
+    assert "chamber.host" in messages and "cannot read the file" in messages
+    with EmulatedChamberPlc("127.0.0.1", 0) as plc:
+        chamber = {"host": "127.0.0.1", "port": plc.port}
+        plc.stop()  # nothing listens there now
+        api.refused("POST", "/api/benches", 422, "cannot connect", loc=("body", "config",
+                                                                         "chamber"),
+                    json={"name": "climate", "config": {"chamber": chamber}})
+    with EmulatedChamberPlc("127.0.0.1", 0) as plc:
+        chamber = {"host": "127.0.0.1", "port": plc.port}
+        api.ok("POST", "/api/benches", json={"name": "climate", "config": {"chamber": chamber}})
+        plc.inject_alarm("door_open")
+        run = {"preset": "straight", "bench": "climate", "hold": True, "realtime": True}
+        api.refused("POST", "/api/runs", 409,
+                    "bench 'climate': chamber alarm: door_open (state alarm)", role="operator",
+                    json=run)
+        plc.clear_alarm("door_open")
+        held = api.ok("POST", "/api/runs", "operator", json=run)
+        api.ok("POST", f"/api/runs/{held['id']}/abort", "operator")
+    api.ok("PATCH", "/api/benches/climate", json={"enabled": False})
+
+
 def test_estop_latches_until_reset(api: Api) -> None:
     status = api.ok("POST", "/api/benches/emulated/estop", "operator")["status"]
     assert status["state"] == "estopped"
@@ -670,6 +698,9 @@ def test_exports_read_back(api: Api, tmp_path: Any) -> None:
     header = lines[len(comments)].split(",")
     assert header[0] == "time [s]" and "target_speed_l [rad/s]" in header and len(csv) == 2000
     assert len(header) == 1 + len(TRACE_CHANNELS)
+    assert "chamber_temperature [°C]" in header and "chamber_state [1]" in header
+    np.testing.assert_allclose(csv[:, header.index("chamber_humidity [%]")],
+                               stored.channels["chamber_humidity"], rtol=1e-6)
     np.testing.assert_allclose(csv[:, header.index("speed_l [rad/s]")],
                                stored.channels["speed_l"], rtol=1e-6)
 
@@ -677,6 +708,7 @@ def test_exports_read_back(api: Api, tmp_path: Any) -> None:
     np.testing.assert_array_equal(table.column("time").to_numpy(), stored.time)
     np.testing.assert_array_equal(table.column("torque_r").to_numpy(), stored.channels["torque_r"])
     assert table.schema.field("torque_r").metadata[b"unit"] == "N·m".encode()
+    assert table.schema.field("chamber_temperature").metadata[b"unit"] == "°C".encode()
 
     mat = scipy.io.loadmat(files["mat"], squeeze_me=True)
     np.testing.assert_array_equal(mat["time"], stored.time)
@@ -691,6 +723,7 @@ def test_exports_read_back(api: Api, tmp_path: Any) -> None:
         np.testing.assert_array_equal(signal.samples, stored.channels["sync_error"])
         np.testing.assert_allclose(signal.timestamps, stored.time)
         assert signal.unit == "rad/s"
+        assert mdf.get("chamber_temperature").unit == "°C"
         assert json.loads(mdf.header.description)["record"] == record
         started = datetime.fromisoformat(record["started_at"])
         assert mdf.header.start_time.timestamp() == pytest.approx(started.timestamp(), abs=1e-6)
