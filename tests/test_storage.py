@@ -171,9 +171,9 @@ def test_migration_0003_adds_verdict_record_and_notes_and_its_downgrade_keeps_th
 
 
 def test_migration_0005_adds_the_conditioning_state_and_keeps_runs_and_events(
-    tmp_path: Path,
+    empty_database_url: str,
 ) -> None:
-    url = sqlite_url(tmp_path / "conditioning.db")
+    url = empty_database_url
     upgrade(url, "0003")
     engine = make_engine(url)
     try:
@@ -192,7 +192,8 @@ def test_migration_0005_adds_the_conditioning_state_and_keeps_runs_and_events(
             transition(fresh, RunState.CONDITIONING)
         with engine.connect() as connection:  # nothing copied away, the CHECK still holds
             assert connection.execute(text("SELECT count(*) FROM events")).scalar() == 2
-            assert connection.exec_driver_sql("PRAGMA integrity_check").scalar() == "ok"
+            if engine.dialect.name == "sqlite":  # the CHECK text was edited in place
+                assert connection.exec_driver_sql("PRAGMA integrity_check").scalar() == "ok"
             with pytest.raises(IntegrityError):
                 connection.execute(text("UPDATE runs SET state = 'paused'"))
         downgrade(url, "0003")

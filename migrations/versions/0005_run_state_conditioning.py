@@ -50,7 +50,7 @@ def _replace_check(old: Sequence[str], new: Sequence[str]) -> None:
     if op.get_context().dialect.name == "sqlite":
         _sqlite_replace_check(old, new)
         return
-    op.drop_constraint(CONSTRAINT, "runs", type_="check")
+    op.drop_constraint(op.f(CONSTRAINT), "runs", type_="check")  # op.f: the name as stored
     op.create_check_constraint(op.f(CONSTRAINT), "runs", _check(new))
 
 
