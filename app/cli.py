@@ -220,6 +220,19 @@ def cmd_chamber_emulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_can_check(args: argparse.Namespace) -> int:
+    """Check a drive EDS (and a sensor DBC) for everything the CAN bench uses; 1 on problems."""
+    from drivers.can.file_check import check_files
+
+    problems = check_files(args.eds, args.dbc, args.mode.upper())
+    for problem in problems:
+        print(problem)
+    checked = f"{args.eds}" + (f" and {args.dbc}" if args.dbc else "")
+    print(f"{len(problems)} problem(s) in {checked} for {args.mode.upper()}" if problems
+          else f"ok: {checked} offer everything the bench uses in {args.mode.upper()}")
+    return 1 if problems else 0
+
+
 def build_parser(settings: Settings | None = None) -> argparse.ArgumentParser:
     """The parser; options default to ``settings`` (default: read from the environment, so
     ValueError naming a variable whose value is bad)."""
@@ -334,6 +347,16 @@ def build_parser(settings: Settings | None = None) -> argparse.ArgumentParser:
     q.add_argument("--time-constant", type=float, metavar="S",
                    help="first-order time constant of the air temperature (default 120 s)")
     q.set_defaults(handler=cmd_chamber_emulate)
+
+    p = commands.add_parser("can", help="the CAN bench's files (see docs/can.md)")
+    can = p.add_subparsers(dest="can_command", metavar="ACTION", required=True)
+    q = can.add_parser("check", help="check a drive EDS and a sensor DBC for every object, "
+                                     "frame and signal the bench uses; lists every problem")
+    q.add_argument("--eds", required=True, metavar="FILE", help="the drives' EDS")
+    q.add_argument("--dbc", metavar="FILE", help="the sensor node's DBC (default: not checked)")
+    q.add_argument("--mode", choices=("cst", "csv"), default="cst",
+                   help="the drive mode (default cst, what a run uses)")
+    q.set_defaults(handler=cmd_can_check)
 
     return parser
 

@@ -23,6 +23,7 @@ from core.bench_interface import Bench, Clock
 from core.profiles import TestProfile
 from drivers.can.bench import CanBench, can_metrics
 from drivers.can.config import CanBenchConfig, config_from_dict, loop_config
+from drivers.can.file_check import require_files
 from drivers.can.rehearsal import can_bench_for
 from drivers.profile_bench import PLANT_DISTURBANCES, emulated_bench_for
 
@@ -53,12 +54,14 @@ def _no_config(config: Mapping[str, Any]) -> None:
 
 
 def _torque_config(config: Mapping[str, Any]) -> CanBenchConfig:
-    """A CAN kind's config: the loop commands torque, so the drives run in CST."""
+    """A CAN kind's config: the loop commands torque, so the drives run in CST. Its EDS and DBC
+    are checked (drivers/can/file_check.py): a FileCheckError lists every problem."""
     parsed = config_from_dict(config)
     if parsed.mode != CanBench.MODE:
         raise ValueError(f"CanBenchConfig.mode: a run's loop commands torque, so must be "
                          f"{CanBench.MODE!r}, got {parsed.mode!r} (CanVelocityBench drives "
                          f"CSV outside runs)")
+    require_files(parsed.eds, parsed.dbc, parsed.mode, parsed.node_ids)
     return parsed
 
 

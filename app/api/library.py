@@ -33,6 +33,7 @@ from app.api.schemas import (
 )
 from app.storage import BenchRow, EventRow, Run, Soil, Vehicle
 from core.profiles import SoilSpec, VehicleSpec
+from drivers.can.file_check import FileCheckError
 from drivers.registry import BenchSpec
 
 router = APIRouter()
@@ -180,6 +181,9 @@ def _check_bench_config(kind: str, config: Any) -> None:
     """422 at body.config unless the worker could drive this kind with this config."""
     try:
         BenchSpec(kind, config)
+    except FileCheckError as exc:  # every problem of the EDS and DBC, each at its file's field
+        invalid_many([error_item(("body", "config", problem.file), str(problem))
+                      for problem in exc.problems])
     except ValueError as exc:
         invalid(("body", "config"), str(exc), config)
 

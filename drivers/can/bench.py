@@ -52,6 +52,7 @@ from core.validation import in_range
 from drivers.can import protocol as p
 from drivers.can.bringup import BringUp, CanBenchError
 from drivers.can.config import CanBenchConfig, expected_bus_load, load_dbc
+from drivers.can.file_check import require_files
 from drivers.can.watchdog import DriveView, ErrorFrames, Watchdog
 
 logger = logging.getLogger(__name__)
@@ -135,6 +136,7 @@ class CanDrives(BringUp, Watchdog):
         self.config = config
         self._clock = clock
         self._db = load_dbc(config.dbc)
+        require_files(config.eds, config.dbc, config.mode, config.node_ids)
         self.bus_load = expected_bus_load(config, self._db)
         self._period = config.period
         self._lock = threading.Lock()
