@@ -3,7 +3,8 @@
 ``CanBench.activate()`` runs it (construction touches no bus):
 
 1. NMT reset communication of each drive, waiting for its boot-up message;
-2. over SDO: device type (CiA 402), supported drive modes, rated torque 0x6076, max torque
+2. over SDO: device type (CiA 402) and identity (0x1000, 0x1018 vendor and product as in the
+   EDS), supported drive modes, rated torque 0x6076, max torque
    0x6072, communication cycle 0x1006 and interpolation period 0x60C2, modes of operation
    (CST or CSV, read back from 0x6061), the PDO mapping (RPDO1 and TPDO1 synchronous, the other
    PDOs disabled) and the heartbeat producer time 0x1017;
@@ -44,6 +45,11 @@ logger = logging.getLogger("drivers.can.bench")
 
 class CanBenchError(RuntimeError):
     """The bench could not be brought up: the text names the node, object and problem."""
+
+
+def _first(*values: Any) -> Any:
+    """The first value that is not None (an EDS's DeviceInfo before its 0x1018 default)."""
+    return next((value for value in values if value is not None), None)
 
 
 class _DropModeWarnings(logging.Filter):
@@ -130,6 +136,7 @@ class BringUp:
         if device_type & 0xFFFF != p.CIA402_DEVICE_TYPE:
             raise CanBenchError(f"{drive.label}: not a CiA 402 drive (0x1000 device type = "
                                 f"0x{device_type:08X})")
+        self._check_identity(drive, device_type)
         mode = self.config.mode
         supported = self._sdo_read(drive, p.SUPPORTED_MODES, None, "read 0x6502 supported "
                                    "drive modes")
@@ -152,6 +159,29 @@ class BringUp:
         self._check_fault(drive)
         with _quiet_mode_warnings():
             drive.node.setup_402_state_machine(read_pdos=False)
+
+    def _check_identity(self, drive: DriveView, device_type: int) -> None:
+        """The drive is the one its EDS describes (0x1000, 0x1018 vendor and product): another
+        drive's objects and units would be misread. Before any torque is applied."""
+        od = drive.node.object_dictionary
+        info = od.device_information
+        checks = (  # (what, sub-index of 0x1018 or None for 0x1000, the EDS's value)
+            ("0x1000 device type", None, od[p.DEVICE_TYPE].default),
+            ("0x1018:01 vendor-ID", 1, _first(info.vendor_number, od[p.IDENTITY][1].default)),
+            ("0x1018:02 product code", 2, _first(info.product_number,
+                                                  od[p.IDENTITY][2].default)),
+        )
+        wrong = []
+        for what, sub, eds_value in checks:
+            if not isinstance(eds_value, int):
+                continue  # the EDS does not say
+            value = device_type if sub is None else self._sdo_read(drive, p.IDENTITY, sub,
+                                                                   f"read {what}")
+            if value != eds_value:
+                wrong.append(f"{what} 0x{value:08X}, the EDS says 0x{eds_value:08X}")
+        if wrong:
+            raise CanBenchError(f"{drive.label}: not the drive the EDS {self.config.eds} "
+                                f"describes: {'; '.join(wrong)}")
 
     def _configure_torque(self, drive: DriveView) -> None:
         rated = self._sdo_read(drive, p.RATED_TORQUE, None, "read 0x6076 motor rated torque")

@@ -3,7 +3,9 @@
 Everything the CAN bench (drivers/can/bench.py) talks to, on any python-can interface (normally
 ``virtual``, so the whole CAN path runs in CI with no hardware):
 
-- two CiA 402 drives, each a ``canopen.LocalNode`` serving ``trackbench_drive.eds``: NMT (boot-up,
+- two CiA 402 drives, each a ``canopen.LocalNode`` serving the configured EDS (the shipped
+  ``trackbench_drive.eds`` by default: its objects, data types, mappability, supported modes
+  0x6502, rated torque 0x6076, identity and PDO defaults are the drive's): NMT (boot-up,
   start, reset), SDO (with the checks a real drive makes on PDO mapping writes), the 402 state
   machine driven by the controlword, RPDOs applied on SYNC, TPDOs sent on SYNC, heartbeat and
   EMCY. In CST the target torque goes to the plant; in CSV a PI velocity loop in the drive
@@ -11,7 +13,8 @@ Everything the CAN bench (drivers/can/bench.py) talks to, on any python-can inte
   not NMT OPERATIONAL) makes no torque; one whose SYNC stops for ``sync_timeout`` while enabled
   goes to FAULT (error code 0x8100), as a drive's own communication watchdog does (the default
   0.25 s is generous: in one Python process a long GIL hold stalls the SYNC sender too);
-- the sensor node broadcasting the DBC frames of ``trackbench_sensors.dbc`` from the plant's
+- the sensor node broadcasting the frames of the configured DBC (ids, layout, scaling; the
+  shipped ``trackbench_sensors.dbc`` by default) from the plant's
   sensor readings: the sprocket frames on every SYNC, the steering wheel every GenMsgCycleTime.
 
 All of it runs on one ``canopen.Network`` (one bus, one receive thread). The plant only moves on
@@ -21,7 +24,8 @@ Fault injection: ``silence`` (a node whose transmitter is dead: it still obeys w
 but sends nothing), ``inject_fault`` (a drive enters FAULT and sends EMCY), ``freeze_sensor``
 (a stale frame: the same bytes again, counter stuck), ``override_sensor`` (a chosen value, e.g.
 out of range or Valid = 0), ``bus_error`` (error frames, or a bus-off error frame). Construction
-options make SDO/PDO configuration fail: ``supported_modes`` and ``not_mappable``.
+options make a drive differ from its EDS (``rated_torque``, ``supported_modes``, ``identity``
+(vendor-ID, product code), ``device_type``) or make PDO configuration fail (``not_mappable``).
 
 Sign conventions: the plant takes load torque (positive brakes forward rotation); a drive's
 torque is positive forward (see the EDS header), so plant command = -drive torque.
@@ -35,7 +39,7 @@ import threading
 import time
 import uuid
 from collections import deque
-from collections.abc import Callable, Collection, Iterator
+from collections.abc import Callable, Collection, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
@@ -116,15 +120,17 @@ class EmulatedDrive:
         node_id: int,
         side: str,
         eds: Path,
-        rated_torque: float,
-        supported_modes: int,
+        values: Mapping[tuple[int, int], int],
         not_mappable: Collection[int],
         velocity_gains: tuple[float, float],
         lock: threading.RLock,
     ) -> None:
         od = canopen.import_od(str(eds), node_id)
-        od[p.RATED_TORQUE].default = round(rated_torque * 1000.0)  # mN·m
-        od[p.SUPPORTED_MODES].default = supported_modes
+        for (index, subindex), value in values.items():  # where the drive differs from its EDS
+            obj = od[index]
+            if not isinstance(obj, canopen.objectdictionary.ODVariable):
+                obj = obj[subindex]
+            obj.default = value
         for index in not_mappable:
             od[index].pdo_mappable = False
         self.node = canopen.LocalNode(node_id, od)
@@ -441,6 +447,24 @@ class EmulatedSensors:
         self._network.send_message(message.frame_id, data)
 
 
+def _drive_values(rated_torque: float | None, supported_modes: int | None,
+                  identity: tuple[int, int] | None, device_type: int | None
+                  ) -> dict[tuple[int, int], int]:
+    """The object values in which the emulated drives differ from their EDS (None: the EDS's)."""
+    values = {}
+    if rated_torque is not None:
+        if not (math.isfinite(rated_torque) and rated_torque > 0):
+            raise ValueError(f"rated_torque: must be a finite number > 0, got {rated_torque!r}")
+        values[(p.RATED_TORQUE, 0)] = round(rated_torque * 1000.0)  # mN·m
+    if supported_modes is not None:
+        values[(p.SUPPORTED_MODES, 0)] = supported_modes
+    if identity is not None:
+        values[(p.IDENTITY, 1)], values[(p.IDENTITY, 2)] = identity
+    if device_type is not None:
+        values[(p.DEVICE_TYPE, 0)] = device_type
+    return values
+
+
 def _raw_range(signal: cantools.database.can.Signal) -> tuple[float, float]:
     if signal.is_signed:
         low, high = -(1 << signal.length - 1), (1 << signal.length - 1) - 1
@@ -469,15 +493,16 @@ class EmulatedCanNodes:
         node_ids: tuple[int, int] = (1, 2),
         eds: str | Path = p.DEFAULT_EDS,
         dbc: str | Path = p.DEFAULT_DBC,
-        rated_torque: float = 15_000.0,
-        supported_modes: int = p.MODE_SUPPORT_BIT["CST"] | p.MODE_SUPPORT_BIT["CSV"],
+        rated_torque: float | None = None,
+        supported_modes: int | None = None,
+        identity: tuple[int, int] | None = None,
+        device_type: int | None = None,
         not_mappable: Collection[int] = (),
         velocity_gains: tuple[float, float] = (2_000.0, 20_000.0),
         sync_timeout: float | None = 0.25,
         on_sync: Callable[[int], None] | None = None,
     ) -> None:
-        if not (math.isfinite(rated_torque) and rated_torque > 0):
-            raise ValueError(f"rated_torque: must be a finite number > 0, got {rated_torque!r}")
+        values = _drive_values(rated_torque, supported_modes, identity, device_type)
         if sync_timeout is not None and not (math.isfinite(sync_timeout) and sync_timeout > 0):
             raise ValueError(f"sync_timeout: must be None or a number > 0, got {sync_timeout!r}")
         self.plant = plant
@@ -495,8 +520,8 @@ class EmulatedCanNodes:
         self.network.connect(interface=interface, channel=channel, bitrate=bitrate)
         try:
             self.drives = tuple(
-                EmulatedDrive(self.network, node_id, side, Path(eds), rated_torque,
-                              supported_modes, not_mappable, velocity_gains, self._lock)
+                EmulatedDrive(self.network, node_id, side, Path(eds), values, not_mappable,
+                              velocity_gains, self._lock)
                 for node_id, side in zip(node_ids, p.SIDES, strict=True)
             )
             self.sensors = EmulatedSensors(self.network, Path(dbc))
@@ -656,6 +681,8 @@ def emulated_can_bench(
     if not config.channel:
         config = replace(config, channel=f"trackbench-{uuid.uuid4().hex[:12]}")
     node_options.setdefault("node_ids", config.node_ids)
+    node_options.setdefault("eds", config.eds)  # the drives and the sensor node the user's files
+    node_options.setdefault("dbc", config.dbc)  # describe, as on the real bench
     nodes = EmulatedCanNodes(plant, channel=config.channel, bitrate=config.bitrate,
                              **node_options)
     try:

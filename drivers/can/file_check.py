@@ -29,7 +29,6 @@ UNSIGNED8, UNSIGNED16, UNSIGNED32 = 0x05, 0x06, 0x07
 TYPE_NAMES = {BOOLEAN: "BOOLEAN", INTEGER8: "INTEGER8", INTEGER16: "INTEGER16",
               INTEGER32: "INTEGER32", UNSIGNED8: "UNSIGNED8", UNSIGNED16: "UNSIGNED16",
               UNSIGNED32: "UNSIGNED32", 0x08: "REAL32", 0x09: "VISIBLE_STRING"}
-IDENTITY = 0x1018
 
 
 @dataclass(frozen=True)
@@ -114,9 +113,9 @@ def drive_needs(mode: str) -> list[Need]:
     return [
         Need(p.DEVICE_TYPE, None, "device type", UNSIGNED32, "r",
              "checked at bring-up: a CiA 402 drive, the EDS's device type"),
-        Need(IDENTITY, 1, "vendor-ID", UNSIGNED32, "r",
+        Need(p.IDENTITY, 1, "vendor-ID", UNSIGNED32, "r",
              "checked at bring-up against the EDS: the drive the EDS describes"),
-        Need(IDENTITY, 2, "product code", UNSIGNED32, "r",
+        Need(p.IDENTITY, 2, "product code", UNSIGNED32, "r",
              "checked at bring-up against the EDS: the drive the EDS describes"),
         Need(p.CYCLE_PERIOD, None, "communication cycle period", UNSIGNED32, "w",
              "the loop period, written at bring-up"),

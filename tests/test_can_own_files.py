@@ -1,0 +1,115 @@
+"""Rehearsal with the user's own EDS and DBC: the emulated nodes are built from the configured
+files, so what would fail on the real bench fails the same way; and a drive that is not the one
+its EDS describes is refused at bring-up, before any torque."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import cantools
+import pytest
+
+from core.loop import run_loop
+from core.pair import Pair
+from core.realtime_clock import RealTimeClock
+from drivers.can import CanBenchConfig, CanBenchError
+from drivers.can import protocol as p
+from drivers.can.emulated_nodes import emulated_can_bench
+from drivers.can.file_check import FileCheckError
+from drivers.can.rehearsal import can_bench_for
+from drivers.emulated import EmulatedBench
+from drivers.registry import BenchSpec
+from tests.can_files import dbc_text, eds_text, with_frame_id, with_value, write
+from tests.test_registry import PROFILE
+
+pytestmark = pytest.mark.integration
+
+CONFIG = CanBenchConfig(interface="virtual", channel="", loop_rate=500.0,
+                        heartbeat_timeout=0.5, feedback_timeout=0.2, bringup_timeout=1.0)
+
+
+def own_files(directory: Path) -> tuple[Path, Path]:
+    """A DBC with the steering frame at 0x121 and another speed scaling, an EDS with another
+    rated torque."""
+    dbc = with_frame_id(dbc_text(), 0x120, 0x121)
+    dbc = dbc.replace("SG_ Speed : 0|20@1- (0.001,0)", "SG_ Speed : 0|20@1- (0.002,0)")
+    eds = with_value(eds_text(), "6076", "DefaultValue", "20000000")  # 20 kN·m
+    return write(directory, "own.eds", eds), write(directory, "own.dbc", dbc)
+
+
+def test_a_run_rehearses_with_the_users_files(tmp_path: Path) -> None:
+    eds, dbc = own_files(tmp_path)
+    spec = BenchSpec("emulated-can", {"eds": str(eds), "dbc": str(dbc), "heartbeat_timeout": 0.5,
+                                      "feedback_timeout": 0.2})
+    clock = RealTimeClock(PROFILE.control.lower_period, realtime=False)
+    # the kind's rehearsal (drivers/registry.py opens it so), without the emulated drives' SYNC
+    # watchdog, which a loaded test machine can trip
+    with can_bench_for(PROFILE, clock, spec.settings(), sync_timeout=None) as (bench, _):
+        assert 0x121 in bench._frames and 0x120 not in bench._frames  # the user's DBC
+        assert [d.rated for d in bench._drives] == [20_000.0, 20_000.0]  # the user's EDS
+        with clock.run(reset_time=True):
+            result = run_loop(PROFILE, bench, clock)
+    assert result.status == "completed", result.events
+
+
+def test_the_nodes_send_what_the_dbc_says(tmp_path: Path) -> None:
+    eds, dbc = own_files(tmp_path)
+    config = replace(CONFIG, eds=eds, dbc=dbc)
+    clock = RealTimeClock(config.period, realtime=False)
+    with emulated_can_bench(EmulatedBench(clock), clock, config,
+                            sync_timeout=None) as (bench, nodes):
+        for _ in range(20):
+            bench.write(Pair(2_000.0, -2_000.0))
+            time.sleep(config.period)
+        time.sleep(0.05)  # no more SYNC: the last frames have arrived
+        sample = bench.read()
+        frame = nodes.sensors._last[p.SPROCKET_FRAMES["left"]]
+    assert sample.faults == ()
+    assert nodes.sensors.db.get_message_by_name(p.STEERING_FRAME).frame_id == 0x121
+    # the sensor node encodes with the user's scaling (0.002 rad/s a bit), the bench decodes so
+    own = cantools.database.load_file(str(dbc)).decode_message("SprocketLeft", frame)
+    shipped = cantools.database.load_file(str(p.DEFAULT_DBC)).decode_message(0x110, frame)
+    assert sample.sprocket_torque.left == pytest.approx(own["Torque"])
+    assert sample.sprocket_speed.left == pytest.approx(own["Speed"])
+    assert abs(own["Speed"]) > 0.1 and shipped["Speed"] == pytest.approx(0.5 * own["Speed"])
+
+
+def test_an_eds_without_cst_is_refused_as_on_the_real_bench(tmp_path: Path) -> None:
+    no_cst = write(tmp_path, "csv_only.eds", with_value(eds_text(), "6502", "DefaultValue",
+                                                        "0x00000100"))
+    for kind in ("emulated-can", "can"):  # the rehearsal refuses it as the real bench does
+        with pytest.raises(FileCheckError, match="lacks cyclic synchronous torque"):
+            BenchSpec(kind, {"eds": str(no_cst)})
+    # the emulated drive itself reports what its EDS says, as the real drive would
+    clock = RealTimeClock(CONFIG.period, realtime=False)
+    with pytest.raises(CanBenchError) as info, emulated_can_bench(
+            EmulatedBench(clock), clock, CONFIG, eds=no_cst):
+        pass
+    assert str(info.value) == ("drive left (node 1): does not support cyclic synchronous "
+                               "torque (CST): 0x6502 supported drive modes = 0x00000100")
+
+
+@pytest.mark.parametrize(("options", "message"), [
+    ({"identity": (0x0000ABCD, 0x402)},
+     "0x1018:01 vendor-ID 0x0000ABCD, the EDS says 0x00000000"),
+    ({"identity": (0, 0x999)}, "0x1018:02 product code 0x00000999, the EDS says 0x00000402"),
+    ({"device_type": 0x00040192}, "0x1000 device type 0x00040192, the EDS says 0x00020192"),
+])
+def test_a_drive_that_is_not_the_one_of_the_eds_fails_before_torque(
+        options: dict, message: str) -> None:
+    clock = RealTimeClock(CONFIG.period, realtime=False)
+    nodes_seen = []
+    with pytest.raises(CanBenchError) as info:
+        with emulated_can_bench(EmulatedBench(clock), clock, CONFIG, activate=False,
+                                **options) as (bench, nodes):
+            nodes_seen.append(nodes)
+            bench.activate()
+    text = str(info.value)
+    assert text.startswith("drive left (node 1): not the drive the EDS ")
+    assert text.endswith(message)
+    nodes = nodes_seen[0]
+    assert nodes.sync_count == 0  # no SYNC, so no set-point was ever applied
+    assert [d.state for d in nodes.drives] == ["SWITCH ON DISABLED"] * 2
+    assert all(d.torque == 0.0 for d in nodes.drives)
