@@ -8,7 +8,14 @@ from pathlib import Path
 import pytest
 
 from drivers.can import protocol as p
-from drivers.can.file_check import FileCheckError, check_dbc, check_eds, check_files, drive_needs
+from drivers.can.file_check import (
+    SENSOR_FRAMES,
+    FileCheckError,
+    check_dbc,
+    check_eds,
+    check_files,
+    drive_needs,
+)
 from drivers.registry import BenchSpec
 from tests.can_files import dbc_text, eds_text, with_frame_id, with_value, without_object, write
 from tests.test_api import Api, api  # noqa: F401 - the API fixture
@@ -145,3 +152,11 @@ def test_the_api_refuses_with_every_problem(api: Api, tmp_path: Path) -> None:  
     api.refused("PATCH", "/api/benches/vendor", 422, "0x603F error code: missing",
                 loc=("body", "config", "eds"), json={"config": {"eds": str(eds)}})
     api.ok("DELETE", "/api/benches/vendor")
+
+
+def test_the_docs_list_every_object_the_bench_needs() -> None:
+    docs = (Path(__file__).parents[1] / "docs" / "can.md").read_text()
+    for index in TOP_LEVEL:
+        assert f"0x{index:04X}" in docs, f"0x{index:04X}"
+    for frame, (_, signals) in SENSOR_FRAMES.items():
+        assert f"`{frame}`" in docs and all(f"`{signal}`" in docs for signal in signals)
