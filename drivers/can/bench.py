@@ -42,8 +42,8 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass
+from pathlib import Path
 
-import canopen
 import numpy as np
 
 from core.bench_interface import BenchSample, Clock
@@ -51,6 +51,7 @@ from core.pair import Pair
 from core.validation import in_range
 from drivers.can import protocol as p
 from drivers.can.bringup import BringUp, CanBenchError
+from drivers.can.bus_log import BusLog, LoggedNetwork
 from drivers.can.config import CanBenchConfig, expected_bus_load, load_dbc
 from drivers.can.file_check import require_files
 from drivers.can.watchdog import DriveView, ErrorFrames, Watchdog
@@ -166,7 +167,8 @@ class CanDrives(BringUp, Watchdog):
         self._drives = tuple(DriveView(side, node_id, config.eds)
                              for side, node_id in zip(p.SIDES, config.node_ids, strict=True))
         self._frames = self._frame_watches()
-        self._network = canopen.Network()  # not connected until activate()
+        self._network = LoggedNetwork()  # not connected until activate()
+        self.bus_log: BusLog | None = None
         self._network.NOTIFIER_CYCLE = 0.1  # s: lets close() return quickly
         self._network.listeners.append(ErrorFrames(self._on_error_frame))
 
@@ -197,10 +199,22 @@ class CanDrives(BringUp, Watchdog):
         self._activated = False
         self._deactivated = True
 
+    def record_bus(self, path: str | Path) -> BusLog:
+        """Record the bus traffic (every frame sent and received, from the bring-up on) to
+        ``path``, .blf or .asc (drivers/can/bus_log.py); before activate(). The file is
+        complete once the bench is closed."""
+        if self._activated or self._deactivated:
+            raise RuntimeError("CanBench.record_bus: call it before activate()")
+        self.bus_log = BusLog(path)
+        self._network.record(self.bus_log)
+        return self.bus_log
+
     def close(self) -> None:
-        """Deactivate and leave the bus; idempotent."""
+        """Deactivate and leave the bus (and close the bus log); idempotent."""
         self.deactivate()
         self._disconnect()
+        if self.bus_log is not None:
+            self.bus_log.stop()
 
     def __enter__(self) -> CanDrives:
         self.activate()

@@ -1,0 +1,71 @@
+"""A CAN bench's bus traffic recorded with python-can's loggers (BLF or ASC, by the file's suffix:
+the formats CANalyzer, SavvyCAN and asammdf read), decodable with cantools and the bench's DBC.
+
+Every frame the bench receives (the drives' TPDOs, heartbeats, EMCYs and SDO answers, the sensor
+frames, error frames) comes through canopen's notifier to ``BusLog`` as a listener; the frames it
+sends itself (SYNC, RPDOs, SDO requests, NMT) the bus does not hand back, so ``LoggedNetwork``
+logs each as it sends it (``is_rx=False``). Both threads write under one lock.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+
+import can
+import canopen
+
+LOG_SUFFIXES = (".blf", ".asc")
+
+
+class BusLog(can.Listener):
+    """Writes every frame it is given to ``path`` (.blf or .asc)."""
+
+    def __init__(self, path: str | Path) -> None:
+        if Path(path).suffix.lower() not in LOG_SUFFIXES:
+            raise ValueError(f"CAN log {path}: must end in {' or '.join(LOG_SUFFIXES)}")
+        self.path = Path(path)
+        self._writer = can.Logger(str(path))
+        self._lock = threading.Lock()
+        self._stopped = False
+        self.frames = 0
+
+    def on_message_received(self, msg: can.Message) -> None:
+        with self._lock:
+            if not self._stopped:
+                self._writer.on_message_received(msg)
+                self.frames += 1
+
+    def sent(self, can_id: int, data: bytes, remote: bool = False) -> None:
+        """A frame the bench sent."""
+        self.on_message_received(can.Message(
+            timestamp=time.time(), arbitration_id=can_id, data=data, is_remote_frame=remote,
+            is_extended_id=can_id > 0x7FF, is_rx=False))
+
+    def stop(self) -> None:
+        """Flush and close the file; idempotent."""
+        with self._lock:
+            if not self._stopped:
+                self._stopped = True
+                self._writer.stop()
+
+
+class LoggedNetwork(canopen.Network):
+    """A canopen network that hands each frame it sends to ``bus_log`` (when set)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.bus_log: BusLog | None = None
+
+    def record(self, log: BusLog) -> None:
+        """Log every frame from now on (call before connect: the notifier takes the listeners
+        then)."""
+        self.bus_log = log
+        self.listeners.append(log)
+
+    def send_message(self, can_id: int, data: bytes, remote: bool = False) -> None:
+        super().send_message(can_id, data, remote)
+        log = self.bus_log
+        if log is not None:
+            log.sent(can_id, bytes(data), remote)

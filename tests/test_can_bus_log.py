@@ -1,0 +1,67 @@
+"""A CAN run's bus traffic recorded (drivers/can/bus_log.py) and decoded back with cantools."""
+
+from __future__ import annotations
+
+from collections import Counter
+from pathlib import Path
+
+import can
+import cantools
+import pytest
+
+from core.loop import run_loop
+from core.realtime_clock import RealTimeClock
+from drivers.can import CanBenchConfig
+from drivers.can import protocol as p
+from drivers.can.bus_log import BusLog
+from drivers.can.rehearsal import can_bench_for
+from tests.test_registry import PROFILE
+
+pytestmark = pytest.mark.integration
+
+CONFIG = CanBenchConfig(interface="virtual", channel="", heartbeat_timeout=0.5,
+                        feedback_timeout=0.2)
+
+
+def decoded(path: Path, db: cantools.database.can.Database, frame: str) -> list[dict]:
+    frame_id = db.get_message_by_name(frame).frame_id
+    return [db.decode_message(frame_id, m.data, decode_choices=False)
+            for m in can.LogReader(str(path))
+            if m.arbitration_id == frame_id and not m.is_error_frame]
+
+
+@pytest.mark.parametrize("suffix", [".blf", ".asc"])
+def test_a_run_is_recorded_and_decodes_with_the_dbc(tmp_path: Path, suffix: str) -> None:
+    path = tmp_path / f"run{suffix}"
+    clock = RealTimeClock(PROFILE.control.lower_period, realtime=False)
+    with can_bench_for(PROFILE, clock, CONFIG, activate=False, sync_timeout=None) as (bench, _):
+        log = bench.record_bus(path)
+        bench.activate()
+        with clock.run(reset_time=True):
+            result = run_loop(PROFILE, bench, clock)
+        last = bench.read()
+        syncs = bench.syncs_sent
+    assert result.status == "completed"
+    frames = list(can.LogReader(str(path)))
+    assert len(frames) == log.frames
+    sent = Counter(m.arbitration_id for m in frames if not m.is_rx)
+    received = Counter(m.arbitration_id for m in frames if m.is_rx)
+    # what the bench sent: a SYNC and both RPDO1s every cycle, SDO requests, NMT
+    assert sent[p.SYNC_COB_ID] == syncs
+    assert sent[0x201] == sent[0x202] == syncs
+    assert sent[0x601] > 10 and sent[0x000] >= 2
+    # what came back: TPDO1s, SDO answers, heartbeats and the sensor frames
+    assert received[0x181] > 0 and received[0x581] == sent[0x601] and received[0x701] > 0
+    db = cantools.database.load_file(str(p.DEFAULT_DBC))
+    left = decoded(path, db, "SprocketLeft")
+    assert abs(len(left) - syncs) <= 2  # one a SYNC (the last may be after the bench left)
+    counters = [frame["Counter"] for frame in left]
+    assert all((b - a) % 256 == 1 for a, b in zip(counters, counters[1:], strict=False))
+    # the last speed the loop read is in the log: the log is what the bench saw
+    assert any(frame["Speed"] == pytest.approx(last.sprocket_speed.left) for frame in left[-3:])
+    assert all(frame["Valid"] == 1 for frame in left)
+
+
+def test_only_blf_or_asc(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match=r"CAN log .*x.csv: must end in .blf or .asc"):
+        BusLog(tmp_path / "x.csv")
