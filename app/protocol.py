@@ -8,8 +8,9 @@ arrived is a message of the expected direction with fields of the declared types
 another version gets a clear log line, not a crash of the thread that reads it.
 
 Worker → server: ``Hello`` (first), then ``Heartbeat`` after a second with nothing else to
-send, and per run ``Started``, ``Frames`` (every ``frame_interval`` s of loop time), ``RunEvent``
-and ``Done``. Server → worker: ``Welcome`` or ``Reject`` (the answer to the hello), then
+send, and per run ``Started``, ``Frames`` (every ``frame_interval`` s of loop time), ``RunEvent``,
+on a CAN bench ``CanLog`` (the bus log, in pieces, once the run ended) and ``Done``. Server →
+worker: ``Welcome`` or ``Reject`` (the answer to the hello), then
 ``Start``, ``Abort``, ``EStop`` and ``Shutdown``.
 """
 
@@ -81,6 +82,16 @@ class Done:
     metrics: dict | None = None
 
 
+@dataclass(frozen=True)
+class CanLog:
+    """A piece (``seq`` 0, 1, ...) of a CAN run's bus log, a BLF file (drivers/can/bus_log.py),
+    sent after the run ends and before its ``Done``."""
+
+    run_id: int
+    seq: int
+    data: bytes
+
+
 # -- server → worker ----------------------------------------------------------------------------
 
 
@@ -136,7 +147,7 @@ class Shutdown:
     """Stop the running run and exit."""
 
 
-WorkerMessage = Hello | Heartbeat | Started | Frames | RunEvent | Done
+WorkerMessage = Hello | Heartbeat | Started | Frames | RunEvent | CanLog | Done
 ServerMessage = Welcome | Reject | Start | Abort | EStop | Shutdown
 WORKER_MESSAGES: tuple[type, ...] = typing.get_args(WorkerMessage)
 SERVER_MESSAGES: tuple[type, ...] = typing.get_args(ServerMessage)

@@ -19,12 +19,14 @@ an event says so). The kind and config come from the server — the ``Welcome``'
 that sends neither, from the worker's command line (``--kind``, ``--config``); the default is
 ``emulated``.
 
-The messages are app/protocol.py's (Hello, Started, Frames, RunEvent, Done, Heartbeat one way;
-Welcome, Reject, Start, Abort, EStop, Shutdown the other). ``Done.metrics`` holds a real-time
-run's lateness (RealTimeClock's ``as_metrics()``) and on a CAN bench the ``can_*`` counters of
-drivers/can/bench.can_metrics. ``run_test`` itself reports through an in-process callback of
-tuples without the run id (``("started", t0)``, ``("frames", rows)``, ``("event", time, kind,
-message)``), which ``_Worker.send_for`` turns into those messages.
+The messages are app/protocol.py's (Hello, Started, Frames, RunEvent, CanLog, Done, Heartbeat
+one way; Welcome, Reject, Start, Abort, EStop, Shutdown the other). A CAN run's bus log is
+written to a temporary file during the run (drivers/can/bus_log.py) and sent in ``CanLog``
+pieces after it, before its ``Done``; the server stores it with the run. ``Done.metrics``
+holds a real-time run's lateness (RealTimeClock's ``as_metrics()``) and on a CAN bench the
+``can_*`` counters of drivers/can/bench.can_metrics. ``run_test`` itself reports through an
+in-process callback of tuples without the run id (``("started", t0)``, ``("frames", rows)``,
+``("event", time, kind, message)``), which ``_Worker.send_for`` turns into those messages.
 
 Two threads keep the loop away from the network: a reader sets what the loop's
 ``stop_request`` returns (polled every upper step, 10 ms), a sender pickles and sends what the
@@ -39,6 +41,7 @@ import logging
 import os
 import queue
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -50,6 +53,7 @@ from typing import Any
 from app import protocol
 from app.protocol import (
     Abort,
+    CanLog,
     Done,
     EStop,
     Frames,
@@ -67,6 +71,7 @@ from core.bench_interface import VirtualClock
 from core.loop import TRACE_COLUMNS, LoopEvent, run_loop
 from core.profiles import TestProfile, preset, profile_from_dict
 from core.realtime_clock import RealTimeClock
+from drivers.can.bench import CanDrives
 from drivers.profile_bench import emulated_bench_for
 from drivers.registry import BenchSpec, kind_names
 
@@ -76,6 +81,7 @@ FRAME_INTERVAL = 0.05  # s of loop time per frames message
 HEARTBEAT_INTERVAL = 1.0  # s without anything to send before a heartbeat
 CONNECT_TIMEOUT = 30.0  # s to keep retrying a refused connection (the server starting up)
 HELLO_TIMEOUT = 10.0  # s to wait for the server's answer to the hello
+CAN_LOG_PIECE = 1 << 20  # bytes of the bus log per CanLog message
 BENCH_KINDS = kind_names()  # drivers/registry.py: BenchSpec, how each kind is opened
 
 
@@ -195,13 +201,25 @@ class _Worker:
             self._fail(run_id, f"invalid bench configuration: {exc}")
             return
         frame_interval = FRAME_INTERVAL if start.frame_interval is None else start.frame_interval
-        status, lateness = run_test(
-            profile, start.realtime, self.send_for(run_id), self.stop_request(seq, run_id),
-            frame_interval=frame_interval, bench=bench,
-        )
+        # a CAN bench's bus log: written here during the run, sent to the server after it
+        with tempfile.TemporaryDirectory(prefix="trackbench-canlog-") as directory:
+            can_log = Path(directory) / f"run-{run_id}.blf"
+            status, lateness = run_test(
+                profile, start.realtime, self.send_for(run_id), self.stop_request(seq, run_id),
+                frame_interval=frame_interval, bench=bench, can_log=can_log,
+            )
+            self.send_can_log(run_id, can_log)
         self.send(Done(run_id, status, lateness))
         with self._lock:
             self._aborts.pop(run_id, None)
+
+    def send_can_log(self, run_id: int, path: Path) -> None:
+        """The run's bus log (if its bench wrote one) in CanLog pieces."""
+        if not path.exists():
+            return
+        with path.open("rb") as file:
+            for seq, piece in enumerate(iter(lambda: file.read(CAN_LOG_PIECE), b"")):
+                self.send(CanLog(run_id, seq, piece))
 
     def _fail(self, run_id: int, message: str) -> None:
         self.send(RunEvent(run_id, 0.0, "fault", message))
@@ -229,9 +247,11 @@ def run_test(
     *,
     frame_interval: float = FRAME_INTERVAL,
     bench: BenchSpec | None = None,
+    can_log: Path | None = None,
 ) -> tuple[str, dict[str, Any] | None]:
     """Run ``profile`` on a fresh ``bench`` (default: emulated); return (status, metrics or
-    None): a real-time run's lateness, and on a CAN bench its ``can_*`` counters.
+    None): a real-time run's lateness, and on a CAN bench its ``can_*`` counters. A CAN bench
+    records its bus traffic to ``can_log`` (.blf or .asc; complete when this returns).
 
     ``send`` gets ``("started", t0)``, ``("frames", rows)`` and ``("event", time, kind,
     message)`` tuples as they happen (the run id is the caller's to add).
@@ -256,6 +276,8 @@ def run_test(
     with ExitStack() as stack:
         try:  # configure, then activate (a CAN bench's bring-up): not counted as lateness
             device = stack.enter_context(spec.open(profile, clock))
+            if can_log is not None and isinstance(device, CanDrives):
+                device.record_bus(can_log)
             device.activate()
         except Exception as exc:
             logger.exception("could not set up the %s bench", spec.kind)

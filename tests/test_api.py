@@ -192,6 +192,7 @@ ROUTES: dict[tuple[str, str], str | None] = {
     ("GET", "/api/runs/{run_id}/metrics"): "viewer",
     ("GET", "/api/runs/{run_id}/trace"): "viewer",
     ("GET", "/api/runs/{run_id}/export"): "viewer",
+    ("GET", "/api/runs/{run_id}/canlog"): "viewer",
     ("GET", "/api/runs/{run_id}/report"): "viewer",
     ("POST", "/api/runs/{run_id}/notes"): "operator",
     ("GET", "/api/campaigns/{campaign_id}/report"): "viewer",

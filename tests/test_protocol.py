@@ -13,6 +13,7 @@ from app.protocol import (
     SERVER_MESSAGES,
     WORKER_MESSAGES,
     Abort,
+    CanLog,
     Done,
     EStop,
     Frames,
@@ -35,6 +36,7 @@ WORKER_SAMPLES = [
     Started(7, None),
     Frames(7, [(t, *[1.5] * (len(TRACE_COLUMNS) - 1)) for t in (0.0, 0.001)]),
     RunEvent(7, 0.25, "limit_trip", "speed_l above 30 rad/s"),
+    CanLog(7, 0, b"LOGG\x00\x01"),
     Done(7, "completed", {"lateness_p99": 1e-4, "can_bus_load": 0.35}),
     Done(7, "failed"),
 ]
@@ -67,7 +69,8 @@ def test_each_message_round_trips_over_a_connection(message: object) -> None:
 
 def test_a_message_of_the_other_direction_is_refused() -> None:
     with pytest.raises(ProtocolError, match=r"unexpected message Start\(.*expected one of "
-                                            r"Hello, Heartbeat, Started, Frames, RunEvent, Done"):
+                                            r"Hello, Heartbeat, Started, Frames, RunEvent, CanLog, "
+                                            r"Done"):
         protocol.decode(protocol.encode(Start(1, {}, False)), WORKER_MESSAGES)
     with pytest.raises(ProtocolError, match="unexpected message Done"):
         protocol.decode(protocol.encode(Done(1, "completed")), SERVER_MESSAGES)

@@ -19,6 +19,8 @@ from multiprocessing import AuthenticationError
 from multiprocessing.connection import Client
 from pathlib import Path
 
+import can
+import cantools
 import numpy as np
 import pytest
 from sqlalchemy import Engine, select
@@ -28,6 +30,7 @@ from app.protocol import Heartbeat, Hello, Reject, Started, Welcome
 from app.scheduler import TRACE_CHANNELS, BenchBusy, Scheduler
 from app.storage import (
     BenchRow,
+    CanLogChunk,
     EventKind,
     EventRow,
     Run,
@@ -45,6 +48,7 @@ from app.storage.engine import REPO_ROOT
 from app.worker import main as worker_main
 from core.loop import TRACE_COLUMNS
 from core.profiles import TestProfile, preset
+from drivers.can.protocol import DEFAULT_DBC
 from tests.helpers import eventually
 
 pytestmark = pytest.mark.integration
@@ -452,7 +456,7 @@ def test_a_malformed_hello_is_rejected_and_a_bad_message_does_not_end_the_reader
 
 
 def test_an_emulated_can_bench_runs_its_test_over_the_virtual_can_bus(
-    ready: Scheduler, engine: Engine
+    ready: Scheduler, engine: Engine, tmp_path: Path
 ) -> None:
     with session_scope(make_sessionmaker(engine)) as session:
         session.add(BenchRow(name="can-demo", kind="emulated-can", config={"bitrate": 1_000_000}))
@@ -473,3 +477,15 @@ def test_an_emulated_can_bench_runs_its_test_over_the_virtual_can_bus(
     trace = read_full_trace(engine, run_id, ["speed_l"])
     assert trace.time.size == 750  # 1.5 s at 500 Hz
     assert np.abs(trace.channels["speed_l"] - 5.0 / 0.286).max() < 0.5
+    # its bus log came with it: the same speeds, decoded with the bench's DBC
+    with session_scope(make_sessionmaker(engine)) as session:
+        pieces = session.scalars(select(CanLogChunk.data).where(CanLogChunk.run_id == run_id)
+                                 .order_by(CanLogChunk.seq)).all()
+    log = tmp_path / "run.blf"
+    log.write_bytes(b"".join(pieces))
+    db = cantools.database.load_file(str(DEFAULT_DBC))
+    speeds = np.array([db.decode_message(0x110, m.data)["Speed"]
+                       for m in can.LogReader(str(log)) if m.arbitration_id == 0x110])
+    assert speeds.size >= 750  # one a SYNC: the run's and the bring-up's
+    logged = set(np.round(speeds, 3))
+    assert np.mean([round(float(v), 3) in logged for v in trace.channels["speed_l"]]) > 0.99

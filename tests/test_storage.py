@@ -61,7 +61,7 @@ pytestmark = pytest.mark.integration
 TABLES = {
     "vehicles", "soils", "benches", "users", "api_tokens", "profiles", "profile_versions",
     "campaigns", "runs", "events", "traces", "trace_chunks", "trace_chunk_channels",
-    "trace_summaries",
+    "trace_summaries", "can_log_chunks",
 }  # fmt: skip
 
 

@@ -15,7 +15,17 @@ from fastapi import APIRouter, Request
 from sqlalchemy import select
 
 from app import __version__
-from app.api import auth, campaigns, library, live_ws, profiles, reports, runs, traces
+from app.api import (
+    auth,
+    campaigns,
+    can_logs,
+    library,
+    live_ws,
+    profiles,
+    reports,
+    runs,
+    traces,
+)
 from app.api.schemas import HealthOut
 from app.storage import BenchRow
 
@@ -45,6 +55,7 @@ def build_router() -> APIRouter:
     router = APIRouter(prefix=API_PREFIX)
     router.add_api_route("/health", health, methods=["GET"], response_model=HealthOut,
                          tags=["health"], summary="Server health (no token needed)")
-    for module in (auth, profiles, library, runs, campaigns, traces, reports, live_ws):
+    for module in (auth, profiles, library, runs, campaigns, traces, can_logs, reports,
+                   live_ws):
         router.include_router(module.router)
     return router

@@ -19,6 +19,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.live import LiveHub
 from app.scheduler.slot import ActiveRun
 from app.storage import (
+    CanLogChunk,
     EventKind,
     EventRow,
     Run,
@@ -112,6 +113,11 @@ class Recorder:
                               data={"loop_kind": kind}))
         if kind not in QUIET_KINDS:
             active.end_message = message
+
+    def store_can_log(self, active: ActiveRun, seq: int, data: bytes) -> None:
+        """A piece of the run's CAN bus log (GET /api/runs/{id}/canlog joins them)."""
+        with session_scope(self.sessions) as session:
+            session.add(CanLogChunk(run_id=active.run_id, seq=seq, data=data))
 
     def finish(self, active: ActiveRun, status: str, lateness: dict | None, why: str,
                complete: bool) -> tuple[str, dict]:

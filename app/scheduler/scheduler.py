@@ -24,6 +24,7 @@ from app import run_record
 from app.live import LiveHub
 from app.protocol import (
     Abort,
+    CanLog,
     Done,
     EStop,
     Frames,
@@ -479,7 +480,7 @@ class Scheduler:
             publish_event(self.hub, message.run_id, message.time, message.kind,
                           message.message)
             slot.inbox.put(FromWorker(link, message))
-        elif isinstance(message, Done):
+        elif isinstance(message, CanLog | Done):
             slot.inbox.put(FromWorker(link, message))
         else:
             logger.warning("bench %s: unexpected %s from its worker", link.bench,
@@ -519,6 +520,8 @@ class Scheduler:
             self.recorder.store_frames(active, item.table)
         elif isinstance(message, RunEvent):
             self.recorder.store_event(active, message.time, message.kind, message.message)
+        elif isinstance(message, CanLog):
+            self.recorder.store_can_log(active, message.seq, message.data)
         elif isinstance(message, Done):
             self._finish(slot, message.status, message.metrics, "", complete=True)
 

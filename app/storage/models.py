@@ -374,6 +374,19 @@ class TraceChunk(Base):
     time: Mapped[bytes] = mapped_column(LargeBinary)
 
 
+class CanLogChunk(Base):
+    """A piece of a CAN run's bus log (BLF, python-can's BLFWriter), in the order the worker
+    sent it: the file is the pieces joined by ``seq``. Deleted with its run."""
+
+    __tablename__ = "can_log_chunks"
+
+    run_id: Mapped[int] = mapped_column(
+        ForeignKey("runs.id", ondelete="CASCADE"), primary_key=True
+    )
+    seq: Mapped[int] = mapped_column(primary_key=True, autoincrement=False)
+    data: Mapped[bytes] = mapped_column(LargeBinary)
+
+
 class TraceChunkChannel(Base):
     """One channel of one chunk: ``n`` values as the trace's dtype, little-endian bytes."""
 

@@ -9,6 +9,8 @@ logs each as it sends it (``is_rx=False``). Both threads write under one lock.
 
 from __future__ import annotations
 
+import copy
+import logging
 import threading
 import time
 from pathlib import Path
@@ -17,6 +19,7 @@ import can
 import canopen
 
 LOG_SUFFIXES = (".blf", ".asc")
+logger = logging.getLogger(__name__)
 
 
 class BusLog(can.Listener):
@@ -30,12 +33,26 @@ class BusLog(can.Listener):
         self._lock = threading.Lock()
         self._stopped = False
         self.frames = 0
+        self.error: str | None = None  # why recording stopped early
 
     def on_message_received(self, msg: can.Message) -> None:
+        if msg.channel is not None:
+            # BLF takes a channel name's trailing digits for its 16-bit channel number (a
+            # virtual channel "trackbench-...123456" would not fit): one bus, one channel
+            msg = copy.copy(msg)
+            msg.channel = None
         with self._lock:
-            if not self._stopped:
+            if self._stopped:
+                return
+            try:
                 self._writer.on_message_received(msg)
-                self.frames += 1
+            except Exception as exc:  # noqa: BLE001 - a log that fails must not stop a run
+                self.error = f"{type(exc).__name__}: {exc}"
+                logger.error("CAN log %s: recording stopped (%s)", self.path, self.error)
+                self._stopped = True
+                self._writer.stop()
+                return
+            self.frames += 1
 
     def sent(self, can_id: int, data: bytes, remote: bool = False) -> None:
         """A frame the bench sent."""
