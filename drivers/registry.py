@@ -54,13 +54,14 @@ def _no_config(config: Mapping[str, Any]) -> None:
 
 
 def _torque_config(config: Mapping[str, Any]) -> CanBenchConfig:
-    """A CAN kind's config: the loop commands torque, so the drives run in CST. Its EDS and DBC
+    """A CAN kind's config: the loop commands torque, so the drives run in CST (or PT, profile
+    torque, on drives without CST). Its EDS and DBC
     are checked (drivers/can/file_check.py): a FileCheckError lists every problem."""
     parsed = config_from_dict(config)
-    if parsed.mode != CanBench.MODE:
+    if parsed.mode not in CanBench.MODES:
         raise ValueError(f"CanBenchConfig.mode: a run's loop commands torque, so must be "
-                         f"{CanBench.MODE!r}, got {parsed.mode!r} (CanVelocityBench drives "
-                         f"CSV outside runs)")
+                         f"{' or '.join(map(repr, CanBench.MODES))}, got {parsed.mode!r} "
+                         f"(CanVelocityBench drives CSV outside runs)")
     require_files(parsed.eds, parsed.dbc, parsed.mode, parsed.node_ids)
     return parsed
 

@@ -113,3 +113,22 @@ def test_a_drive_that_is_not_the_one_of_the_eds_fails_before_torque(
     assert nodes.sync_count == 0  # no SYNC, so no set-point was ever applied
     assert [d.state for d in nodes.drives] == ["SWITCH ON DISABLED"] * 2
     assert all(d.torque == 0.0 for d in nodes.drives)
+
+
+def test_a_profile_torque_drive_runs_end_to_end(tmp_path: Path) -> None:
+    """A drive without CST (0x6502 offers profile torque only) runs in PT: the same target
+    torque in the same synchronous RPDO1."""
+    eds = write(tmp_path, "pt_only.eds", with_value(eds_text(), "6502", "DefaultValue",
+                                                    "0x00000008"))
+    with pytest.raises(FileCheckError, match=r"lacks cyclic synchronous torque .*offered: PT"):
+        BenchSpec("emulated-can", {"eds": str(eds)})
+    spec = BenchSpec("emulated-can", {"eds": str(eds), "mode": "PT", "heartbeat_timeout": 0.5,
+                                      "feedback_timeout": 0.2})
+    clock = RealTimeClock(PROFILE.control.lower_period, realtime=False)
+    with can_bench_for(PROFILE, clock, spec.settings(), sync_timeout=None) as (bench, nodes):
+        assert [d.value(p.MODES_OF_OPERATION) for d in nodes.drives] == [4, 4]
+        with clock.run(reset_time=True):
+            result = run_loop(PROFILE, bench, clock)
+        torques = [abs(left) + abs(right) for _, _, left, right in nodes.history]
+    assert result.status == "completed", result.events
+    assert max(torques) > 100.0  # the drives made the loop's torque

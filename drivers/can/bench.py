@@ -128,9 +128,10 @@ class CanDrives(BringUp, Watchdog):
     torque, CanVelocityBench by speed."""
 
     MODE = ""
+    MODES: tuple[str, ...] = ()  # the modes it runs in: MODE, and its fallback
 
     def __init__(self, config: CanBenchConfig, clock: Clock) -> None:
-        if config.mode != self.MODE:
+        if config.mode not in self.MODES:
             other = "CanVelocityBench" if config.mode == "CSV" else "CanBench"
             raise ValueError(f"CanBenchConfig.mode: {type(self).__name__} runs in {self.MODE}, "
                              f"got {config.mode!r} (use {other})")
@@ -348,7 +349,7 @@ class CanDrives(BringUp, Watchdog):
             var.raw = value
 
     def _send_ramp(self, fraction: float) -> None:
-        if self.config.mode == "CST":
+        if self.config.mode in p.TORQUE_MODES:
             self._send_cycle(p.CW_ENABLE_OPERATION, [round(t * fraction) for t in self._targets])
         else:
             limit = min(d.max_raw for d in self._drives)
@@ -405,9 +406,11 @@ class CanDrives(BringUp, Watchdog):
 
 
 class CanBench(CanDrives):
-    """The Bench protocol over CAN: the drives in CST follow the loop's load torque."""
+    """The Bench protocol over CAN: the drives in CST (or, on a drive without it, profile
+    torque PT) follow the loop's load torque."""
 
     MODE = "CST"
+    MODES = p.TORQUE_MODES
 
     def write(self, torque_command: Pair) -> None:
         """Load torque per side (N·m, > 0 brakes forward rotation), clamped to max_torque, sent
@@ -432,6 +435,7 @@ class CanVelocityBench(CanDrives):
     """
 
     MODE = "CSV"
+    MODES = ("CSV",)
 
     def write_velocity(self, speed: Pair) -> None:
         """Target sprocket speed per side (rad/s), sent as RPDO1 + SYNC; ignored after stop()."""
@@ -446,7 +450,8 @@ class CanVelocityBench(CanDrives):
 
 
 def open_can_bench(config: CanBenchConfig, clock: Clock) -> CanDrives:
-    """The bench class of ``config.mode`` (CST: CanBench, CSV: CanVelocityBench), configured."""
+    """The bench class of ``config.mode`` (CST, PT: CanBench; CSV: CanVelocityBench),
+    configured."""
     cls = CanVelocityBench if config.mode == CanVelocityBench.MODE else CanBench
     return cls(config, clock)
 

@@ -42,7 +42,8 @@ class CanBenchConfig:
     left_node_id: int = 1
     right_node_id: int = 2
     loop_rate: float = 1000.0  # Hz: one SYNC per write()
-    mode: str = "CST"  # "CST" cyclic synchronous torque, "CSV" cyclic synchronous velocity
+    mode: str = "CST"  # "CST" cyclic synchronous torque, "PT" profile torque (a drive without
+    # CST), "CSV" cyclic synchronous velocity
     eds: str | Path = p.DEFAULT_EDS
     dbc: str | Path = p.DEFAULT_DBC
     max_torque: float = 30_000.0  # N·m at the sprocket: commands are clamped, 0x6072 is set

@@ -357,7 +357,7 @@ class EmulatedDrive:
             return 0.0
         limit = self.value(p.MAX_TORQUE) * self.rated_torque / 1000.0
         mode = self.value(p.MODES_OF_OPERATION)
-        if mode == p.MODES["CST"]:
+        if mode in (p.MODES["CST"], p.MODES["PT"]):  # PT: applied as it comes, on SYNC
             wanted = p.permille_to_torque(self.value(p.TARGET_TORQUE), self.rated_torque)
         elif mode == p.MODES["CSV"]:
             error = self.value(p.TARGET_VELOCITY) * p.VELOCITY_UNIT - feedback.speed[self.index]

@@ -99,10 +99,12 @@ def _pdo_needs() -> list[Need]:
 
 
 def drive_needs(mode: str) -> list[Need]:
-    """Every object of the drive the bench uses in ``mode`` ("CST" or "CSV")."""
+    """Every object of the drive the bench uses in ``mode`` ("CST", "PT" or "CSV")."""
     set_point = {
         "CST": Need(p.TARGET_TORQUE, None, "target torque", INTEGER16, "rpdo",
                     "the torque command, in RPDO1 every cycle (CST)"),
+        "PT": Need(p.TARGET_TORQUE, None, "target torque", INTEGER16, "rpdo",
+                   "the torque command, in RPDO1 every cycle (PT)"),
         "CSV": Need(p.TARGET_VELOCITY, None, "target velocity", INTEGER32, "rpdo",
                     "the velocity command, in RPDO1 every cycle (CSV)"),
     }[mode]

@@ -15,9 +15,13 @@ DEFAULT_EDS = HERE / "trackbench_drive.eds"
 DEFAULT_DBC = HERE / "trackbench_sensors.dbc"
 
 SIDES = ("left", "right")
-MODES = {"CST": 10, "CSV": 9}  # modes of operation 0x6060
-MODE_NAMES = {"CST": "cyclic synchronous torque", "CSV": "cyclic synchronous velocity"}
-MODE_SUPPORT_BIT = {"CST": 1 << 9, "CSV": 1 << 8}  # supported drive modes 0x6502
+# modes of operation 0x6060. PT (profile torque) is the fallback for a drive without CST: the
+# same target torque in the same synchronous RPDO1, applied as it arrives on each SYNC
+MODES = {"CST": 10, "CSV": 9, "PT": 4}
+MODE_NAMES = {"CST": "cyclic synchronous torque", "CSV": "cyclic synchronous velocity",
+              "PT": "profile torque"}
+MODE_SUPPORT_BIT = {"CST": 1 << 9, "CSV": 1 << 8, "PT": 1 << 3}  # supported drive modes 0x6502
+TORQUE_MODES = ("CST", "PT")  # the modes in which the loop commands torque (CanBench)
 CIA402_DEVICE_TYPE = 0x0192  # low 16 bits of 0x1000
 
 # Object indices (CiA 301 / CiA 402)
@@ -44,6 +48,7 @@ SUPPORTED_MODES = 0x6502
 RPDO_MAPPING = {
     "CST": ((CONTROLWORD, 16), (TARGET_TORQUE, 16)),
     "CSV": ((CONTROLWORD, 16), (TARGET_VELOCITY, 32), (MAX_TORQUE, 16)),
+    "PT": ((CONTROLWORD, 16), (TARGET_TORQUE, 16)),
 }
 TPDO_MAPPING = ((STATUSWORD, 16), (TORQUE_ACTUAL, 16))
 SYNC_COB_ID = 0x080
