@@ -16,6 +16,7 @@ from core.pair import Pair
 from core.realtime_clock import RealTimeClock
 from drivers.can import CanBenchConfig, CanBenchError
 from drivers.can import protocol as p
+from drivers.can.bench import can_metrics
 from drivers.can.emulated_nodes import emulated_can_bench
 from drivers.can.file_check import FileCheckError
 from drivers.can.rehearsal import can_bench_for
@@ -132,3 +133,41 @@ def test_a_profile_torque_drive_runs_end_to_end(tmp_path: Path) -> None:
         torques = [abs(left) + abs(right) for _, _, left, right in nodes.history]
     assert result.status == "completed", result.events
     assert max(torques) > 100.0  # the drives made the loop's torque
+
+
+def pt_by_sdo_eds(directory: Path) -> Path:
+    """Profile torque only, and a target torque that cannot be mapped into a PDO."""
+    text = with_value(eds_text(), "6502", "DefaultValue", "0x00000008")
+    return write(directory, "pt_sdo.eds", with_value(text, "6071", "PDOMapping", "0"))
+
+
+def test_profile_torque_by_sdo_runs_at_a_rate_it_holds(tmp_path: Path) -> None:
+    config = replace(BenchSpec("emulated-can", {"eds": str(pt_by_sdo_eds(tmp_path)),
+                                                "mode": "PT"}).settings(),
+                     heartbeat_timeout=0.5, feedback_timeout=0.2)
+    profile = PROFILE.replace(control={"lower_rate_hz": 100.0, "upper_rate_hz": 100.0})
+    clock = RealTimeClock(profile.control.lower_period, realtime=False)
+    with can_bench_for(profile, clock, config, sync_timeout=None) as (bench, nodes):
+        assert [len(d.vars) for d in bench._drives] == [1, 1]  # RPDO1: the controlword only
+        with clock.run(reset_time=True):
+            result = run_loop(profile, bench, clock)
+        torques = [abs(left) + abs(right) for _, _, left, right in nodes.history]
+        metrics = can_metrics(bench)
+    assert result.status == "completed", result.events
+    assert max(torques) > 100.0  # the SDO set-points reached the drives
+    assert metrics["can_set_point_rate"] >= 100.0
+
+
+def test_profile_torque_by_sdo_refuses_a_loop_the_drive_cannot_follow(tmp_path: Path) -> None:
+    config = replace(CONFIG, eds=pt_by_sdo_eds(tmp_path), mode="PT", loop_rate=1000.0)
+    clock = RealTimeClock(config.period, realtime=False)
+    with pytest.raises(CanBenchError) as info, emulated_can_bench(
+            EmulatedBench(clock), clock, config, sdo_delay=0.002) as (_, nodes):
+        pass
+    text = str(info.value)
+    assert text.startswith("drive left (node 1), drive right (node 2): profile torque with the "
+                           "target torque by SDO (0x6071 cannot be mapped into RPDO1): a "
+                           "cycle's set-points take ")
+    assert "the profile's lower loop runs at 1000 Hz, which the drive cannot follow" in text
+    held = float(text.split("so the bench holds ")[1].split(" updates")[0])
+    assert held <= 1000 / 8  # 2 x 2 ms answers a cycle, half the period for them: <= 125 Hz

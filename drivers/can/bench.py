@@ -45,6 +45,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from core.bench_interface import BenchSample, Clock
 from core.pair import Pair
@@ -154,6 +155,7 @@ class CanDrives(BringUp, Watchdog):
         self._sync_count = 0  # SYNCs of write() cycles (the watchdog counts in these)
         self.syncs_sent = 0  # every SYNC this bench has sent, the hold's included
         self.first_command_sync: int | None = None  # the SYNC of the first command
+        self.set_point_rate: float | None = None  # Hz, PT by SDO: measured at bring-up
         self._sync_at_start = 0
         self._speed = [0.0, 0.0]
         self._torque = [0.0, 0.0]
@@ -329,6 +331,9 @@ class CanDrives(BringUp, Watchdog):
                 self._set_rpdo(drive, controlword, target, max_torque)
             if self._holding:
                 self._release_hold()
+            for drive, target in zip(self._drives, targets, strict=True):
+                if drive.sdo_target and target != drive.sdo_last:
+                    self._send_target_by_sdo(drive, target)
             for drive in self._drives:
                 drive.node.rpdo[1].transmit()
             self._cycle_start = self._clock.now()
@@ -342,7 +347,7 @@ class CanDrives(BringUp, Watchdog):
     @staticmethod
     def _set_rpdo(drive: DriveView, controlword: int, target: int, max_torque: int | None = None
                   ) -> None:
-        values = [controlword, target]
+        values = [controlword] if drive.sdo_target else [controlword, target]
         if len(drive.vars) == 3:  # CSV: max torque rides along
             values.append(drive.max_raw if max_torque is None else max_torque)
         for var, value in zip(drive.vars, values, strict=True):
@@ -355,6 +360,15 @@ class CanDrives(BringUp, Watchdog):
             limit = min(d.max_raw for d in self._drives)
             self._send_cycle(p.CW_ENABLE_OPERATION, self._targets,
                              max_torque=round(limit * fraction))
+
+    def _send_target_by_sdo(self, drive: DriveView, target: int) -> None:
+        """PT on a drive that cannot map 0x6071: the set-point by SDO, before the cycle's SYNC."""
+        try:
+            drive.node.sdo[p.TARGET_TORQUE].raw = target
+            drive.sdo_last = target
+        except (SdoAbortedError, SdoCommunicationError) as exc:
+            self._latch((drive.side, "sdo"), f"{drive.label}: SDO write 0x6071 target torque "
+                        f"failed ({exc})")
 
     def _confirmed_disabled(self, drive: DriveView, since_sync: int) -> bool:
         return (drive.rx_sync >= since_sync and drive.statusword is not None
@@ -461,6 +475,8 @@ def can_metrics(bench: CanDrives) -> dict[str, float | int | bool]:
     stats = bench.stats()
     metrics: dict[str, float | int | bool] = {
         f"can_{name}": value for name, value in dataclasses.asdict(stats).items()}
+    if bench.set_point_rate is not None:
+        metrics["can_set_point_rate"] = bench.set_point_rate
     report = bench.stop_report
     if report is not None:
         metrics["can_stop_duration"] = report.duration

@@ -43,6 +43,10 @@ from drivers.can.watchdog import NMT_NAMES, NMT_OPERATIONAL, DriveView, FrameVie
 logger = logging.getLogger("drivers.can.bench")
 
 
+SDO_RATE_SAMPLES = 20  # set-point cycles timed at bring-up (PT by SDO)
+SDO_SHARE = 0.5  # of a period the set-point SDOs may take
+
+
 class CanBenchError(RuntimeError):
     """The bench could not be brought up: the text names the node, object and problem."""
 
@@ -82,6 +86,7 @@ class BringUp:
             self._reset_communication(drive)
         for drive in self._drives:
             self._configure(drive)
+        self._check_set_point_rate()
         for drive in self._drives:
             self._start_node(drive)
         self._enable()
@@ -212,8 +217,11 @@ class BringUp:
             self._sdo_write(drive, 0x1800 + n, 1, 0x80000000 | (0x180 + 0x100 * n + node_id),
                             f"write 0x{0x1800 + n:04X}:01 (disable TPDO{n + 1})")
         rpdo, tpdo = drive.node.rpdo[1], drive.node.tpdo[1]
-        drive.vars = self._map(drive, rpdo, "RPDO1", 0x200 + node_id,
-                               p.RPDO_MAPPING[self.config.mode])
+        mapping = p.RPDO_MAPPING[self.config.mode]
+        target = drive.node.object_dictionary.get(p.TARGET_TORQUE)
+        if self.config.mode == "PT" and target is not None and not target.pdo_mappable:
+            mapping, drive.sdo_target = mapping[:1], True  # the controlword; the target by SDO
+        drive.vars = self._map(drive, rpdo, "RPDO1", 0x200 + node_id, mapping)
         drive.status_var = self._map(drive, tpdo, "TPDO1", 0x180 + node_id, p.TPDO_MAPPING)[0]
         tpdo.add_callback(self._bind(self._on_tpdo, drive))
 
@@ -233,6 +241,32 @@ class BringUp:
         self._sdo(drive, f"configure {name} mapping ({content}) at COB-ID 0x{cob_id:03X}",
                   pdo_map.save)
         return variables
+
+    def _check_set_point_rate(self) -> None:
+        """PT by SDO: time the set-point writes of a cycle; refuse a loop they cannot follow
+        (they may take SDO_SHARE of a period, the rest is the cycle's)."""
+        by_sdo = [d for d in self._drives if d.sdo_target]
+        if not by_sdo:
+            return
+        start = time.perf_counter()
+        for _ in range(SDO_RATE_SAMPLES):
+            for drive in by_sdo:
+                self._sdo_write(drive, p.TARGET_TORQUE, None, 0,
+                                "write 0x6071 target torque (timing the set-point rate)")
+        cycle = (time.perf_counter() - start) / SDO_RATE_SAMPLES
+        self.set_point_rate = SDO_SHARE / cycle
+        logger.info("CAN bench: PT set-points by SDO take %.2f ms a cycle: up to %.0f Hz",
+                    1000 * cycle, self.set_point_rate)
+        if self.set_point_rate < self.config.loop_rate:
+            labels = ", ".join(d.label for d in by_sdo)
+            raise CanBenchError(
+                f"{labels}: profile torque with the target torque by SDO (0x6071 cannot be "
+                f"mapped into RPDO1): a cycle's set-points take {1000 * cycle:.2f} ms, so the "
+                f"bench holds {self.set_point_rate:.0f} updates a second ({SDO_SHARE:.0%} of a "
+                f"period for them); the profile's lower loop runs at "
+                f"{self.config.loop_rate:g} Hz, which the drive cannot follow: lower "
+                f"control.lower_rate_hz to {self.set_point_rate:.0f} Hz or less, or use a "
+                f"drive that maps 0x6071")
 
     def _check_fault(self, drive: DriveView) -> None:
         statusword = self._sdo_read(drive, p.STATUSWORD, None, "read 0x6041 statusword")

@@ -25,7 +25,8 @@ but sends nothing), ``inject_fault`` (a drive enters FAULT and sends EMCY), ``fr
 (a stale frame: the same bytes again, counter stuck), ``override_sensor`` (a chosen value, e.g.
 out of range or Valid = 0), ``bus_error`` (error frames, or a bus-off error frame). Construction
 options make a drive differ from its EDS (``rated_torque``, ``supported_modes``, ``identity``
-(vendor-ID, product code), ``device_type``) or make PDO configuration fail (``not_mappable``).
+(vendor-ID, product code), ``device_type``) or make PDO configuration fail (``not_mappable``);
+``sdo_delay`` (s) slows the drives' answers to SDO writes of the target torque 0x6071.
 
 Sign conventions: the plant takes load torque (positive brakes forward rotation); a drive's
 torque is positive forward (see the EDS header), so plant command = -drive torque.
@@ -124,8 +125,10 @@ class EmulatedDrive:
         not_mappable: Collection[int],
         velocity_gains: tuple[float, float],
         lock: threading.RLock,
+        sdo_delay: float = 0.0,
     ) -> None:
         od = canopen.import_od(str(eds), node_id)
+        self._sdo_delay = sdo_delay
         for (index, subindex), value in values.items():  # where the drive differs from its EDS
             obj = od[index]
             if not isinstance(obj, canopen.objectdictionary.ODVariable):
@@ -194,6 +197,8 @@ class EmulatedDrive:
         return None
 
     def _on_write(self, index: int, subindex: int, od: object, data: bytes) -> None:
+        if index == p.TARGET_TORQUE and self._sdo_delay:
+            time.sleep(self._sdo_delay)  # a slow SDO server (only PT by SDO writes it so)
         with self._lock:
             value = od.decode_raw(data)
             if index == p.CONTROLWORD:
@@ -501,6 +506,7 @@ class EmulatedCanNodes:
         velocity_gains: tuple[float, float] = (2_000.0, 20_000.0),
         sync_timeout: float | None = 0.25,
         on_sync: Callable[[int], None] | None = None,
+        sdo_delay: float = 0.0,
     ) -> None:
         values = _drive_values(rated_torque, supported_modes, identity, device_type)
         if sync_timeout is not None and not (math.isfinite(sync_timeout) and sync_timeout > 0):
@@ -521,7 +527,7 @@ class EmulatedCanNodes:
         try:
             self.drives = tuple(
                 EmulatedDrive(self.network, node_id, side, Path(eds), values, not_mappable,
-                              velocity_gains, self._lock)
+                              velocity_gains, self._lock, sdo_delay)
                 for node_id, side in zip(node_ids, p.SIDES, strict=True)
             )
             self.sensors = EmulatedSensors(self.network, Path(dbc))

@@ -103,8 +103,8 @@ def drive_needs(mode: str) -> list[Need]:
     set_point = {
         "CST": Need(p.TARGET_TORQUE, None, "target torque", INTEGER16, "rpdo",
                     "the torque command, in RPDO1 every cycle (CST)"),
-        "PT": Need(p.TARGET_TORQUE, None, "target torque", INTEGER16, "rpdo",
-                   "the torque command, in RPDO1 every cycle (PT)"),
+        "PT": Need(p.TARGET_TORQUE, None, "target torque", INTEGER16, "w",
+                   "the torque command every cycle (PT): in RPDO1 where mappable, else by SDO"),
         "CSV": Need(p.TARGET_VELOCITY, None, "target velocity", INTEGER32, "rpdo",
                     "the velocity command, in RPDO1 every cycle (CSV)"),
     }[mode]
