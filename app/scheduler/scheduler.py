@@ -25,6 +25,7 @@ from app.chamber_run import default_chamber
 from app.live import LiveHub
 from app.protocol import (
     Abort,
+    CanLog,
     Done,
     EStop,
     Frames,
@@ -490,7 +491,7 @@ class Scheduler:
             publish_event(self.hub, message.run_id, message.time, message.kind,
                           message.message)
             slot.inbox.put(FromWorker(link, message))
-        elif isinstance(message, Done):
+        elif isinstance(message, CanLog | Done):
             slot.inbox.put(FromWorker(link, message))
         else:
             logger.warning("bench %s: unexpected %s from its worker", link.bench,
@@ -533,6 +534,8 @@ class Scheduler:
             if message.kind == "conditioned" and self.recorder.conditioned(active):
                 self.hub.publish(active.run_id, {"type": "state", "run_id": active.run_id,
                                                  "state": "running"})
+        elif isinstance(message, CanLog):
+            self.recorder.store_can_log(active, message.seq, message.data)
         elif isinstance(message, Done):
             self._finish(slot, message.status, message.metrics, "", complete=True)
 
