@@ -20,6 +20,8 @@ from drivers.registry import BenchSpec
 from tests.can_files import dbc_text, eds_text, with_frame_id, with_value, without_object, write
 from tests.test_api import Api, api  # noqa: F401 - the API fixture
 
+pytestmark = pytest.mark.integration
+
 TOP_LEVEL = sorted({n.index for n in drive_needs("CST")} | {n.index for n in drive_needs("CSV")})
 
 
