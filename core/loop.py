@@ -188,6 +188,7 @@ def run_loop(
     progress: Callable[[float], None] | None = None,
     keep_trace: bool = True,
     on_start: Callable[[], None] | None = None,
+    compiled_upper: bool = True,
 ) -> LoopResult:
     """Run ``profile`` on ``bench`` from clock time 0 to the profile's duration.
 
@@ -196,13 +197,14 @@ def run_loop(
     order) reach ``on_block`` every ``block_steps`` periods and at the end; events reach
     ``on_event`` as they happen; ``progress`` gets the simulated time once per upper step;
     ``on_start`` is called once just before the first wait (a real-time clock's run starts
-    there, so the loop's own set-up is not counted as lateness).
+    there, so the loop's own set-up is not counted as lateness). ``compiled_upper=False`` runs
+    the upper layer's Python path only (the reference its compiled step is tested against).
     Any safety trip, bench fault or stop request stops the bench (torque ramps to zero) and
     ends the run with an event; the data up to that moment is kept. An exception inside the
     loop also stops the bench first.
     """
     lower = lower_config or lower_layer_config(profile, cross_coupling)
-    run = _Run(profile, bench, clock, lower, safety or SafetyLimits(), on_event)
+    run = _Run(profile, bench, clock, lower, safety or SafetyLimits(), on_event, compiled_upper)
     rows: list[tuple] = []
     block: list[tuple] = []
     try:
@@ -244,14 +246,14 @@ def rows_to_trace(rows: list[tuple]) -> TraceArrays:
 class _Run:
     """The state of one run; ``execute`` is the loop itself."""
 
-    def __init__(self, profile, bench, clock, lower_config, safety, on_event) -> None:
+    def __init__(self, profile, bench, clock, lower_config, safety, on_event, compiled) -> None:
         self.profile, self.bench, self.clock, self.safety = profile, bench, clock, safety
         self.on_event = on_event
         self.events: list[LoopEvent] = []
         self.last_time = 0.0
         r = profile.vehicle.sprocket_radius
         start = profile.initial_speed / r
-        self.upper = UpperLayer(upper_config(profile), initial_speed=Pair(start, start))
+        self.upper = UpperLayer(upper_config(profile), Pair(start, start), compiled=compiled)
         self.lower = LowerLayer(lower_config)
         self.delays = (_DelayLine(), _DelayLine())
         self.heading = _HeadingTracker()

@@ -15,14 +15,20 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 
+import numpy as np
+
+from core import upper_compiled
 from core.bench_interface import BenchSample
 from core.control import inertia_compensation_torque
-from core.inertia import InertiaSplit, split_inertia
+from core.inertia import CASES, InertiaSplit, split_inertia
 from core.inertia import _split as _split_inertia  # no input checks: see UpperLayer._split
-from core.pair import Pair
+from core.pair import Pair, tuple_new
 from core.params import G, SoilParams, VehicleParams
 from core.road_load import (
     SteadyTurn,
+    _Evaluation,
+    _problem,
+    _result,
     check_model,
     max_model_curvature,
     max_slope,
@@ -103,20 +109,47 @@ def _sample_problem(sample: BenchSample, steering: SteeringMap) -> str:
 
 
 class UpperLayer:
-    """The upper layer's state between steps: the virtual vehicle and the last good outputs."""
+    """The upper layer's state between steps: the virtual vehicle and the last good outputs.
 
-    def __init__(self, config: UpperConfig, initial_speed: Pair = STANDING) -> None:
+    With ``compiled`` (the default) a step whose solve can warm-start runs as one numba call
+    (core.upper_compiled); every other step, and every step with ``compiled=False``, runs the
+    Python path below. Both compute the same (to rounding; tests/test_loop_reference.py).
+    """
+
+    def __init__(
+        self, config: UpperConfig, initial_speed: Pair = STANDING, *, compiled: bool = True
+    ) -> None:
         self.config = config
         self._target = Pair(*(float(v) for v in initial_speed))
         self._acceleration = 0.0
         self._heading_turned = 0.0  # how far the heading has followed the yaw
-        self._turn: SteadyTurn | None = None
+        self._turn_value: SteadyTurn | None = None
+        self._turn_pending: tuple | None = None  # a compiled step's turn, built when asked for
         self._last: UpperOutput | None = None
         self._max_slope = max_slope(config.soil)
         self._max_curvature = max_model_curvature(config.vehicle)
+        self._kernel = _Kernel(config) if compiled else None
+        self._kernel_synced = False  # the kernel's state is the Python path's
+
+    @property
+    def _turn(self) -> SteadyTurn | None:
+        """The last converged steady turn (the warm start, and what a failed solve holds)."""
+        if self._turn_pending is not None:
+            self._turn_value = self._kernel.turn(*self._turn_pending)
+            self._turn_pending = None
+        return self._turn_value
+
+    @_turn.setter
+    def _turn(self, turn: SteadyTurn | None) -> None:
+        self._turn_value, self._turn_pending = turn, None
 
     def step(self, sample: BenchSample, terrain: Terrain) -> UpperOutput:
         """Next target speeds from a bench sample. Never raises inside the loop; flags instead."""
+        if self._kernel is not None and (self._turn_pending or self._turn_value) is not None:
+            out = self._compiled_step(sample, terrain)
+            if out is not None:
+                return out
+        self._kernel_synced = False
         problem = _sample_problem(sample, self.config.steering)
         # the solver's range checks on the terrain, inline (NaN fails both comparisons)
         if problem or not (0.0 <= terrain.slope <= self._max_slope and -math.inf < terrain.heading
@@ -126,6 +159,27 @@ class UpperLayer:
             return self._advance(sample, terrain)
         except ValueError:
             return self._hold(sample.time, FLAG_BAD_SAMPLE)
+
+    def _compiled_step(self, sample: BenchSample, terrain: Terrain) -> UpperOutput | None:
+        """The step as one compiled call, or None (nothing changed) where it cannot finish."""
+        kernel = self._kernel
+        if not self._kernel_synced:
+            kernel.load(self._target, self._acceleration, self._heading_turned, self._turn)
+            self._kernel_synced = True
+        out = kernel.step(sample, terrain)
+        if out is None:
+            return None
+        state = kernel.state.tolist()
+        self._target = tuple_new(Pair, state[0:2])
+        self._acceleration, self._heading_turned = state[2], state[3]
+        self._turn_pending = (out, kernel.warm.copy(), kernel.jacobian.copy())
+        o = out[:18]
+        self._last = UpperOutput(
+            sample.time, tuple_new(Pair, o[0:2]), tuple_new(Pair, o[2:4]), tuple_new(Pair, o[4:6]),
+            tuple_new(Pair, o[6:8]), o[8], CASES[int(o[9])], o[10], o[11], o[12], o[13],
+            tuple_new(Pair, o[14:16]), tuple_new(Pair, o[16:18]), (),
+        )  # fmt: skip
+        return self._last
 
     def _hold(self, time: float, flag: str) -> UpperOutput:
         if self._last is None:  # nothing good yet: stand still at the current targets
@@ -272,6 +326,52 @@ class UpperLayer:
         )
         blend = dt / (ACCELERATION_FILTER + dt)
         self._acceleration += blend * (raw - self._acceleration)
+
+
+class _Kernel:
+    """The compiled step's arrays (core.upper_compiled) for one UpperLayer."""
+
+    def __init__(self, config: UpperConfig) -> None:
+        self.config = config
+        self.model = upper_compiled.model_constants(
+            config, MIN_MODEL_SPEED, KINEMATIC_TIME_CONSTANT, ACCELERATION_FILTER
+        )
+        self.packed = _problem(config.vehicle, config.soil, 0.0, 0.0, 1.0, 0.0, "element").packed
+        self.state = np.zeros(len(upper_compiled.STATE_FIELDS))
+        self.warm = np.zeros(3)
+        self.jacobian = np.eye(3)
+        self.out = np.zeros(len(upper_compiled.OUTPUT_FIELDS) + 14)
+        self.sample = np.zeros(5)
+        self.terrain = np.zeros(6)
+
+    def load(self, target: Pair, acceleration: float, heading_turned: float,
+             turn: SteadyTurn) -> None:
+        """Take over the Python path's state."""
+        self.state[:] = (*target, acceleration, heading_turned, *turn.slip_ratio)
+        self.warm[:] = turn.unknowns
+        self.jacobian[:, :] = turn.jacobian
+
+    def step(self, sample: BenchSample, terrain: Terrain) -> list[float] | None:
+        """The outputs (OUTPUT_FIELDS, then the track table) of a compiled step, or None."""
+        self.sample[:] = (*sample.sprocket_speed, *sample.sprocket_torque, sample.steering_angle)
+        adhesion = terrain.adhesion
+        self.terrain[:] = (
+            terrain.slope, terrain.heading, terrain.follow_yaw, adhesion is not None,
+            *(adhesion if adhesion is not None else (0.0, 0.0)),
+        )  # fmt: skip
+        failed = upper_compiled.upper_step(self.packed, self.model, self.state, self.warm,
+                                           self.jacobian, self.sample, self.terrain, self.out)
+        return None if failed else self.out.tolist()
+
+    def turn(self, out: list[float], warm: np.ndarray, jacobian: np.ndarray) -> SteadyTurn:
+        """The SteadyTurn a compiled step solved, as core.road_load.solve_checked returns it."""
+        fields = dict(zip(upper_compiled.OUTPUT_FIELDS, out, strict=False))
+        p = _problem(self.config.vehicle, self.config.soil, fields["slope"], fields["heading"],
+                     fields["model_speed"], fields["curvature"], "element")
+        tracks = np.array(out[len(upper_compiled.OUTPUT_FIELDS):]).reshape(2, 7)
+        evaluation = _Evaluation(np.zeros(3), fields["norm"], tracks, fields["y0"],
+                                 fields["drag"], False)  # fmt: skip
+        return _result(p, warm, "", evaluation, jacobian)
 
 
 def road_load(turn: SteadyTurn, load_distribution: bool = True) -> Pair:
