@@ -3,9 +3,11 @@
 Run from the repository root: ``.venv/bin/python -m bench.bench_loop``. It runs the 60 s
 ``ramp-steering`` preset (100 Hz upper, 1 kHz lower layer) in virtual time ``--repeats`` times
 after one warm-up run (numba's compile or cache load stays out of the timing) and reports the
-median wall time (and CPU time) and the ratio simulated time / wall time. Target: at least 60×
-faster than real time (under 1 s). ``--check`` exits 1 when the median misses it. A profile of
-one run follows with ``--profile``: where the time goes, by function.
+median wall time (and CPU time) and the ratio simulated time / wall time. Target (issue 18):
+at least 200× faster than real time (0.3 s); ``--check`` exits 1 when the median misses it.
+The same runs with the upper layer's Python path (``run_loop(compiled_upper=False)``, the code
+path before issue 18) alternate with them, so the before/after ratio comes from one machine
+state; ``--no-compare`` skips them. A profile of one run follows with ``--profile``.
 """
 
 from __future__ import annotations
@@ -22,16 +24,16 @@ from core.loop import run_loop
 from core.profiles import preset
 from drivers.profile_bench import emulated_bench_for
 
-TARGET_RATIO = 60.0
+TARGET_RATIO = 200.0
 
 
-def one_run(name: str) -> tuple[float, float]:
+def one_run(name: str, compiled: bool = True) -> tuple[float, float]:
     """(wall time, CPU time) of one run, in s."""
     profile = preset(name)
     clock = VirtualClock()
     bench = emulated_bench_for(profile, clock)
     started, cpu = time.perf_counter(), time.process_time()
-    result = run_loop(profile, bench, clock)
+    result = run_loop(profile, bench, clock, compiled_upper=compiled)
     wall, cpu = time.perf_counter() - started, time.process_time() - cpu
     if result.status != "completed":
         raise RuntimeError(f"{name}: run ended {result.status}: {result.events[-2:]}")
@@ -44,25 +46,39 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--check", action="store_true", help="exit 1 if the target is missed")
     parser.add_argument("--profile", action="store_true", help="print a cProfile of one run")
+    parser.add_argument("--no-compare", action="store_true",
+                        help="skip the runs with the upper layer's Python path")
     args = parser.parse_args(argv)
 
     duration = preset(args.preset).duration
     one_run(args.preset)  # warm-up: numba caches, imports, first-call costs
-    runs = [one_run(args.preset) for _ in range(args.repeats)]
-    walls = [wall for wall, _ in runs]
-    median = statistics.median(walls)
+    runs, before = [], []
+    for _ in range(args.repeats):  # alternating, so both see the same neighbours
+        runs.append(one_run(args.preset))
+        if not args.no_compare:
+            before.append(one_run(args.preset, compiled=False))
+    print(f"{args.preset}: {duration:g} s simulated at 100 Hz / 1 kHz, {len(runs)} runs each")
+    median = _report("compiled upper step", runs, duration)
+    if before:
+        old = _report("Python upper path (before)", before, duration)
+        cpu = statistics.median(c for _, c in before) / statistics.median(c for _, c in runs)
+        print(f"speed-up: {old / median:.2f}x wall, {cpu:.2f}x CPU (medians)")
     ratio = duration / median
-    print(f"{args.preset}: {duration:g} s simulated at 100 Hz / 1 kHz")
-    print(f"wall time per run: median {median:.3f} s, min {min(walls):.3f} s, "
-          f"max {max(walls):.3f} s over {len(walls)} runs")
-    print(f"CPU time per run: median {statistics.median(cpu for _, cpu in runs):.3f} s "
-          "(less moved by the neighbours' load than wall time)")
     print(f"faster than real time: {ratio:.1f}x (target >= {TARGET_RATIO:g}x)")
     if args.profile:
         profiler = cProfile.Profile()
         profiler.runcall(one_run, args.preset)
         pstats.Stats(profiler).sort_stats("tottime").print_stats(15)
     return 1 if args.check and ratio < TARGET_RATIO else 0
+
+
+def _report(label: str, runs: list[tuple[float, float]], duration: float) -> float:
+    """Print the wall and CPU medians of ``runs``; the wall median."""
+    walls = sorted(wall for wall, _ in runs)
+    median, cpu = statistics.median(walls), statistics.median(c for _, c in runs)
+    print(f"{label}: wall median {median:.3f} s (min {walls[0]:.3f}, max {walls[-1]:.3f}), "
+          f"CPU median {cpu:.3f} s, {duration / median:.1f}x real time")
+    return median
 
 
 if __name__ == "__main__":

@@ -225,6 +225,9 @@ def run_loop(
 
 
 def _recorder(rows, block, on_block, block_steps, keep_trace) -> Callable[[tuple], None]:
+    if on_block is None:  # headless: a bound append, no Python frame per period
+        return rows.append if keep_trace else _discard
+
     def record(row: tuple) -> None:
         if keep_trace:
             rows.append(row)
@@ -235,6 +238,10 @@ def _recorder(rows, block, on_block, block_steps, keep_trace) -> Callable[[tuple
                 block.clear()
 
     return record
+
+
+def _discard(row: tuple) -> None:
+    pass
 
 
 def rows_to_trace(rows: list[tuple]) -> TraceArrays:
