@@ -6,7 +6,7 @@ from typing import Any
 
 from fastapi import APIRouter, Query, status
 from sqlalchemy import func, select
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, joinedload, selectinload
 
 from app import run_record
 from app.api.deps import Operator, SchedulerDep, SessionDep, Viewer
@@ -33,7 +33,6 @@ from app.storage import (
     ProfileVersion,
     Run,
     RunState,
-    TraceRow,
     User,
     utcnow,
 )
@@ -54,8 +53,16 @@ def get_run(session: Session, run_id: int) -> Run:
     return run
 
 
+# what run_out reads of a run, loaded with the runs of a page in a few queries instead of
+# five lazy loads per run (issue 18: 35 ms for a page of 50 runs)
+RUN_OUT_LOADS = (
+    joinedload(Run.bench), joinedload(Run.created_by), selectinload(Run.trace),
+    joinedload(Run.profile_version).joinedload(ProfileVersion.profile),
+)  # fmt: skip
+
+
 def run_out(session: Session, run: Run) -> RunOut:
-    trace = session.scalar(select(TraceRow).where(TraceRow.run_id == run.id))
+    trace = run.trace
     parameters = {k: v for k, v in (run.parameters or {}).items() if k != "hold"}
     version = run.profile_version
     return RunOut(
@@ -147,7 +154,8 @@ def list_runs(
     if verdict is not None:
         query = query.where(Run.verdict == verdict)
     total = session.scalar(select(func.count()).select_from(query.subquery())) or 0
-    runs = session.scalars(query.order_by(Run.id.desc()).limit(limit).offset(offset))
+    runs = session.scalars(
+        query.order_by(Run.id.desc()).limit(limit).offset(offset).options(*RUN_OUT_LOADS))
     return RunPage(total=total, items=[run_out(session, r) for r in runs])
 
 
