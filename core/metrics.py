@@ -21,6 +21,11 @@
   as a lag, and where the target moves only because the model settles after a ramp there is
   no command to respond to. The measurement is the largest τ of those windows, both sides.
 
+- Loop timing, on a real-time run only (the worker's RealTimeClock statistics): the overrun
+  count (periods whose work did not fit before the next deadline) and the 99th percentile of
+  each period's lateness, against ``limits.max_overruns`` and ``limits.max_lateness_p99_ms``.
+  A run in virtual time has no timing to judge: "not judged: virtual clock".
+
 A run that stopped early is judged on what it reached: the stable-phase measurements are not
 judged unless the trace covers the whole stable phase; a NaN is never a fail.
 """
@@ -28,6 +33,7 @@ judged unless the trace covers the whole stable phase; a NaN is never a fail.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -46,6 +52,7 @@ from core.profiles import TestProfile
 RESPONSE_WINDOW = 0.5  # s
 MAX_RESPONSE_LAG = 0.2  # s
 MIN_TARGET_SWING = 0.2  # rad/s: a window whose target moves less than this has no response
+VIRTUAL_CLOCK = "virtual clock"  # why a run's loop timing is not judged
 
 
 def sync_deviation(trace: dict[str, np.ndarray], final_span: float = 1.0) -> tuple[float, float]:
@@ -158,11 +165,16 @@ def step_response_times(
 
 
 def run_metrics(
-    trace: dict[str, np.ndarray], profile: TestProfile, status: str = "completed"
+    trace: dict[str, np.ndarray],
+    profile: TestProfile,
+    status: str = "completed",
+    timing: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """All metrics of a run, its ``measurements`` (dicts), ``verdict``, ``failures`` in words
     and ``passed`` (a completed run whose verdict is pass). ``status`` is the run's end state,
-    kept beside the verdict: an aborted run has a verdict on what it reached, yet never passed."""
+    kept beside the verdict: an aborted run has a verdict on what it reached, yet never passed.
+    ``timing``: a real-time run's clock statistics (``LatenessStats.as_metrics()``: seconds
+    and counts), None for a run in virtual time."""
     t = trace["time"]
     dt = profile.control.lower_period
     sync_max, sync_final = sync_deviation(trace)
@@ -182,7 +194,7 @@ def run_metrics(
         "simulated_time_s": float(t[-1] + dt) if t.size else 0.0,
         "status": status,
     }
-    measurements = judge(metrics, trace, profile)
+    measurements = judge(metrics, trace, profile) + timing_measurements(timing, profile)
     metrics["measurements"] = [m.to_dict() for m in measurements]
     metrics["verdict"] = verdict(measurements)
     metrics["failures"] = failures(measurements)
@@ -240,6 +252,23 @@ def judge(
                       high=limits.max_response_time_ms,
                       reason=None if windows else "no window contains a response"))
     return out
+
+
+def timing_measurements(
+    timing: Mapping[str, Any] | None, profile: TestProfile
+) -> list[Measurement]:
+    """Overruns and lateness p99 of a real-time run against the profile's limits; without
+    ``timing`` (a run in virtual time) not judged: virtual clock."""
+    limits = profile.limits
+    realtime = timing is not None and "lateness_p99" in timing and "overruns" in timing
+    reason = None if realtime else VIRTUAL_CLOCK
+    overruns = float(timing["overruns"]) if realtime else None
+    p99 = timing["lateness_p99"] if realtime else None
+    return [
+        judged("loop_overruns", overruns, "periods", high=limits.max_overruns, reason=reason),
+        judged("loop_lateness_p99", None if p99 is None else float(p99) * 1000, "ms",
+               high=limits.max_lateness_p99_ms, reason=reason),
+    ]
 
 
 def _table1_measurements(

@@ -90,7 +90,8 @@ def test_metrics_judge_the_profiles_limits() -> None:
         assert set(m) == {"name", "value", "unit", "low", "high", "outcome", "reason"}
     off = {key: None for key in ("max_torque_error_pct", "max_speed_error_pct",
                                  "max_speed_error_fs_pct", "max_torque_error_fs_pct",
-                                 "max_sync_error", "max_response_time_ms")}
+                                 "max_sync_error", "max_response_time_ms",
+                                 "max_overruns", "max_lateness_p99_ms")}
     relaxed = run_metrics(synthetic_trace(), profile.replace(limits=off))
     assert relaxed["verdict"] == "not judged" and relaxed["failures"] == []
     assert {reason for _, reason in outcomes(relaxed).values()} == {"switched off"}
@@ -157,3 +158,31 @@ def test_a_limit_on_an_unknown_measurement_is_refused_with_its_path() -> None:
         preset("straight").replace(limits={"max_sync_err": 0.5})
     with pytest.raises(ValueError, match="limits.table1_min_share_pct"):
         preset("straight").replace(limits={"table1_min_share_pct": 120})
+
+
+def lateness(p99_s: float, overruns: int) -> dict:
+    """A real-time run's clock statistics, as the worker sends them (seconds, counts)."""
+    return {"lateness_p50": p99_s / 4, "lateness_p99": p99_s, "lateness_p999": p99_s * 2,
+            "lateness_max": p99_s * 5, "overruns": overruns, "cycles": 6000}
+
+
+def test_loop_timing_is_judged_on_real_time_runs_only() -> None:
+    profile = preset("straight").replace(limits={"max_overruns": 3, "max_lateness_p99_ms": 0.5})
+    virtual = outcomes(run_metrics(synthetic_trace(), profile))
+    assert virtual["loop_overruns"] == ("not judged", "virtual clock")
+    assert virtual["loop_lateness_p99"] == ("not judged", "virtual clock")
+
+    kept = run_metrics(synthetic_trace(), profile, timing=lateness(0.0002, 3))
+    assert outcomes(kept)["loop_overruns"] == ("pass", None)  # 3 <= 3
+    assert outcomes(kept)["loop_lateness_p99"] == ("pass", None)  # 0.2 ms <= 0.5 ms
+
+    late = run_metrics(synthetic_trace(), profile, timing=lateness(0.0008, 4))
+    assert late["verdict"] == "fail"
+    assert "loop_overruns = 4 periods > 3 periods" in late["failures"]
+    assert "loop_lateness_p99 = 0.8 ms > 0.5 ms" in late["failures"]
+
+
+def test_default_timing_limits_judge_lateness_and_leave_overruns_off() -> None:
+    metrics = run_metrics(synthetic_trace(), preset("straight"), timing=lateness(0.003, 50))
+    assert outcomes(metrics)["loop_overruns"] == ("not judged", "switched off")
+    assert outcomes(metrics)["loop_lateness_p99"] == ("fail", None)  # 3 ms > 2 ms

@@ -130,6 +130,8 @@ BOUNDS: list[tuple[str, Any, Any, dict[str, Any] | None]] = [
     ("limits.max_speed_error_pct", 100.0, 100.1, None),
     ("limits.max_torque_error_pct", 100.0, 100.1, None),
     ("limits.max_response_time_ms", 60_000.0, 60_001.0, None),
+    ("limits.max_lateness_p99_ms", 60_000.0, 60_001.0, None),
+    ("limits.max_overruns", 1_000_000_000, 1_000_000_001, None),
     ("stable_phase.end", 20.0, 20.01, {"start": 10.0}),
 ]
 

@@ -141,7 +141,8 @@ class Recorder:
         wall_time = time.perf_counter() - active.started
         try:
             data = read_full_trace(self.engine, active.run_id)
-            metrics = run_metrics({**data.channels, "time": data.time}, active.profile, status)
+            metrics = run_metrics({**data.channels, "time": data.time}, active.profile, status,
+                                  timing=lateness)
             metrics["samples"] = len(data)
         except Exception:
             logger.exception("run %d: metrics failed", active.run_id)

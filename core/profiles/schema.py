@@ -323,6 +323,7 @@ class Limits(_Frozen):
     only where that mean is at least ``table1_min_share_pct`` % of full scale: near zero it
     divides by almost nothing. Response time: Figure 14C (max 68 ms → 100 ms allowed). Sync
     error 0.5 rad/s (Figure 10B peaks at 0.24 rad/s with cross-coupling, 1.20 rad/s without).
+    Loop timing (overruns, lateness p99) is judged on real-time runs only (docs/realtime.md).
     """
 
     max_sync_error: SyncErrorLimit = 0.5  # rad/s, max |(ω_l − ω_l*) − (ω_r − ω_r*)|
@@ -336,6 +337,11 @@ class Limits(_Frozen):
     max_torque_error_pct: PercentLimit = 2.5  # Table 1, per side, over the stable phase
     table1_min_share_pct: Annotated[float, Field(ge=0, le=100)] = 10.0  # % of full scale
     max_response_time_ms: TimeLimitMs = 100.0
+    # the loop's timing, judged on real-time runs only (core.metrics): periods whose work did
+    # not fit (None: off; 0 on a real-time computer) and the 99th percentile of how late each
+    # period started (2 ms: two 1 kHz periods)
+    max_overruns: Annotated[int, Field(ge=0, le=1_000_000_000)] | None = None
+    max_lateness_p99_ms: TimeLimitMs = 2.0
 
 
 class TimeWindow(_Frozen):
