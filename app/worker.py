@@ -22,7 +22,10 @@ that sends neither, from the worker's command line (``--kind``, ``--config``); t
 The messages are app/protocol.py's (Hello, Started, Frames, RunEvent, Done, Heartbeat one way;
 Welcome, Reject, Start, Abort, EStop, Shutdown the other). ``Done.metrics`` holds a real-time
 run's lateness (RealTimeClock's ``as_metrics()``) and on a CAN bench the ``can_*`` counters of
-drivers/can/bench.can_metrics. ``run_test`` itself reports through an in-process callback of
+drivers/can/bench.can_metrics. Before a real-time run, and once when it starts, the worker
+checks its computer for real-time operation (app/realtime_host.py: PREEMPT_RT, isolated CPUs,
+SCHED_FIFO and memory-lock permission, the CPU governor) and logs what is missing; a run gets
+the same lines as ``start`` events. ``run_test`` itself reports through an in-process callback of
 tuples without the run id (``("started", t0)``, ``("frames", rows)``, ``("event", time, kind,
 message)``), which ``_Worker.send_for`` turns into those messages.
 
@@ -62,6 +65,7 @@ from app.protocol import (
     Started,
     Welcome,
 )
+from app.realtime_host import host_warnings, read_host_facts
 from app.settings import Settings, load_settings
 from core.bench_interface import VirtualClock
 from core.loop import TRACE_COLUMNS, LoopEvent, run_loop
@@ -244,6 +248,9 @@ def run_test(
     clock: RealTimeClock | VirtualClock
     if realtime:
         clock = RealTimeClock(period=dt)
+        for warning in host_warnings(read_host_facts()):  # kept with the run as start events
+            logger.warning("real-time host: %s", warning)
+            send(("event", 0.0, "start", f"real-time host: {warning}"))
     else:
         clock = VirtualClock()
         send(("started", None))
@@ -395,6 +402,8 @@ def run_worker(bench_name: str | None, address: tuple[str, int] | None, *,
     bench = bench_spec_from_args(kind, config)
     logging.basicConfig(level=logging.INFO,
                         format=f"worker {bench_name}: %(levelname)s %(message)s")
+    for warning in host_warnings(read_host_facts()):  # once at start; again with each run
+        logger.warning("real-time host: %s", warning)
     return main(bench_name, address, key, bench=bench)
 
 
