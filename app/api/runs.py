@@ -53,11 +53,14 @@ def get_run(session: Session, run_id: int) -> Run:
     return run
 
 
-# what run_out reads of a run, loaded with the runs of a page in a few queries instead of
-# five lazy loads per run (issue 18: 35 ms for a page of 50 runs)
+# what run_out reads of a run, loaded with the runs of a page in a few queries (instead of
+# five lazy loads per run, issue 18: 35 ms for a page of 50 runs); of the profile version only
+# what RunOut shows, once per version: its spec is a large JSON document decoded per row
 RUN_OUT_LOADS = (
     joinedload(Run.bench), joinedload(Run.created_by), selectinload(Run.trace),
-    joinedload(Run.profile_version).joinedload(ProfileVersion.profile),
+    selectinload(Run.profile_version)
+    .load_only(ProfileVersion.profile_id, ProfileVersion.version)
+    .selectinload(ProfileVersion.profile),
 )  # fmt: skip
 
 
