@@ -46,8 +46,9 @@ def actor(user: User) -> str:
     return user.name
 
 
-def get_run(session: Session, run_id: int) -> Run:
-    run = session.get(Run, run_id)
+def get_run(session: Session, run_id: int, *options: Any) -> Run:
+    """The run (loader ``options`` as Session.get takes them), or 404."""
+    run = session.get(Run, run_id, options=options)
     if run is None:
         not_found(f"run {run_id}")
     return run
@@ -166,7 +167,7 @@ def list_runs(
             summary="A run: state, profile version, metrics, trace size",
             responses=AUTHED | NOT_FOUND)
 def run_detail(run_id: Id, user: Viewer, session: SessionDep) -> RunOut:
-    return run_out(session, get_run(session, run_id))
+    return run_out(session, get_run(session, run_id, *RUN_OUT_LOADS))
 
 
 @router.post("/runs/{run_id}/start", response_model=RunOut, tags=["runs"],
