@@ -16,13 +16,16 @@ emulated bench with a spawned worker) on a SQLite database in ``out/bench_api_lo
    (all channels, on the baseline run) for as long as the run lasts.
 
 It prints the API latency (p50, p99, max per request kind and overall; target p99 <= 200 ms
-during the run) and the two runs' loop lateness and stored samples (the clients must not change
-them: same sample count, lateness p99 within the machine's noise).
+during the run), the CPU time per request of the server and of the clients (this process: 20
+threads parsing JSON under one interpreter lock) and the two runs' loop lateness and stored
+samples (the clients must not change them: same sample count, lateness p99 within the machine's
+noise). On a loaded machine latency is mostly waiting for a CPU: compare the CPU per request.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import threading
 import time
@@ -109,6 +112,30 @@ def load(base: str, headers: dict[str, str], run_id: int, clients: int,
     return {kind: np.array([x for r in results for x in r[kind]]) for kind in KINDS}
 
 
+def cpu_seconds(pid: int | None = None) -> float:
+    """User + system CPU time of process ``pid`` (None: this one), s (Linux /proc)."""
+    if pid is None:
+        return time.process_time()
+    fields = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime
+
+
+def measured_load(server_pid: int, *args: Any) -> tuple[dict[str, np.ndarray], dict[str, float]]:
+    """``load(*args)`` with the CPU time the server and this process (the clients) spent."""
+    server, clients, wall = cpu_seconds(server_pid), cpu_seconds(), time.perf_counter()
+    times = load(*args)
+    spent = {"server": cpu_seconds(server_pid) - server, "clients": cpu_seconds() - clients,
+             "wall": time.perf_counter() - wall}
+    return times, spent
+
+
+def report_cpu(times: dict[str, np.ndarray], spent: dict[str, float]) -> None:
+    n = sum(v.size for v in times.values())
+    print(f"    CPU per request: server {spent['server'] / n * 1e3:.1f} ms, clients "
+          f"{spent['clients'] / n * 1e3:.1f} ms; {n / spent['wall']:.0f} requests/s; the server "
+          f"busy {spent['server'] / spent['wall'] * 100:.0f} % of one core")
+
+
 def real_time_run(http: httpx.Client, profile_id: int) -> tuple[int, Any]:
     """A held real-time run, and a function that starts it and waits for its end."""
     run = http.post("/api/runs", json={"profile_id": profile_id, "realtime": True,
@@ -164,12 +191,16 @@ def main(argv: list[str] | None = None) -> int:
         baseline = http.get(f"/api/runs/{baseline_id}").json()
 
         print(f"API under {args.clients} clients; real-time runs of {args.duration:g} s at 1 kHz")
-        idle = load(server.base, headers, baseline_id, args.clients,
-                    lambda: time.sleep(args.idle_seconds))
+        pid = server.process.pid
+        idle, spent = measured_load(pid, server.base, headers, baseline_id, args.clients,
+                                    lambda: time.sleep(args.idle_seconds))
         report_latency("no run (idle)", idle)
+        report_cpu(idle, spent)
         loaded_id, run_loaded = real_time_run(http, profile["id"])
-        busy = load(server.base, headers, baseline_id, args.clients, run_loaded)
+        busy, spent = measured_load(pid, server.base, headers, baseline_id, args.clients,
+                                    run_loaded)
         p99 = report_latency("during the real-time run", busy)
+        report_cpu(busy, spent)
         loaded = http.get(f"/api/runs/{loaded_id}").json()
         http.close()
     finally:
