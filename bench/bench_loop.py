@@ -66,10 +66,38 @@ def main(argv: list[str] | None = None) -> int:
     ratio = duration / median
     print(f"faster than real time: {ratio:.1f}x (target >= {TARGET_RATIO:g}x)")
     if args.profile:
-        profiler = cProfile.Profile()
-        profiler.runcall(one_run, args.preset)
-        pstats.Stats(profiler).sort_stats("tottime").print_stats(15)
+        for compiled in (False, True)[args.no_compare:]:
+            profiler = cProfile.Profile()
+            profiler.runcall(one_run, args.preset, compiled)
+            stats = pstats.Stats(profiler)
+            print(f"\nwhere the time goes, {'compiled' if compiled else 'Python'} upper layer "
+                  "(cProfile tottime, which inflates Python calls):")
+            total = sum(tt for _, _, tt, _, _ in stats.stats.values())
+            for part, spent in sorted(_by_part(stats).items(), key=lambda item: -item[1]):
+                print(f"  {part:<58} {spent:6.3f} s {100 * spent / total:5.1f} %")
+            stats.sort_stats("tottime").print_stats(12)
     return 1 if args.check and ratio < TARGET_RATIO else 0
+
+
+PARTS = (  # (part of the run, the file names it is measured by)
+    ("upper layer (upper, road_load, inertia, profile state)",
+     ("upper", "road_load", "inertia", "steering_input", "schedule")),
+    ("emulated bench (drivers/emulated.py)", ("emulated",)),
+    ("lower layer (core/control.py)", ("control",)),
+    ("loop body (core/loop.py)", ("loop",)),
+    ("safety check (core/safety.py)", ("safety",)),
+)
+
+
+def _by_part(stats: pstats.Stats) -> dict[str, float]:
+    """cProfile's tottime summed by PARTS; the rest (builtins, numpy) as "other"."""
+    out: dict[str, float] = {}
+    for (file, _, _), (_, _, tottime, _, _) in stats.stats.items():
+        name = file.rsplit("/", 1)[-1]
+        part = next((label for label, keys in PARTS if any(k in name for k in keys)),
+                    "other (builtins, numpy, tuple building)")
+        out[part] = out.get(part, 0.0) + tottime
+    return out
 
 
 def _report(label: str, runs: list[tuple[float, float]], duration: float) -> float:
