@@ -6,7 +6,7 @@ from typing import Any
 
 from fastapi import APIRouter, Query, status
 from sqlalchemy import func, select
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, joinedload, selectinload
 
 from app import run_record
 from app.api.deps import Operator, SchedulerDep, SessionDep, Viewer
@@ -34,7 +34,6 @@ from app.storage import (
     ProfileVersion,
     Run,
     RunState,
-    TraceRow,
     User,
     utcnow,
 )
@@ -48,15 +47,27 @@ def actor(user: User) -> str:
     return user.name
 
 
-def get_run(session: Session, run_id: int) -> Run:
-    run = session.get(Run, run_id)
+def get_run(session: Session, run_id: int, *options: Any) -> Run:
+    """The run (loader ``options`` as Session.get takes them), or 404."""
+    run = session.get(Run, run_id, options=options)
     if run is None:
         not_found(f"run {run_id}")
     return run
 
 
+# what run_out reads of a run, loaded with the runs of a page in a few queries (instead of
+# five lazy loads per run, issue 18: 35 ms for a page of 50 runs); of the profile version only
+# what RunOut shows, once per version: its spec is a large JSON document decoded per row
+RUN_OUT_LOADS = (
+    joinedload(Run.bench), joinedload(Run.created_by), selectinload(Run.trace),
+    selectinload(Run.profile_version)
+    .load_only(ProfileVersion.profile_id, ProfileVersion.version)
+    .selectinload(ProfileVersion.profile),
+)  # fmt: skip
+
+
 def run_out(session: Session, run: Run) -> RunOut:
-    trace = session.scalar(select(TraceRow).where(TraceRow.run_id == run.id))
+    trace = run.trace
     parameters = {k: v for k, v in (run.parameters or {}).items() if k != "hold"}
     version = run.profile_version
     return RunOut(
@@ -152,7 +163,8 @@ def list_runs(
     if verdict is not None:
         query = query.where(Run.verdict == verdict)
     total = session.scalar(select(func.count()).select_from(query.subquery())) or 0
-    runs = session.scalars(query.order_by(Run.id.desc()).limit(limit).offset(offset))
+    runs = session.scalars(
+        query.order_by(Run.id.desc()).limit(limit).offset(offset).options(*RUN_OUT_LOADS))
     return RunPage(total=total, items=[run_out(session, r) for r in runs])
 
 
@@ -160,7 +172,7 @@ def list_runs(
             summary="A run: state, profile version, metrics, trace size",
             responses=AUTHED | NOT_FOUND)
 def run_detail(run_id: Id, user: Viewer, session: SessionDep) -> RunOut:
-    return run_out(session, get_run(session, run_id))
+    return run_out(session, get_run(session, run_id, *RUN_OUT_LOADS))
 
 
 @router.post("/runs/{run_id}/start", response_model=RunOut, tags=["runs"],
