@@ -27,27 +27,32 @@ pytestmark = pytest.mark.unit
 RELATIVE = 1e-9
 
 
-def _table(name: str, compiled: bool) -> np.ndarray:
+def _table(name: str, compiled: bool, columns=TRACE_COLUMNS) -> np.ndarray:
     profile = preset(name)
     clock = VirtualClock()
     result = run_loop(profile, emulated_bench_for(profile, clock), clock, compiled_upper=compiled)
     assert result.status == "completed"
-    return np.column_stack([result.trace[column] for column in TRACE_COLUMNS])
+    return np.column_stack([result.trace[column] for column in columns])
 
 
-def _assert_close(actual: np.ndarray, expected: np.ndarray) -> None:
-    scale = np.maximum(np.abs(expected).max(axis=0), 1.0)
-    worst = (np.abs(actual - expected) / scale).max(axis=0)
-    bad = [f"{TRACE_COLUMNS[i]}: {worst[i]:.2e}" for i in np.flatnonzero(worst > RELATIVE)]
+def _assert_close(actual: np.ndarray, expected: np.ndarray, columns=TRACE_COLUMNS) -> None:
+    scale = np.maximum(np.nan_to_num(np.abs(expected)).max(axis=0), 1.0)
+    worst = np.nan_to_num(np.abs(actual - expected) / scale).max(axis=0)
+    same_nan = np.isnan(actual) == np.isnan(expected)
+    bad = [f"{columns[i]}: {worst[i]:.2e}" for i in np.flatnonzero(worst > RELATIVE)]
+    bad += [f"{columns[i]}: NaN where the other is a number"
+            for i in np.flatnonzero(~same_nan.all(axis=0))]
     assert not bad, bad
 
 
 @pytest.mark.parametrize("name", REFERENCE_PRESETS)
 def test_the_compiled_loop_reproduces_the_recorded_reference_trace(name):
     reference = np.load(REFERENCE_FILE)
-    assert list(reference["columns"]) == list(TRACE_COLUMNS)
-    table = _table(name, compiled=True)
-    _assert_close(table[::STRIDE], reference[f"{name}/rows"])
+    # recorded before the chamber channels (NaN without a chamber) joined the trace
+    columns = [str(c) for c in reference["columns"]]
+    assert set(columns) <= set(TRACE_COLUMNS)
+    table = _table(name, compiled=True, columns=columns)
+    _assert_close(table[::STRIDE], reference[f"{name}/rows"], columns)
     sums, expected = table.sum(axis=0), reference[f"{name}/sums"]
     assert np.allclose(sums, expected, rtol=RELATIVE, atol=RELATIVE * len(table))
 
