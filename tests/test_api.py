@@ -10,6 +10,8 @@ from __future__ import annotations
 import io
 import json
 import math
+import shutil
+import subprocess
 from collections.abc import Iterator
 from dataclasses import dataclass
 from datetime import datetime
@@ -24,6 +26,7 @@ from sqlalchemy import Engine, func, select
 
 from app import run_record
 from app.api.campaigns import MAX_RUNS, SweepError, point_profiles, set_path, sweep_points
+from app.api.exports import ascii_text
 from app.scheduler import TRACE_CHANNELS
 from app.server import ServerThread, create_app
 from app.storage import (
@@ -40,6 +43,7 @@ from app.storage import (
     transition,
     upgrade,
 )
+from core.loop import CHANNEL_UNITS
 from core.profiles import preset, preset_names
 
 pytestmark = pytest.mark.integration
@@ -689,6 +693,34 @@ def test_exports_read_back(api: Api, tmp_path: Any) -> None:
         started = datetime.fromisoformat(record["started_at"])
         assert mdf.header.start_time.timestamp() == pytest.approx(started.timestamp(), abs=1e-6)
 
+
+
+def test_mat_units_are_ascii_and_whole_in_every_reader(api: Api, tmp_path: Any) -> None:
+    """Octave reads a .mat string's UTF-8 bytes as characters and cut "N·m" to "N·": the
+    units are spelt in ASCII (N*m, kg*m^2), so scipy and Octave read them whole."""
+    run_id = finished_run_with_trace(api, seconds=0.5)
+    path = tmp_path / "run.mat"
+    path.write_bytes(api.call("GET", f"/api/runs/{run_id}/export", "viewer",
+                              params={"format": "mat"}).content)
+    units = scipy.io.loadmat(path, squeeze_me=True)["units"]
+    read = {name: str(units[name]) for name in units.dtype.names}
+    assert read == {name: ascii_text(CHANNEL_UNITS[name]) for name in ["time", *TRACE_CHANNELS]}
+    assert read["torque_r"] == "N*m" and read["inertia_l"] == "kg*m^2"
+    assert read["speed_l"] == "rad/s" and all(text.isascii() for text in read.values())
+    octave = shutil.which("octave-cli")
+    if octave is None:
+        return  # Octave is optional (Debian's octave package): scipy has read them
+    script = (f"s = load('{path}'); names = fieldnames(s.units);"
+              "for i = 1:numel(names) printf('%s=%s\\n', names{i}, s.units.(names{i})); end")
+    output = subprocess.run([octave, "--no-gui", "--quiet", "--eval", script], check=True,
+                            capture_output=True, text=True, timeout=120).stdout
+    assert dict(line.split("=", 1) for line in output.splitlines() if "=" in line) == read
+
+
+def test_ascii_text_spells_units_and_escapes_the_rest() -> None:
+    assert [ascii_text(u) for u in ("N·m", "kg·m²", "°C", "m³", "µs", "1/m")] == \
+        ["N*m", "kg*m^2", "degC", "m^3", "us", "1/m"]
+    assert ascii_text("Prüfung") == "Pr\\xfcfung"
 
 # --- reports and notes ----------------------------------------------------------------------------
 

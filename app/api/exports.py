@@ -1,13 +1,14 @@
 """A run's full-rate trace as a file: CSV, Parquet, MATLAB .mat or MDF4 (ASAM, via asammdf).
 
 Every format carries the time (s, float64), every channel in the trace's dtype, and the units
-(CSV: in the header as ``name [unit]``; Parquet: field metadata; .mat: a ``units`` struct;
-MDF4: the channel unit), and the run's metadata with its run record (app.run_record): CSV
-``# key: value`` comment lines above the header, Parquet the schema's ``trackbench`` metadata
-(JSON), .mat the ``run`` struct, MDF4 the header comment (JSON), with the MDF4 start of
-measurement set to the run's start. CSV, Parquet and MDF4 are written batch by batch
-(``iter_trace``), so a long run does not have to fit in memory; .mat is written in one go
-(scipy's ``savemat`` takes whole arrays).
+(CSV: in the header as ``name [unit]``; Parquet: field metadata; .mat: a ``units`` struct in
+ASCII spellings, ``N*m``, ``kg*m^2``, ``degC``, since MAT readers such as GNU Octave cut
+non-ASCII text short; MDF4: the channel unit), and the run's metadata with its run record
+(app.run_record): CSV ``# key: value`` comment lines above the header, Parquet the schema's
+``trackbench`` metadata (JSON), .mat the ``run`` struct, MDF4 the header comment (JSON), with
+the MDF4 start of measurement set to the run's start. CSV, Parquet and MDF4 are written batch
+by batch (``iter_trace``), so a long run does not have to fit in memory; .mat is written in
+one go (scipy's ``savemat`` takes whole arrays).
 """
 
 from __future__ import annotations
@@ -39,6 +40,20 @@ BATCH_SAMPLES = 65536
 
 def unit(channel: str) -> str:
     return CHANNEL_UNITS.get(channel, "")
+
+
+# The ASCII spelling of each non-ASCII character a unit uses (the longest match first).
+ASCII_UNIT_SPELLINGS = (("°C", "degC"), ("°", "deg"), ("·", "*"), ("²", "^2"), ("³", "^3"),
+                        ("µ", "u"), ("μ", "u"), ("Ω", "Ohm"), ("−", "-"))
+
+
+def ascii_text(text: str) -> str:
+    """``text`` in ASCII for a .mat file: units spelt as above (``N·m`` -> ``N*m``), any other
+    non-ASCII character as a Python escape (``\\u00fc``): Octave reads a .mat string's
+    UTF-8 bytes as if each were one character and cuts the string at its character count."""
+    for character, spelling in ASCII_UNIT_SPELLINGS:
+        text = text.replace(character, spelling)
+    return text.encode("ascii", "backslashreplace").decode("ascii")
 
 
 def data_channels(channels: tuple[str, ...]) -> list[str]:
@@ -89,10 +104,16 @@ def write_mat(engine: Engine, run_id: int, path: Path, meta: dict[str, Any]) -> 
     channels = data_channels(tuple(trace.channels))
     content: dict[str, Any] = {"time": trace.time}
     content |= {c: trace.channels[c] for c in channels}
-    content["units"] = {c: unit(c) for c in ["time", *channels]}
-    content["run"] = {k: json.dumps(v) if isinstance(v, dict) else v for k, v in meta.items()
-                      if v is not None}
+    content["units"] = {c: ascii_text(unit(c)) for c in ["time", *channels]}
+    content["run"] = {k: _mat_value(v) for k, v in meta.items() if v is not None}
     savemat(path, content, do_compression=True, oned_as="column")
+
+
+def _mat_value(value: Any) -> Any:
+    """A metadata value as the ``run`` struct holds it: objects as JSON, text in ASCII."""
+    if isinstance(value, dict):
+        return json.dumps(value)  # ensure_ascii: escapes are JSON's own
+    return ascii_text(value) if isinstance(value, str) else value
 
 
 def write_mf4(engine: Engine, run_id: int, path: Path, meta: dict[str, Any]) -> None:
