@@ -322,12 +322,12 @@ def test_presets_and_profile_versions(api: Api) -> None:
     created = api.ok("POST", "/api/profiles", "operator", json={"spec": spec})
     assert created["name"] == "versioned" and created["versions"] == [1]
     pid = created["id"]
-    same = api.ok("POST", f"/api/profiles/{pid}/versions", "operator", json={"spec": spec})
-    assert same["version"] == 1  # identical content is not stored twice
-    changed = api.ok("POST", f"/api/profiles/{pid}/versions", "operator",
-                     json={"spec": {**spec, "duration": 3.0, "segments": [
-                         {"start": 0, "end": 3, "speed": 2.0}]}})
-    assert changed["version"] == 2
+    same = api.call("POST", f"/api/profiles/{pid}/versions", "operator", json={"spec": spec})
+    assert same.status_code == 200 and same.json()["version"] == 1  # not stored twice
+    changed = api.call("POST", f"/api/profiles/{pid}/versions", "operator",
+                       json={"spec": {**spec, "duration": 3.0, "segments": [
+                           {"start": 0, "end": 3, "speed": 2.0}]}})
+    assert changed.status_code == 201 and changed.json()["version"] == 2  # created
     assert api.ok("GET", f"/api/profiles/{pid}")["versions"] == [1, 2]
     assert api.ok("GET", f"/api/profiles/{pid}/versions/1")["spec"]["duration"] == 2.0
     run = api.ok("POST", "/api/runs", "operator",
@@ -737,8 +737,10 @@ def test_run_report_html_and_pdf_with_notes_and_refusals(api: Api) -> None:
     ]
     with session_scope(make_sessionmaker(api.engine)) as session:
         session.get(Run, run_id).metrics = {"passed": True, "measurements": measurements}
-    noted = api.ok("POST", f"/api/runs/{run_id}/notes", "operator",
-                   json={"text": "chamber at 23 °C"})
+    answer = api.call("POST", f"/api/runs/{run_id}/notes", "operator",
+                      json={"text": "chamber at 23 °C"})
+    assert answer.status_code == 201  # a note is created
+    noted = answer.json()
     assert [(n["user"], n["text"]) for n in noted["notes"]] == [("operator", "chamber at 23 °C")]
     detail = api.ok("GET", f"/api/runs/{run_id}", "viewer")
     assert detail["verdict"] == "pass" and detail["measurements"] == measurements

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from alembic.runtime.migration import MigrationContext
 from fastapi import APIRouter, Request
+from fastapi.routing import APIRoute
 from sqlalchemy import select
 
 from app import __version__
@@ -22,7 +23,7 @@ from app.storage import BenchRow
 API_PREFIX = "/api"
 
 
-def health(request: Request) -> HealthOut:
+def get_health(request: Request) -> HealthOut:
     """No token needed: for load balancers and the compose healthcheck."""
     state = request.app.state
     with state.engine.connect() as connection:
@@ -41,9 +42,15 @@ def health(request: Request) -> HealthOut:
                      benches=benches)
 
 
+def operation_id(route: APIRoute) -> str:
+    """A route's OpenAPI operation id: its function's name (``create_run``, ``export_run``),
+    what generated clients call their functions, one verb per action."""
+    return route.name
+
+
 def build_router() -> APIRouter:
-    router = APIRouter(prefix=API_PREFIX)
-    router.add_api_route("/health", health, methods=["GET"], response_model=HealthOut,
+    router = APIRouter(prefix=API_PREFIX, generate_unique_id_function=operation_id)
+    router.add_api_route("/health", get_health, methods=["GET"], response_model=HealthOut,
                          tags=["health"], summary="Server health (no token needed)")
     for module in (auth, profiles, library, runs, campaigns, traces, reports, live_ws):
         router.include_router(module.router)

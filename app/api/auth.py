@@ -27,21 +27,21 @@ from app.storage import (
     DEFAULT_TOKEN_LIFETIME,
     User,
     authenticate,
-    create_user,
     hash_password,
     issue_token,
     revoke_token,
     utcnow,
 )
+from app.storage import create_user as store_user
 from app.storage.auth import PASSWORD_MAX, revoke_user_tokens
 from app.storage.models import NAME_LENGTH
 
-router = APIRouter(tags=["auth"])
+router = APIRouter()
 
 
 @router.post(
-    "/auth/token", response_model=TokenOut, summary="Log in: a bearer token for a user",
-    responses=UNAUTHORIZED | TOO_MANY,
+    "/auth/token", response_model=TokenOut, tags=["auth"],
+    summary="Log in: a bearer token for a user", responses=UNAUTHORIZED | TOO_MANY,
 )
 def login(
     request: Request, session: SessionDep,
@@ -71,8 +71,8 @@ def login(
 
 
 @router.post(
-    "/auth/revoke", status_code=status.HTTP_204_NO_CONTENT, summary="Log out: revoke this token",
-    responses=AUTHED,
+    "/auth/revoke", status_code=status.HTTP_204_NO_CONTENT, tags=["auth"],
+    summary="Log out: revoke this token", responses=AUTHED,
 )
 def logout(
     user: Viewer, session: SessionDep, token: Annotated[str | None, Depends(oauth2_scheme)]
@@ -81,24 +81,26 @@ def logout(
     session.commit()
 
 
-@router.get("/auth/me", response_model=UserOut, summary="The logged-in user", responses=AUTHED)
-def me(user: Viewer) -> User:
+@router.get("/auth/me", response_model=UserOut, tags=["auth"], summary="The logged-in user",
+            responses=AUTHED)
+def get_current_user(user: Viewer) -> User:
     return user
 
 
-@router.get("/users", response_model=list[UserOut], summary="List users", responses=AUTHED)
+@router.get("/users", response_model=list[UserOut], tags=["users"], summary="List users",
+            responses=AUTHED)
 def list_users(user: Admin, session: SessionDep) -> list[User]:
     return list(session.scalars(select(User).order_by(User.id)))
 
 
 @router.post(
-    "/users", response_model=UserOut, status_code=status.HTTP_201_CREATED,
+    "/users", response_model=UserOut, status_code=status.HTTP_201_CREATED, tags=["users"],
     summary="Add a user", responses=AUTHED | CONFLICT,
 )
-def add_user(body: UserCreate, user: Admin, session: SessionDep) -> User:
+def create_user(body: UserCreate, user: Admin, session: SessionDep) -> User:
     with unique_name(session, "user", body.name):
         try:
-            new = create_user(session, body.name, body.role, body.password.get_secret_value())
+            new = store_user(session, body.name, body.role, body.password.get_secret_value())
         except ValueError:  # the one thing a valid body can still be refused for: the name
             conflict(f"a user named {body.name!r} already exists")
         session.commit()
@@ -106,7 +108,7 @@ def add_user(body: UserCreate, user: Admin, session: SessionDep) -> User:
 
 
 @router.patch(
-    "/users/{user_id}", response_model=UserOut,
+    "/users/{user_id}", response_model=UserOut, tags=["users"],
     summary="Change a user's role, password or active flag", responses=AUTHED | NOT_FOUND,
 )
 def update_user(user_id: Id, body: UserUpdate, user: Admin, session: SessionDep,

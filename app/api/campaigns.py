@@ -156,7 +156,7 @@ def list_campaigns(user: Viewer, session: SessionDep) -> list[CampaignOut]:
 
 @router.get("/campaigns/{campaign_id}", response_model=CampaignOut,
             summary="A campaign with its runs' states and metrics", responses=AUTHED | NOT_FOUND)
-def campaign_detail(campaign_id: Id, user: Viewer, session: SessionDep) -> CampaignOut:
+def get_campaign(campaign_id: Id, user: Viewer, session: SessionDep) -> CampaignOut:
     campaign = session.get(Campaign, campaign_id)
     if campaign is None:
         not_found(f"campaign {campaign_id}")

@@ -14,9 +14,10 @@ from fastapi import APIRouter, Request
 from pydantic import BaseModel, Field
 from sqlalchemy.orm import Session
 
+from app.api import operation_id
 from app.api.deps import SessionDep, Viewer
 from app.api.errors import AUTHED, CONFLICT, NOT_FOUND, conflict, not_found
-from app.api.runs import get_run
+from app.api.runs import find_run
 from app.api.schemas import Id, _In
 from app.settings import load_settings
 from app.storage import read_trace, trace_info
@@ -25,7 +26,7 @@ from core.metrics import relative_error_pct
 from core.profiles import ProfileError, TestProfile, profile_from_dict
 from core.safety import SafetyLimits
 
-router = APIRouter(prefix="/console", tags=["console"])
+router = APIRouter(prefix="/console", tags=["console"], generate_unique_id_function=operation_id)
 
 KMH_PER_MS = 3.6
 _view3d_lock = threading.Lock()
@@ -76,7 +77,7 @@ class View3DIn(_In):
 
 
 def _profile(session: Session, run_id: int) -> TestProfile:
-    run = get_run(session, run_id)
+    run = find_run(session, run_id)
     try:
         return profile_from_dict(run.profile_version.spec)
     except ProfileError as exc:
@@ -92,7 +93,7 @@ def _view3d_out(request: Request) -> View3DOut:
 
 @router.get("/config", response_model=ConsoleConfigOut, summary="The console's settings",
             responses=AUTHED)
-def config(request: Request, user: Viewer) -> ConsoleConfigOut:
+def get_console_config(request: Request, user: Viewer) -> ConsoleConfigOut:
     limits = SafetyLimits()
     return ConsoleConfigOut(
         server_time=time.time(),
@@ -113,7 +114,7 @@ def _finite(value: float) -> float | None:
 @router.get("/runs/{run_id}/table", response_model=TableOut,
             summary="Table-1 style theoretical vs measured speed and torque over the stable "
                     "phase", responses=AUTHED | NOT_FOUND | CONFLICT)
-def table(run_id: Id, user: Viewer, session: SessionDep) -> TableOut:
+def get_run_table(run_id: Id, user: Viewer, session: SessionDep) -> TableOut:
     profile = _profile(session, run_id)
     try:
         info = trace_info(session, run_id)
@@ -174,14 +175,15 @@ def _local_host(request: Request) -> str:
 
 @router.get("/view3d", response_model=View3DOut, summary="The 3D view's port and run",
             responses=AUTHED)
-def view3d_status(request: Request, user: Viewer) -> View3DOut:
+def get_view3d(request: Request, user: Viewer) -> View3DOut:
     return _view3d_out(request)
 
 
 @router.post("/view3d", response_model=View3DOut,
              summary="Show a run in the 3D view (started on first use)",
              responses=AUTHED | NOT_FOUND | CONFLICT)
-def view3d_show(body: View3DIn, request: Request, user: Viewer, session: SessionDep) -> View3DOut:
+def show_run_in_view3d(body: View3DIn, request: Request, user: Viewer,
+                       session: SessionDep) -> View3DOut:
     """Live while the run runs, scrubbable once it has ended. Everyone looking at the 3D view
     sees the run shown last."""
     _profile(session, body.run_id)  # 404 / 409 before anything starts

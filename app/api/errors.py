@@ -8,7 +8,7 @@ violations, so a client reads bad input the same way whoever found it.
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from typing import Any, NoReturn
 
@@ -48,6 +48,12 @@ TOO_MANY = {429: {**_doc("too many failed log-ins: wait Retry-After seconds"),
                   "headers": {"Retry-After": {"schema": {"type": "integer"},
                                               "description": "seconds to wait"}}}}
 AUTHED = UNAUTHORIZED | FORBIDDEN  # every route behind a role
+
+
+def binary_content(media_types: Iterable[str]) -> dict[str, Any]:
+    """The OpenAPI ``content`` of a file answer: bytes in each media type (so a generated
+    client hands back the file's bytes instead of nothing)."""
+    return {media: {"schema": {"type": "string", "format": "binary"}} for media in media_types}
 
 
 def not_found(what: str) -> NoReturn:

@@ -80,7 +80,7 @@ def _library_routes(model: Item, body_model: type[VehicleIn] | type[SoilIn],
 
     @router.post(f"/{path}", response_model=LibraryOut, status_code=status.HTTP_201_CREATED,
                  tags=tag, summary=f"Add a {noun}", responses=AUTHED | CONFLICT,
-                 name=f"add_{noun}")
+                 name=f"create_{noun}")
     def add_item(body: body_model, user: Operator, session: SessionDep) -> Any:  # type: ignore[valid-type]
         params = _validated_params(spec, body.params)
         _check_unique(session, model, body.name, None)
@@ -97,7 +97,7 @@ def _library_routes(model: Item, body_model: type[VehicleIn] | type[SoilIn],
 
     @router.put(f"/{path}/{{item_id}}", response_model=LibraryOut, tags=tag,
                 summary=f"Replace a {noun}", responses=AUTHED | NOT_FOUND | CONFLICT,
-                name=f"put_{noun}")
+                name=f"replace_{noun}")
     def put_item(item_id: Id, body: body_model, user: Operator, session: SessionDep) -> Any:  # type: ignore[valid-type]
         item = _get(session, model, item_id)
         params = _validated_params(spec, body.params)
@@ -146,7 +146,7 @@ def bench_out(scheduler: Any, bench: BenchRow) -> BenchOut:
     )
 
 
-def get_bench(session: Session, name: str) -> BenchRow:
+def find_bench(session: Session, name: str) -> BenchRow:
     bench = session.scalar(select(BenchRow).where(BenchRow.name == name))
     if bench is None:
         not_found(f"bench {name!r}")
@@ -166,7 +166,8 @@ def list_benches(user: Viewer, session: SessionDep, scheduler: SchedulerDep) -> 
 @router.post("/benches", response_model=BenchOut, status_code=status.HTTP_201_CREATED,
              tags=bench_tag, summary="Add a bench (the scheduler takes it up within seconds)",
              responses=AUTHED | CONFLICT)
-def add_bench(body: BenchIn, user: Admin, session: SessionDep, scheduler: SchedulerDep) -> BenchOut:
+def create_bench(body: BenchIn, user: Admin, session: SessionDep,
+                 scheduler: SchedulerDep) -> BenchOut:
     _check_unique(session, BenchRow, body.name, None)
     _check_bench_config(body.kind, body.config)
     bench = BenchRow(**body.model_dump())
@@ -186,9 +187,9 @@ def _check_bench_config(kind: str, config: Any) -> None:
 
 @router.get("/benches/{name}", response_model=BenchOut, tags=bench_tag,
             summary="One bench with its state", responses=AUTHED | NOT_FOUND)
-def bench_detail(name: Name, user: Viewer, session: SessionDep,
+def get_bench(name: Name, user: Viewer, session: SessionDep,
                  scheduler: SchedulerDep) -> BenchOut:
-    return bench_out(scheduler, get_bench(session, name))
+    return bench_out(scheduler, find_bench(session, name))
 
 
 @router.patch("/benches/{name}", response_model=BenchOut, tags=bench_tag,
@@ -196,7 +197,7 @@ def bench_detail(name: Name, user: Viewer, session: SessionDep,
               responses=AUTHED | NOT_FOUND)
 def update_bench(name: Name, body: BenchUpdate, user: Admin, session: SessionDep,
                  scheduler: SchedulerDep) -> BenchOut:
-    bench = get_bench(session, name)
+    bench = find_bench(session, name)
     if body.config is not None:
         _check_bench_config(bench.kind, body.config)
     for field, value in body.model_dump(exclude_none=True).items():
@@ -209,7 +210,7 @@ def update_bench(name: Name, body: BenchUpdate, user: Admin, session: SessionDep
                summary="Delete a disabled bench that never ran anything",
                responses=AUTHED | NOT_FOUND | CONFLICT)
 def delete_bench(name: Name, user: Admin, session: SessionDep) -> None:
-    bench = get_bench(session, name)
+    bench = find_bench(session, name)
     if bench.enabled:
         conflict(f"bench {name!r} is enabled: disable it first (PATCH enabled=false)")
     runs = session.scalar(select(func.count(Run.id)).where(Run.bench_id == bench.id))

@@ -7,7 +7,7 @@ from collections.abc import Callable
 from typing import Any, TypeVar
 
 import numpy as np
-from fastapi import APIRouter, Query, status
+from fastapi import APIRouter, Query, Response, status
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
@@ -39,10 +39,10 @@ from app.api.schemas import (
 from app.storage import (
     Profile,
     ProfileVersion,
-    create_profile,
     latest_version,
     profile_version,
 )
+from app.storage import create_profile as store_profile
 from app.storage.models import NAME_LENGTH
 from core.profiles import ProfileError, TestProfile, preset, preset_names, profile_from_dict
 from core.steering_input import curvature as curvature_from_yaw
@@ -67,7 +67,7 @@ def preset_profile(name: str, loc: tuple[str, ...] = ("body", "preset")) -> Test
     return preset(name)
 
 
-def get_profile(session: Session, profile_id: int) -> Profile:
+def find_profile(session: Session, profile_id: int) -> Profile:
     profile = session.get(Profile, profile_id)
     if profile is None:
         not_found(f"profile {profile_id}")
@@ -99,10 +99,10 @@ def resolve_version(
         name = PRESET_PREFIX + preset_name
         profile = session.scalar(select(Profile).where(Profile.name == name))
         if profile is None:
-            return create_profile(session, name, spec, description=spec.description)
+            return store_profile(session, name, spec, description=spec.description)
         return profile_version(session, profile, spec)
     assert profile_id is not None  # the request model asks for exactly one
-    return get_version(session, get_profile(session, profile_id), version)
+    return get_version(session, find_profile(session, profile_id), version)
 
 
 def with_retry(session: Session, store: Callable[[], T], attempts: int = 3) -> T:
@@ -165,7 +165,7 @@ def list_profiles(
 @router.post("/profiles", response_model=ProfileOut, status_code=status.HTTP_201_CREATED,
              summary="Create a profile (version 1) from a spec or a preset",
              responses=AUTHED | CONFLICT)
-def add_profile(body: ProfileCreate, user: Operator, session: SessionDep) -> ProfileOut:
+def create_profile(body: ProfileCreate, user: Operator, session: SessionDep) -> ProfileOut:
     if body.spec is not None:
         spec = validated_spec(body.spec)
     else:
@@ -183,7 +183,7 @@ def add_profile(body: ProfileCreate, user: Operator, session: SessionDep) -> Pro
                 f"at most {DESCRIPTION_LENGTH} characters", len(description))
     with unique_name(session, "profile", name):
         try:
-            version = create_profile(session, name, spec, description, user)
+            version = store_profile(session, name, spec, description, user)
         except ValueError:  # the name was checked above: what is left is that it is taken
             conflict(f"a profile named {name!r} already exists")
         session.commit()
@@ -192,35 +192,40 @@ def add_profile(body: ProfileCreate, user: Operator, session: SessionDep) -> Pro
 
 @router.get("/profiles/{profile_id}", response_model=ProfileOut,
             summary="A profile with its latest version", responses=AUTHED | NOT_FOUND)
-def profile_detail(profile_id: Id, user: Viewer, session: SessionDep) -> ProfileOut:
-    return profile_out(session, get_profile(session, profile_id))
+def get_profile(profile_id: Id, user: Viewer, session: SessionDep) -> ProfileOut:
+    return profile_out(session, find_profile(session, profile_id))
 
 
 @router.post("/profiles/{profile_id}/versions", response_model=VersionOut,
-             summary="Save a new version (identical content returns the existing version)",
-             responses=AUTHED | NOT_FOUND)
-def add_profile_version(profile_id: Id, body: VersionCreate, user: Operator,
-                        session: SessionDep) -> VersionOut:
-    profile = get_profile(session, profile_id)
+             status_code=status.HTTP_201_CREATED,
+             summary="Save a new version (201; identical content: the existing version, 200)",
+             responses=AUTHED | NOT_FOUND | {200: {
+                 "model": VersionOut, "description": "a version with this content exists"}})
+def create_profile_version(profile_id: Id, body: VersionCreate, user: Operator,
+                           session: SessionDep, response: Response) -> VersionOut:
+    profile = find_profile(session, profile_id)
     if profile.name.startswith(PRESET_PREFIX):
         invalid(("path", "profile_id"), f"profile {profile_id} holds a preset; copy it first")
     spec = validated_spec(body.spec)
+    newest = latest_version(session, profile).version
     version = profile_version(session, profile, spec, user)
     session.commit()
+    if version.version <= newest:  # nothing was created
+        response.status_code = status.HTTP_200_OK
     return version_out(version)
 
 
 @router.get("/profiles/{profile_id}/versions/{version}", response_model=VersionOut,
             summary="One version of a profile", responses=AUTHED | NOT_FOUND)
-def profile_version_detail(profile_id: Id, version: Id, user: Viewer,
+def get_profile_version(profile_id: Id, version: Id, user: Viewer,
                            session: SessionDep) -> VersionOut:
-    return version_out(get_version(session, get_profile(session, profile_id), version))
+    return version_out(get_version(session, find_profile(session, profile_id), version))
 
 
 @router.post("/profiles/preview", response_model=PreviewOut,
              summary="Target speed, curvature, yaw rate, slope and heading over time",
              responses=AUTHED | NOT_FOUND)
-def preview(body: PreviewIn, user: Viewer, session: SessionDep) -> PreviewOut:
+def preview_profile(body: PreviewIn, user: Viewer, session: SessionDep) -> PreviewOut:
     """Computed by the profile model (``TestProfile.state_at``, steering map Eq. 49-50) on
     ``points`` evenly spaced instants; nothing is stored."""
     if body.spec is not None:
@@ -229,7 +234,7 @@ def preview(body: PreviewIn, user: Viewer, session: SessionDep) -> PreviewOut:
         profile = preset_profile(body.preset)
     else:
         assert body.profile_id is not None
-        stored = get_version(session, get_profile(session, body.profile_id), body.version)
+        stored = get_version(session, find_profile(session, body.profile_id), body.version)
         profile = validated_spec(stored.spec, ("stored", "spec"))
     return profile_preview(profile, body.points)
 

@@ -10,20 +10,20 @@ from sqlalchemy import Engine
 
 from app import run_record
 from app.api.deps import SessionDep, Viewer
-from app.api.errors import AUTHED, CONFLICT, NOT_FOUND, conflict, not_found
-from app.api.runs import get_run
+from app.api.errors import AUTHED, CONFLICT, NOT_FOUND, binary_content, conflict, not_found
+from app.api.runs import find_run
 from app.api.schemas import Id
 from app.report import CampaignReport, RunReport, campaign_html, campaign_pdf, run_html, run_pdf
 from app.storage import FINAL_STATES, Campaign, Run, read_full_trace, trace_info
 from core.metrics import table1_rows
 from core.profiles import profile_from_dict
 
-router = APIRouter(tags=["reports"])
+router = APIRouter()
 ReportFormat = Literal["html", "pdf"]
 FORMAT = Annotated[ReportFormat, Query(description="html (self-contained) or pdf")]
 MEDIA = {"html": "text/html; charset=utf-8", "pdf": "application/pdf"}
 ANSWERS = AUTHED | NOT_FOUND | CONFLICT | {
-    200: {"description": "the report", "content": {"text/html": {}, "application/pdf": {}}}}
+    200: {"description": "the report", "content": binary_content(["text/html", "application/pdf"])}}
 
 
 def _trace(engine: Engine, run_id: int) -> dict[str, Any] | None:
@@ -57,12 +57,12 @@ def _answer(body: str | bytes, format: ReportFormat, name: str) -> Response:
                     headers={"content-disposition": f'inline; filename="{name}.{format}"'})
 
 
-@router.get("/runs/{run_id}/report", response_class=Response, responses=ANSWERS,
+@router.get("/runs/{run_id}/report", response_class=Response, tags=["runs"], responses=ANSWERS,
             summary="A run's test report: verdict, measurements, Table 1, plots, record")
-def run_report(run_id: Id, request: Request, user: Viewer, session: SessionDep,
+def get_run_report(run_id: Id, request: Request, user: Viewer, session: SessionDep,
                format: FORMAT = "html") -> Response:
     """409 while the run is queued or running (nothing to report yet)."""
-    run = get_run(session, run_id)
+    run = find_run(session, run_id)
     if run.state not in FINAL_STATES:
         conflict(f"run {run_id} is {run.state.value}: its report comes when it has ended")
     report = stored_run_report(request.app.state.engine, run)
@@ -81,9 +81,10 @@ def campaign_report_of(campaign: Campaign) -> CampaignReport:
               for run in campaign.runs])
 
 
-@router.get("/campaigns/{campaign_id}/report", response_class=Response, responses=ANSWERS,
+@router.get("/campaigns/{campaign_id}/report", response_class=Response, tags=["campaigns"],
+            responses=ANSWERS,
             summary="A campaign's report: each run's measurements beside the swept parameters")
-def campaign_report(campaign_id: Id, user: Viewer, session: SessionDep,
+def get_campaign_report(campaign_id: Id, user: Viewer, session: SessionDep,
                     format: FORMAT = "html") -> Response:
     """Runs that have not ended yet are listed with their state and no measurements."""
     campaign = session.get(Campaign, campaign_id)

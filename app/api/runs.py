@@ -11,7 +11,7 @@ from sqlalchemy.orm import Session
 from app import run_record
 from app.api.deps import Operator, SchedulerDep, SessionDep, Viewer
 from app.api.errors import AUTHED, CONFLICT, NOT_FOUND, conflict, not_found
-from app.api.library import bench_out, get_bench
+from app.api.library import bench_out, find_bench
 from app.api.profiles import resolve_version, with_retry
 from app.api.schemas import (
     BenchOut,
@@ -47,7 +47,7 @@ def actor(user: User) -> str:
     return user.name
 
 
-def get_run(session: Session, run_id: int) -> Run:
+def find_run(session: Session, run_id: int) -> Run:
     run = session.get(Run, run_id)
     if run is None:
         not_found(f"run {run_id}")
@@ -77,7 +77,7 @@ def run_out(session: Session, run: Run) -> RunOut:
 def choose_bench(session: Session, name: str | None) -> BenchRow:
     """The named bench, else ``emulated``, else the first enabled one; 409 if disabled."""
     if name is not None:
-        bench = get_bench(session, name)
+        bench = find_bench(session, name)
     else:
         bench = session.scalar(select(BenchRow).where(BenchRow.name == DEFAULT_BENCH)) or \
             session.scalar(select(BenchRow).where(BenchRow.enabled.is_(True)).order_by(BenchRow.id))
@@ -154,8 +154,8 @@ def list_runs(
 @router.get("/runs/{run_id}", response_model=RunOut, tags=["runs"],
             summary="A run: state, profile version, metrics, trace size",
             responses=AUTHED | NOT_FOUND)
-def run_detail(run_id: Id, user: Viewer, session: SessionDep) -> RunOut:
-    return run_out(session, get_run(session, run_id))
+def get_run(run_id: Id, user: Viewer, session: SessionDep) -> RunOut:
+    return run_out(session, find_run(session, run_id))
 
 
 @router.post("/runs/{run_id}/start", response_model=RunOut, tags=["runs"],
@@ -165,7 +165,7 @@ def start_run(run_id: Id, user: Operator, session: SessionDep,
     """409 if the run is not queued, or its bench is running another run or is e-stopped."""
     from app.scheduler import BenchBusy
 
-    run = get_run(session, run_id)
+    run = find_run(session, run_id)
     if run.state is not RunState.QUEUED:
         conflict(f"run {run_id} is {run.state.value}: only a queued run can be started")
     try:
@@ -183,7 +183,7 @@ def abort_run(run_id: Id, user: Operator, session: SessionDep,
               scheduler: SchedulerDep) -> RunOut:
     """A queued run ends aborted at once; a running one is stopped by its worker (the bench
     ramps its torque down) and ends aborted with its data, shortly after this returns."""
-    run = get_run(session, run_id)
+    run = find_run(session, run_id)
     if run.state in FINAL_STATES:
         conflict(f"run {run_id} is {run.state.value}: only a queued or running run can be "
                  "aborted")
@@ -213,29 +213,30 @@ def _events(session: Session, where: Any, kind: EventKind | None, after: int,
 @router.get("/runs/{run_id}/events", response_model=list[EventOut], tags=["runs"],
             summary="A run's events (state changes, limit trips, faults, operator actions)",
             responses=AUTHED | NOT_FOUND)
-def run_events(
+def list_run_events(
     run_id: Id, user: Viewer, session: SessionDep, kind: EventKind | None = None,
     after_id: int = Query(0, ge=0, le=2**62, description="only events with a larger id"),
     limit: int = Query(1000, ge=1, le=10000),
 ) -> list[EventOut]:
-    get_run(session, run_id)
+    find_run(session, run_id)
     return _events(session, EventRow.run_id == run_id, kind, after_id, limit)
 
 
 @router.get("/runs/{run_id}/metrics", response_model=dict[str, Any], tags=["runs"],
             summary="A finished run's metrics and pass/fail (null until it ends)",
             responses=AUTHED | NOT_FOUND)
-def run_metrics(run_id: Id, user: Viewer, session: SessionDep) -> dict[str, Any]:
-    run = get_run(session, run_id)
+def get_run_metrics(run_id: Id, user: Viewer, session: SessionDep) -> dict[str, Any]:
+    run = find_run(session, run_id)
     return {"run_id": run.id, "state": run.state.value, "passed": run.passed,
             "metrics": run.metrics}
 
 
 @router.post("/runs/{run_id}/notes", response_model=RunOut, tags=["runs"],
+             status_code=status.HTTP_201_CREATED,
              summary="Add an operator note to a run (who and when are recorded)",
              responses=AUTHED | NOT_FOUND)
-def add_note(run_id: Id, body: NoteCreate, user: Operator, session: SessionDep) -> RunOut:
-    run = get_run(session, run_id)
+def create_run_note(run_id: Id, body: NoteCreate, user: Operator, session: SessionDep) -> RunOut:
+    run = find_run(session, run_id)
     note = {"user": user.name, "time": utcnow().isoformat(), "text": body.text}
     run.notes = [*(run.notes or []), note]  # a new list: JSON columns track assignment only
     session.commit()
@@ -248,8 +249,9 @@ def add_note(run_id: Id, body: NoteCreate, user: Operator, session: SessionDep) 
 @router.post("/benches/{name}/estop", response_model=BenchOut, tags=["benches"],
              summary="Emergency stop: stop the bench now and latch it until reset",
              responses=AUTHED | NOT_FOUND)
-def estop(name: Name, user: Operator, session: SessionDep, scheduler: SchedulerDep) -> BenchOut:
-    bench = get_bench(session, name)
+def estop_bench(name: Name, user: Operator, session: SessionDep,
+                scheduler: SchedulerDep) -> BenchOut:
+    bench = find_bench(session, name)
     try:
         scheduler.estop(name, actor(user))
     except KeyError:
@@ -259,8 +261,9 @@ def estop(name: Name, user: Operator, session: SessionDep, scheduler: SchedulerD
 
 @router.post("/benches/{name}/reset", response_model=BenchOut, tags=["benches"],
              summary="Release an e-stopped bench", responses=AUTHED | NOT_FOUND | CONFLICT)
-def reset(name: Name, user: Operator, session: SessionDep, scheduler: SchedulerDep) -> BenchOut:
-    bench = get_bench(session, name)
+def reset_bench(name: Name, user: Operator, session: SessionDep,
+                scheduler: SchedulerDep) -> BenchOut:
+    bench = find_bench(session, name)
     try:
         scheduler.reset(name, actor(user))
     except KeyError:
@@ -273,9 +276,9 @@ def reset(name: Name, user: Operator, session: SessionDep, scheduler: SchedulerD
 @router.get("/benches/{name}/events", response_model=list[EventOut], tags=["benches"],
             summary="A bench's events (e-stops, resets, worker faults, its runs' events)",
             responses=AUTHED | NOT_FOUND)
-def bench_events(
+def list_bench_events(
     name: Name, user: Viewer, session: SessionDep, kind: EventKind | None = None,
     after_id: int = Query(0, ge=0, le=2**62), limit: int = Query(1000, ge=1, le=10000),
 ) -> list[EventOut]:
-    bench = get_bench(session, name)
+    bench = find_bench(session, name)
     return _events(session, EventRow.bench_id == bench.id, kind, after_id, limit)

@@ -16,19 +16,19 @@ from starlette.background import BackgroundTask
 
 from app import run_record
 from app.api.deps import SessionDep, Viewer
-from app.api.errors import AUTHED, CONFLICT, NOT_FOUND, conflict, invalid
+from app.api.errors import AUTHED, CONFLICT, NOT_FOUND, binary_content, conflict, invalid
 from app.api.exports import MEDIA_TYPES, WRITERS, data_channels, unit
-from app.api.runs import get_run
+from app.api.runs import find_run
 from app.api.schemas import ExportFormat, Id, TraceOut
 from app.storage import TraceData, TraceInfo, read_trace, trace_info
 
-router = APIRouter(tags=["traces"])
+router = APIRouter(tags=["runs"])
 Time = Annotated[float | None, Query(allow_inf_nan=False, description="s since the run start")]
 
 
 def stored_trace(session: Session, run_id: int) -> TraceInfo:
     """The trace header of an existing run; 404 for an unknown run, 409 if it has no trace."""
-    run = get_run(session, run_id)
+    run = find_run(session, run_id)
     try:
         return trace_info(session, run_id)
     except ValueError:
@@ -73,7 +73,7 @@ def _json_values(values: np.ndarray) -> np.ndarray:
 @router.get("/runs/{run_id}/trace", response_model=TraceOut,
             summary="Time window of some channels, min/max-downsampled to at most `points`",
             responses=AUTHED | NOT_FOUND | CONFLICT)
-def trace(
+def get_run_trace(
     run_id: Id, user: Viewer, session: SessionDep,
     channels: str | None = Query(None, description="comma-separated names (default: all)"),
     start: Time = None, end: Time = None,
@@ -110,16 +110,16 @@ def trace(
     "/runs/{run_id}/export",
     summary="The run's full-rate trace as a CSV, Parquet, .mat or MF4 file",
     responses=AUTHED | NOT_FOUND | CONFLICT | {
-        200: {"description": "the file", "content": {t: {} for t in MEDIA_TYPES.values()}}},
+        200: {"description": "the file", "content": binary_content(MEDIA_TYPES.values())}},
     response_class=FileResponse,
 )
-def export(
+def export_run(
     run_id: Id, request: Request, user: Viewer, session: SessionDep,
     format: Annotated[ExportFormat, Query(description="csv, parquet, mat or mf4")],
 ) -> FileResponse:
     """A trace without samples (a run stopped before its first one) is a file with the
     channels and no rows, as ``/trace`` answers it with empty arrays: both 200."""
-    run = get_run(session, run_id)
+    run = find_run(session, run_id)
     info = stored_trace(session, run_id)
     version = run.profile_version
     meta = {"run_id": run.id, "state": run.state.value, "bench": run.bench.name,
