@@ -50,10 +50,16 @@ TOO_MANY = {429: {**_doc("too many failed log-ins: wait Retry-After seconds"),
 AUTHED = UNAUTHORIZED | FORBIDDEN  # every route behind a role
 
 
+BINARY = {"schema": {"type": "string", "format": "binary"}}
+OCTET_STREAM = "application/octet-stream"
+
+
 def binary_content(media_types: Iterable[str]) -> dict[str, Any]:
-    """The OpenAPI ``content`` of a file answer: bytes in each media type (so a generated
-    client hands back the file's bytes instead of nothing)."""
-    return {media: {"schema": {"type": "string", "format": "binary"}} for media in media_types}
+    """The OpenAPI ``content`` of a file answer: bytes in each media type, so a generated
+    client hands back the file's bytes. ``application/octet-stream`` first when it is one of
+    them: openapi-python-client reads the answer as the first media type it knows."""
+    ordered = sorted(media_types, key=lambda media: media != OCTET_STREAM)
+    return {media: BINARY for media in ordered}
 
 
 def not_found(what: str) -> NoReturn:

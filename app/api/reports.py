@@ -23,7 +23,8 @@ ReportFormat = Literal["html", "pdf"]
 FORMAT = Annotated[ReportFormat, Query(description="html (self-contained) or pdf")]
 MEDIA = {"html": "text/html; charset=utf-8", "pdf": "application/pdf"}
 ANSWERS = AUTHED | NOT_FOUND | CONFLICT | {
-    200: {"description": "the report", "content": binary_content(["text/html", "application/pdf"])}}
+    200: {"description": "the report (HTML is text, PDF bytes)", "content": {
+        "text/html": {"schema": {"type": "string"}}, **binary_content(["application/pdf"])}}}
 
 
 def _trace(engine: Engine, run_id: int) -> dict[str, Any] | None:
