@@ -128,6 +128,7 @@ def create_app(
     app = FastAPI(
         title="trackbench", version=__version__, description=DESCRIPTION, lifespan=lifespan,
         openapi_url=f"{API_PREFIX}/openapi.json", docs_url=None, redoc_url=None,
+        separate_input_output_schemas=False,  # one schema per model (see app.api.schemas)
     )
     app.state.database_url = url
     app.state.login_throttle = LoginThrottle()

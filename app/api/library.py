@@ -26,10 +26,11 @@ from app.api.schemas import (
     BenchStatusOut,
     BenchUpdate,
     Id,
-    LibraryOut,
     Name,
     SoilIn,
+    SoilOut,
     VehicleIn,
+    VehicleOut,
 )
 from app.storage import BenchRow, EventRow, Run, Soil, Vehicle
 from core.profiles import SoilSpec, VehicleSpec
@@ -69,16 +70,17 @@ def _get(session: Session, model: Item, item_id: int) -> Any:
 
 
 def _library_routes(model: Item, body_model: type[VehicleIn] | type[SoilIn],
-                    spec: type[BaseModel], path: str) -> None:
+                    out_model: type[VehicleOut] | type[SoilOut], spec: type[BaseModel],
+                    path: str) -> None:
     noun = model.__tablename__[:-1]
     tag = [model.__tablename__]
 
-    @router.get(f"/{path}", response_model=list[LibraryOut], tags=tag, summary=f"List {path}",
+    @router.get(f"/{path}", response_model=list[out_model], tags=tag, summary=f"List {path}",
                 responses=AUTHED, name=f"list_{path}")
     def list_items(user: Viewer, session: SessionDep) -> list[Any]:
         return list(session.scalars(select(model).order_by(model.id)))
 
-    @router.post(f"/{path}", response_model=LibraryOut, status_code=status.HTTP_201_CREATED,
+    @router.post(f"/{path}", response_model=out_model, status_code=status.HTTP_201_CREATED,
                  tags=tag, summary=f"Add a {noun}", responses=AUTHED | CONFLICT,
                  name=f"create_{noun}")
     def add_item(body: body_model, user: Operator, session: SessionDep) -> Any:  # type: ignore[valid-type]
@@ -90,12 +92,12 @@ def _library_routes(model: Item, body_model: type[VehicleIn] | type[SoilIn],
             session.commit()
         return item
 
-    @router.get(f"/{path}/{{item_id}}", response_model=LibraryOut, tags=tag,
+    @router.get(f"/{path}/{{item_id}}", response_model=out_model, tags=tag,
                 summary=f"One {noun}", responses=AUTHED | NOT_FOUND, name=f"get_{noun}")
     def get_item(item_id: Id, user: Viewer, session: SessionDep) -> Any:
         return _get(session, model, item_id)
 
-    @router.put(f"/{path}/{{item_id}}", response_model=LibraryOut, tags=tag,
+    @router.put(f"/{path}/{{item_id}}", response_model=out_model, tags=tag,
                 summary=f"Replace a {noun}", responses=AUTHED | NOT_FOUND | CONFLICT,
                 name=f"replace_{noun}")
     def put_item(item_id: Id, body: body_model, user: Operator, session: SessionDep) -> Any:  # type: ignore[valid-type]
@@ -115,8 +117,8 @@ def _library_routes(model: Item, body_model: type[VehicleIn] | type[SoilIn],
         session.commit()
 
 
-_library_routes(Vehicle, VehicleIn, VehicleSpec, "vehicles")
-_library_routes(Soil, SoilIn, SoilSpec, "soils")
+_library_routes(Vehicle, VehicleIn, VehicleOut, VehicleSpec, "vehicles")
+_library_routes(Soil, SoilIn, SoilOut, SoilSpec, "soils")
 
 
 # --- benches -----------------------------------------------------------------------------------

@@ -20,6 +20,7 @@ from app.api.schemas import (
     Name,
     NoteCreate,
     RunCreate,
+    RunMetricsOut,
     RunOut,
     RunPage,
     Verdict,
@@ -222,13 +223,12 @@ def list_run_events(
     return _events(session, EventRow.run_id == run_id, kind, after_id, limit)
 
 
-@router.get("/runs/{run_id}/metrics", response_model=dict[str, Any], tags=["runs"],
+@router.get("/runs/{run_id}/metrics", response_model=RunMetricsOut, tags=["runs"],
             summary="A finished run's metrics and pass/fail (null until it ends)",
             responses=AUTHED | NOT_FOUND)
-def get_run_metrics(run_id: Id, user: Viewer, session: SessionDep) -> dict[str, Any]:
+def get_run_metrics(run_id: Id, user: Viewer, session: SessionDep) -> RunMetricsOut:
     run = find_run(session, run_id)
-    return {"run_id": run.id, "state": run.state.value, "passed": run.passed,
-            "metrics": run.metrics}
+    return RunMetricsOut(run_id=run.id, state=run.state, passed=run.passed, metrics=run.metrics)
 
 
 @router.post("/runs/{run_id}/notes", response_model=RunOut, tags=["runs"],

@@ -1,8 +1,12 @@
 """Request and response bodies of the REST API (pydantic models; they make the OpenAPI schema).
 
 Request models forbid unknown fields, so a typo in a field name is a 422 that names it instead
-of being ignored. Profile content (``spec``) is a free JSON object here and validated by
-``core.profiles.profile_from_dict``, whose errors come back located under the field.
+of being ignored. Profile content (``spec``), vehicle and soil ``params`` and bench ``config``
+are documented with their own models' JSON schemas (``core.profiles``' pydantic models, the
+CAN bench's config) but arrive here as JSON objects: the routes validate them with those
+models, whose errors come back located under the field, and answer them as stored.
+The app is built with ``separate_input_output_schemas=False`` (app.server), so that one
+schema per model serves requests and answers alike.
 """
 
 from __future__ import annotations
@@ -13,6 +17,7 @@ from typing import Annotated, Any, Literal
 from pydantic import (
     AfterValidator,
     BaseModel,
+    BeforeValidator,
     ConfigDict,
     Field,
     SecretStr,
@@ -23,6 +28,9 @@ from pydantic import (
 
 from app.storage.auth import PASSWORD_MAX, PASSWORD_MIN, check_password
 from app.storage.models import NAME_LENGTH, EventKind, Role, RunState
+from core.measurements import Outcome
+from core.profiles import SoilSpec, TestProfile, VehicleSpec
+from drivers.can.config import CanBenchConfig
 from drivers.registry import kind_names
 
 BenchKindName = Literal[kind_names()]  # type: ignore[valid-type] # drivers/registry.py's kinds
@@ -55,6 +63,23 @@ Password = Annotated[SecretStr, AfterValidator(_password_rule), WithJsonSchema(
 Id = Annotated[int, Field(ge=1, le=2**31 - 1)]
 Json = dict[str, Any]
 Verdict = Literal["pass", "fail", "not judged"]
+
+
+def _as_given(value: Any) -> Any:
+    return value
+
+
+def shaped(model: Any) -> Any:
+    """A JSON object as it is given, documented with ``model``'s JSON schema: the route checks
+    it with the model itself (errors located under the field) and answers it as stored."""
+    return Annotated[Json, BeforeValidator(_as_given, json_schema_input_type=model)]
+
+
+ProfileSpec = shaped(TestProfile)
+VehicleParams = shaped(VehicleSpec)
+SoilParams = shaped(SoilSpec)
+# The CAN kinds' config (drivers/registry.py's CanBenchConfig); the emulated kind takes {}.
+BenchConfig = shaped(CanBenchConfig)
 
 
 class _In(BaseModel):
@@ -121,21 +146,37 @@ class UserUpdate(_In):
 class VehicleIn(_In):
     name: Label
     description: Description = ""
-    params: Json = Field(description="the profile schema's `vehicle` object (SI units)")
+    params: VehicleParams = Field(description="the profile schema's `vehicle` object (SI units)")
 
 
 class SoilIn(_In):
     name: Label
     description: Description = ""
-    params: Json = Field(description="the profile schema's `soil` object (Bekker-Wong)")
+    params: SoilParams = Field(description="the profile schema's `soil` object (Bekker-Wong)")
 
 
-class LibraryOut(_Out):
+class VehicleOut(_Out):
     id: int
     name: str
     description: str
-    params: Json
+    params: VehicleParams
     created_at: datetime
+
+
+class SoilOut(_Out):
+    id: int
+    name: str
+    description: str
+    params: SoilParams
+    created_at: datetime
+
+
+class WorkerInfo(BaseModel):
+    """What a bench's worker reported when it connected."""
+
+    model_config = ConfigDict(extra="allow")
+    host: str | None = None
+    pid: int | None = None
 
 
 class BenchStatusOut(BaseModel):
@@ -144,19 +185,23 @@ class BenchStatusOut(BaseModel):
     worker_alive: bool = False
     estop_reason: str | None = None
     estopped_at: datetime | None = Field(None, description="when the e-stop latch was set")
-    worker: Json | None = Field(None, description="what its worker reported (pid, host)")
+    worker: shaped(WorkerInfo) | None = Field(  # type: ignore[valid-type]
+        None, description="what its worker reported (pid, host)")
+
+
+BENCH_CONFIG = "the CAN kinds' bus and bench settings (docs/can.md); {} for emulated"
 
 
 class BenchIn(_In):
     name: SafeName
     kind: BenchKindName = "emulated"
-    config: Json = Field(default_factory=dict)
+    config: BenchConfig = Field(default_factory=dict, description=BENCH_CONFIG)
     description: Description = ""
     enabled: bool = True
 
 
 class BenchUpdate(_In):
-    config: Json | None = None
+    config: BenchConfig | None = Field(None, description=BENCH_CONFIG)
     description: Description | None = None
     enabled: bool | None = None
 
@@ -165,7 +210,7 @@ class BenchOut(_Out):
     id: int
     name: str
     kind: str
-    config: Json
+    config: BenchConfig
     description: str
     enabled: bool
     created_at: datetime
@@ -179,7 +224,7 @@ class PresetOut(BaseModel):
     name: str
     description: str
     duration: float
-    spec: Json
+    spec: ProfileSpec
 
 
 class ProfileCreate(_In):
@@ -187,7 +232,7 @@ class ProfileCreate(_In):
 
     name: Label | None = None
     description: Description = ""
-    spec: Json | None = None
+    spec: ProfileSpec | None = None
     preset: Annotated[str, Field(max_length=NAME_LENGTH)] | None = None
 
     @model_validator(mode="after")
@@ -196,13 +241,13 @@ class ProfileCreate(_In):
 
 
 class VersionCreate(_In):
-    spec: Json
+    spec: ProfileSpec
 
 
 class VersionOut(_Out):
     id: int
     version: int
-    spec: Json
+    spec: ProfileSpec
     spec_hash: str
     created_at: datetime
     created_by: str | None = None
@@ -220,7 +265,7 @@ class ProfileOut(_Out):
 class PreviewIn(_In):
     """What to preview: an unsaved spec, a preset or a stored profile (version)."""
 
-    spec: Json | None = None
+    spec: ProfileSpec | None = None
     preset: Annotated[str, Field(max_length=NAME_LENGTH)] | None = None
     profile_id: Id | None = None
     version: Annotated[int, Field(ge=1)] | None = None
@@ -261,6 +306,88 @@ class RunCreate(_In):
         return _one_source(self, ("preset", "profile_id"))
 
 
+class MeasurementOut(BaseModel):
+    """A measurement with its limits and outcome (core.measurements)."""
+
+    name: str
+    value: float | None = Field(description="null: no data")
+    unit: str
+    low: float | None = None
+    high: float | None = None
+    outcome: Outcome
+    reason: str | None = Field(None, description="why it was not judged")
+
+
+class ResponseTimeOut(BaseModel):
+    mean: float | None = None
+    max: float | None = None
+    windows: int | None = None
+
+
+class RunMetrics(BaseModel):
+    """A run's metrics (core.metrics.run_metrics, the recorder's additions); a bench kind
+    may add its own (a CAN bench its bus figures), hence further fields."""
+
+    model_config = ConfigDict(extra="allow")
+    status: str | None = Field(None, description="the run's end state")
+    passed: bool | None = None
+    verdict: Verdict | None = None
+    failures: list[str] | None = Field(None, description="the failed measurements in words")
+    measurements: list[shaped(MeasurementOut)] | None = None  # type: ignore[valid-type]
+    samples: int | None = None
+    wall_time_s: float | None = None
+    simulated_time_s: float | None = None
+    sync_deviation_max: float | None = Field(None, description="rad/s")
+    sync_deviation_final: float | None = Field(None, description="rad/s")
+    response_time_ms: ResponseTimeOut | None = None
+
+
+class SoftwareRecord(BaseModel):
+    name: str
+    version: str
+    git_commit: str | None
+
+
+class FileRecord(BaseModel):
+    path: str
+    sha256: str | None
+
+
+class BenchRecord(BaseModel):
+    name: str | None
+    kind: str
+    config: BenchConfig
+    files: dict[str, FileRecord] = Field(description="eds, dbc: the files a CAN bench used")
+
+
+class ProfileRecord(BaseModel):
+    name: str | None
+    version: int | None
+    spec_sha256: str
+
+
+class RunRecord(BaseModel):
+    """What ran, where, on what, by whom, when (app.run_record)."""
+
+    model_config = ConfigDict(extra="allow")
+    software: SoftwareRecord
+    worker: WorkerInfo
+    bench: BenchRecord
+    profile: ProfileRecord
+    operator: str | None
+    queued_at: datetime | None
+    started_at: datetime | None
+    finished_at: datetime | None
+    clock: Literal["real time", "virtual"]
+    seed: int
+
+
+class NoteOut(BaseModel):
+    user: str
+    time: datetime
+    text: str
+
+
 class TraceSummaryOut(BaseModel):
     channels: list[str]
     n_samples: int
@@ -285,14 +412,23 @@ class RunOut(BaseModel):
     finished_at: datetime | None
     created_by: str | None
     passed: bool | None
-    verdict: str | None = Field(description="pass, fail or not judged; null until judged")
-    measurements: list[Json] = Field(
+    verdict: Verdict | None = Field(description="pass, fail or not judged; null until judged")
+    measurements: list[shaped(MeasurementOut)] = Field(  # type: ignore[valid-type]
         description="each {name, value, unit, low, high, outcome, reason}; empty until judged")
     message: str
-    metrics: Json | None
-    record: Json | None = Field(description="the run record (null before the run started)")
-    notes: list[Json] = Field(description="operator notes: {user, time, text}")
+    metrics: shaped(RunMetrics) | None  # type: ignore[valid-type]
+    record: shaped(RunRecord) | None = Field(  # type: ignore[valid-type]
+        description="the run record (null before the run started)")
+    notes: list[shaped(NoteOut)] = Field(  # type: ignore[valid-type]
+        description="operator notes: {user, time, text}")
     trace: TraceSummaryOut | None
+
+
+class RunMetricsOut(BaseModel):
+    run_id: int
+    state: RunState
+    passed: bool | None
+    metrics: shaped(RunMetrics) | None  # type: ignore[valid-type]
 
 
 class NoteCreate(BaseModel):
@@ -344,7 +480,7 @@ class CampaignOut(BaseModel):
     description: str
     profile_id: int | None
     profile_version: int | None
-    sweep: Json
+    sweep: dict[str, list[Any]] = Field(description="dotted field path → values")
     created_at: datetime
     created_by: str | None
     states: dict[str, int] = Field(description="run state → number of runs")
