@@ -563,7 +563,8 @@ def test_a_run_without_samples_answers_trace_and_export_alike(lab: Lab) -> None:
         assert export.status_code == 200, (fmt, export.text)
     csv = lab.http.get(f"/api/runs/{run_id}/export", params={"format": "csv"},
                        headers=lab.auth("viewer")).text
-    assert csv.splitlines()[0].startswith("time [s],") and len(csv.splitlines()) == 1
+    rows = [line for line in csv.splitlines() if not line.startswith("# ")]  # the run record
+    assert rows[0].startswith("time [s],") and len(rows) == 1
 
 
 def test_env_files_are_ignored_by_git() -> None:
