@@ -24,6 +24,7 @@ import httpx
 import numpy as np
 import pytest
 import scipy.io
+from asammdf import MDF
 
 from app.server import create_app
 from core.profiles import preset
@@ -183,6 +184,12 @@ def test_generated_client_logs_in_runs_and_downloads_exports(
     assert table[-1, header.index("profile_speed [m/s]")] == pytest.approx(2.0, abs=0.02)
     speed = table[:, header.index("vehicle_speed [m/s]")]
     assert speed[0] < 0.1 < 1.0 < speed[-1] <= 2.0 * 1.05  # from rest towards the 2 m/s
+
+    mf4 = export_run.sync(run.id, client=client, format_=models.ExportRunFormat.MF4)
+    with MDF(io.BytesIO(mf4.payload.read())) as mdf:  # the start of measurement: the run's
+        assert mdf.header.start_time.timestamp() == pytest.approx(
+            done.started_at.timestamp(), abs=1e-3)
+        assert len(mdf.get("speed_l").samples) == samples
 
     mat = export_run.sync(run.id, client=client, format_=models.ExportRunFormat.MAT)
     content = scipy.io.loadmat(io.BytesIO(mat.payload.read()), squeeze_me=True)
