@@ -190,7 +190,7 @@ def _check_bench_config(kind: str, config: Any) -> None:
 @router.get("/benches/{name}", response_model=BenchOut, tags=bench_tag,
             summary="One bench with its state", responses=AUTHED | NOT_FOUND)
 def get_bench(name: Name, user: Viewer, session: SessionDep,
-                 scheduler: SchedulerDep) -> BenchOut:
+              scheduler: SchedulerDep) -> BenchOut:
     return bench_out(scheduler, find_bench(session, name))
 
 

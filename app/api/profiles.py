@@ -218,7 +218,7 @@ def create_profile_version(profile_id: Id, body: VersionCreate, user: Operator,
 @router.get("/profiles/{profile_id}/versions/{version}", response_model=VersionOut,
             summary="One version of a profile", responses=AUTHED | NOT_FOUND)
 def get_profile_version(profile_id: Id, version: Id, user: Viewer,
-                           session: SessionDep) -> VersionOut:
+                        session: SessionDep) -> VersionOut:
     return version_out(get_version(session, find_profile(session, profile_id), version))
 
 

@@ -61,7 +61,7 @@ def _answer(body: str | bytes, format: ReportFormat, name: str) -> Response:
 @router.get("/runs/{run_id}/report", response_class=Response, tags=["runs"], responses=ANSWERS,
             summary="A run's test report: verdict, measurements, Table 1, plots, record")
 def get_run_report(run_id: Id, request: Request, user: Viewer, session: SessionDep,
-               format: FORMAT = "html") -> Response:
+                   format: FORMAT = "html") -> Response:
     """409 while the run is queued or running (nothing to report yet)."""
     run = find_run(session, run_id)
     if run.state not in FINAL_STATES:
@@ -86,7 +86,7 @@ def campaign_report_of(campaign: Campaign) -> CampaignReport:
             responses=ANSWERS,
             summary="A campaign's report: each run's measurements beside the swept parameters")
 def get_campaign_report(campaign_id: Id, user: Viewer, session: SessionDep,
-                    format: FORMAT = "html") -> Response:
+                        format: FORMAT = "html") -> Response:
     """Runs that have not ended yet are listed with their state and no measurements."""
     campaign = session.get(Campaign, campaign_id)
     if campaign is None:
