@@ -98,6 +98,44 @@ def test_every_answer_has_a_schema(document: dict[str, Any]) -> None:
                for c in export["content"].values())
 
 
+
+def free_form_objects(schema: Any, where: str) -> Iterator[str]:
+    """The places in ``schema`` that are an object with no declared properties."""
+    if isinstance(schema, list):
+        for item in schema:
+            yield from free_form_objects(item, where)
+        return
+    if not isinstance(schema, dict):
+        return
+    if schema.get("type") == "object" and "properties" not in schema \
+            and schema.get("additionalProperties", True) in (True, {}):
+        yield where
+    for key, value in schema.items():
+        if key == "properties":
+            for name, field in value.items():
+                yield from free_form_objects(field, f"{where}.{name}")
+        else:
+            yield from free_form_objects(value, where)
+
+
+@pytest.mark.unit
+def test_bodies_are_typed_with_the_models_that_check_them(document: dict[str, Any]) -> None:
+    schemas = document["components"]["schemas"]
+    free = [place for name, schema in schemas.items()
+            for place in free_form_objects(schema, name)]
+    # an event's data depends on its kind, a campaign run's parameters are its sweep point
+    assert sorted(free) == ["EventOut.data", "RunOut.parameters", "ValidationError.ctx"]
+    ref = {"$ref": "#/components/schemas/TestProfile"}
+    assert schemas["VersionOut"]["properties"]["spec"] == {**ref, "title": "Spec"}
+    assert set(schemas["TestProfile"]["required"]) == {"name", "duration", "segments"}
+    assert schemas["TestProfile"]["properties"]["duration"]["exclusiveMinimum"] == 0
+    assert "$ref" in str(schemas["BenchIn"]["properties"]["config"])
+    assert {"bitrate", "eds", "dbc", "left_node_id"} <= set(schemas["CanBenchConfig"]
+                                                            ["properties"])
+    assert schemas["VehicleOut"]["properties"]["params"]["$ref"].endswith("/VehicleSpec")
+    measurement = schemas["MeasurementOut"]["properties"]["outcome"]
+    assert set(measurement["enum"]) == {"pass", "fail", "not judged"}
+
 # --- the generated client against a real server -------------------------------------------------
 
 
