@@ -6,6 +6,10 @@ versioned profiles, preview), ``runs`` (runs, events, bench e-stop), ``campaigns
 ``traces`` and ``exports`` (trace queries, file exports), ``reports`` (run and campaign test
 reports), ``live_ws`` (the live WebSocket), ``security`` (body limit, strict JSON, security
 headers, token redaction in logs) and ``throttle`` (log-in backoff).
+
+A route's OpenAPI operation id is its function's name (``operation_id``), which generated
+clients call: name a route function verb first, one verb per action (``create_run``,
+``list_bench_events``, ``export_run``), and tag it with its resource (``runs``, ``benches``...).
 """
 
 from __future__ import annotations
