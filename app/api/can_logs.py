@@ -9,7 +9,7 @@ from sqlalchemy import select
 
 from app.api.deps import SessionDep, Viewer
 from app.api.errors import AUTHED, NOT_FOUND, not_found
-from app.api.runs import get_run
+from app.api.runs import find_run
 from app.api.schemas import Id
 from app.storage import CanLogChunk
 
@@ -28,7 +28,7 @@ BLF = "application/octet-stream"
 def get_can_log(run_id: Id, user: Viewer, session: SessionDep) -> Response:
     """404 for an unknown run and for a run without a bus log (not a CAN run, one stored
     before logs were kept, or one whose worker was lost before it sent the log)."""
-    get_run(session, run_id)
+    find_run(session, run_id)
     pieces = session.scalars(select(CanLogChunk.data).where(CanLogChunk.run_id == run_id)
                              .order_by(CanLogChunk.seq)).all()
     if not pieces:
