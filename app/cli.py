@@ -147,7 +147,8 @@ def cmd_worker(args: argparse.Namespace) -> int:
     """Run a bench worker that connects to a server (key from $TRACKBENCH_WORKER_KEY)."""
     from app.worker import run_worker
 
-    return run_worker(args.bench, args.connect, kind=args.kind, config=args.config)
+    return run_worker(args.bench, args.connect, kind=args.kind, config=args.config,
+                      reconnect=not args.no_reconnect)
 
 
 def _client(args: argparse.Namespace) -> Any:  # an app.client.Client
@@ -318,6 +319,9 @@ def build_parser(settings: Settings | None = None) -> argparse.ArgumentParser:
                                   "(default), can or emulated-can")
     p.add_argument("--config", help="the bench's config if the server does not say: a JSON "
                                     "object, or @FILE holding one")
+    p.add_argument("--no-reconnect", action="store_true",
+                   help="exit when the connection to the server is lost (default: connect "
+                        "again, with a backoff, until the server says shut down)")
     p.set_defaults(handler=cmd_worker)
 
     p = commands.add_parser("campaign", help="scripted campaigns on a server")

@@ -76,6 +76,7 @@ FRAME_INTERVAL = 0.05  # s of loop time per frames message
 HEARTBEAT_INTERVAL = 1.0  # s without anything to send before a heartbeat
 CONNECT_TIMEOUT = 30.0  # s to keep retrying a refused connection (the server starting up)
 HELLO_TIMEOUT = 10.0  # s to wait for the server's answer to the hello
+RECONNECT_BACKOFF = (1.0, 30.0)  # s: first and longest wait before reconnecting after a loss
 BENCH_KINDS = kind_names()  # drivers/registry.py: BenchSpec, how each kind is opened
 
 
@@ -379,11 +380,17 @@ def bench_spec_from_args(kind: str | None, config: str | None) -> BenchSpec | No
 
 def run_worker(bench_name: str | None, address: tuple[str, int] | None, *,
                kind: str | None = None, config: str | None = None,
-               settings: Settings | None = None) -> int:
+               settings: Settings | None = None, reconnect: bool = True) -> int:
     """The one worker entry point, behind ``trackbench worker`` and ``python -m app.worker``:
     serve ``bench_name`` for the server at ``address`` (see ``main``), the shared key from
     $TRACKBENCH_WORKER_KEY; ``kind`` and ``config`` as ``--kind``/``--config`` take them
-    (``bench_spec_from_args``). ValueError naming what is missing or bad."""
+    (``bench_spec_from_args``). ValueError naming what is missing or bad.
+
+    With ``reconnect`` (``trackbench worker`` without ``--no-reconnect``), a worker that lost
+    its server (a network cut, a server restart) connects again, waiting RECONNECT_BACKOFF
+    between attempts, until the server tells it to shut down; one that never got in (no
+    server, a wrong key, an unknown bench) still exits 2. The server's own local workers are
+    started with ``--no-reconnect``: the server respawns those."""
     settings = settings if settings is not None else load_settings()
     if not bench_name or address is None:
         raise ValueError("--bench and --connect are needed (or $TRACKBENCH_BENCH, "
@@ -395,7 +402,18 @@ def run_worker(bench_name: str | None, address: tuple[str, int] | None, *,
     bench = bench_spec_from_args(kind, config)
     logging.basicConfig(level=logging.INFO,
                         format=f"worker {bench_name}: %(levelname)s %(message)s")
-    return main(bench_name, address, key, bench=bench)
+    code = main(bench_name, address, key, bench=bench)
+    losses = 0
+    while reconnect and code != 0 and (code == 1 or losses):  # 1: it was connected and lost it
+        first, longest = RECONNECT_BACKOFF
+        wait = min(longest, first * 2 ** losses)
+        losses += 1
+        logger.info("reconnecting to %s:%d in %.0f s", *address, wait)
+        time.sleep(wait)
+        code = main(bench_name, address, key, bench=bench)
+        if code == 1:
+            losses = 0  # it was connected again: the next loss starts the backoff afresh
+    return code
 
 
 def cli(argv: Sequence[str] | None = None) -> int:

@@ -551,7 +551,21 @@ class Scheduler:
             self.recorder.store_event(slot.active, None, "fault", message)
         except Exception:
             logger.exception("run %d: storing the fault event failed", slot.active.run_id)
+        if exit_code is None:  # a link cut, no process seen dying: the run's end is unknown
+            self._interrupt(slot, f"{message}; its data is kept")
+            return
         self._finish(slot, "failed", None, message, complete=False)
+
+    def _interrupt(self, slot: BenchSlot, why: str) -> None:
+        """The bench's active run ends interrupted, the frames that came kept."""
+        active = slot.active
+        try:
+            self.recorder.interrupt(active, why)
+        finally:
+            with slot.lock:
+                slot.active = None
+        self._publish_end(active.run_id, "interrupted", why, False)
+        logger.info("bench %s: run %d interrupted (%s)", slot.name, active.run_id, why)
 
     def _shutdown_bench(self, slot: BenchSlot) -> None:
         active = slot.active

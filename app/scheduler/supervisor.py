@@ -99,7 +99,7 @@ class WorkerSupervisor:
         # the worker in order (bench stopped first); a worker whose server is gone exits.
         return subprocess.Popen(
             [sys.executable, "-m", "app.worker", "--bench", bench_name,
-             "--connect", format_address((host, port))],
+             "--connect", format_address((host, port)), "--no-reconnect"],
             env=env, cwd=REPO_ROOT, start_new_session=True,
         )  # fmt: skip
 
