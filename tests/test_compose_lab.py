@@ -77,7 +77,8 @@ def test_the_server_uses_the_postgres_service(monkeypatch: pytest.MonkeyPatch) -
     found = re.search(r"http://127\.0\.0\.1:(\d+)(/\S+?)'", health)
     assert found and int(found.group(1)) == args.port
     assert found.group(2) in create_app("sqlite://").openapi()["paths"]
-    assert health_command(postgres) == f"pg_isready -U {env['POSTGRES_USER']} -d {env['POSTGRES_DB']}"
+    assert health_command(postgres) == (f"pg_isready -U {env['POSTGRES_USER']} "
+                                        f"-d {env['POSTGRES_DB']}")
 
 
 def test_two_bench_workers_reach_the_server(monkeypatch: pytest.MonkeyPatch) -> None:
