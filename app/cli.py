@@ -143,6 +143,21 @@ def cmd_db_upgrade(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_runs_archive(args: argparse.Namespace) -> int:
+    """Write each run that ended before --before as MF4 and report under --to, prune its trace."""
+    from app.archive import archive_runs, parse_before
+    from app.storage import check_connection, database_url
+
+    before = parse_before(args.before)
+    url = database_url(args.database)
+    check_connection(url)
+    archived = archive_runs(url, before, Path(args.to))
+    for item in archived:
+        print(f"run {item.run_id}: {item.samples} samples -> {item.directory}")
+    print(f"{len(archived)} run(s) archived to {Path(args.to).resolve()}", file=sys.stderr)
+    return 0
+
+
 def cmd_worker(args: argparse.Namespace) -> int:
     """Run a bench worker that connects to a server (key from $TRACKBENCH_WORKER_KEY)."""
     from app.worker import run_worker
@@ -307,6 +322,18 @@ def build_parser(settings: Settings | None = None) -> argparse.ArgumentParser:
     q = db.add_parser("upgrade", help="migrate to the newest schema (creates a fresh database)")
     q.add_argument("--database", metavar="URL", help=DATABASE_HELP)
     q.set_defaults(handler=cmd_db_upgrade)
+
+    p = commands.add_parser("runs", help="manage stored runs")
+    runs = p.add_subparsers(dest="runs_command", metavar="ACTION", required=True)
+    q = runs.add_parser("archive", help="write the MF4 and report of each run that ended "
+                                        "before DATE to DIR, prune its trace from the database")
+    q.add_argument("--before", required=True, metavar="DATE",
+                   help="runs that finished before this ISO date or date-time (UTC unless "
+                        "it names a zone)")
+    q.add_argument("--to", required=True, metavar="DIR",
+                   help="writes DIR/run-<id>/run-<id>.mf4 and run-<id>-report.html")
+    q.add_argument("--database", metavar="URL", help=DATABASE_HELP)
+    q.set_defaults(handler=cmd_runs_archive)
 
     p = commands.add_parser("worker", help="run a bench worker that connects to a server "
                                            "(also: python -m app.worker)")

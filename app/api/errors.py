@@ -31,7 +31,7 @@ REDACTED = "[redacted]"
 
 
 class ErrorOut(BaseModel):
-    """The body of a 401, 403, 404 or 409 answer."""
+    """The body of a 401, 403, 404, 409 or 410 answer."""
 
     detail: str
 
@@ -44,6 +44,8 @@ UNAUTHORIZED = {401: _doc("no token, or an invalid or expired one")}
 FORBIDDEN = {403: _doc("the user's role may not do this")}
 NOT_FOUND = {404: _doc("no such resource")}
 CONFLICT = {409: _doc("not possible in the resource's current state, or the name is taken")}
+GONE = {410: _doc("the run is archived: its trace is no longer stored here; the message names "
+                  "the archive")}
 TOO_MANY = {429: {**_doc("too many failed log-ins: wait Retry-After seconds"),
                   "headers": {"Retry-After": {"schema": {"type": "integer"},
                                               "description": "seconds to wait"}}}}
@@ -57,6 +59,10 @@ def not_found(what: str) -> NoReturn:
 
 def conflict(message: str) -> NoReturn:
     raise HTTPException(status.HTTP_409_CONFLICT, message)
+
+
+def gone(message: str) -> NoReturn:
+    raise HTTPException(status.HTTP_410_GONE, message)
 
 
 def unauthorized(message: str) -> NoReturn:

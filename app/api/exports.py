@@ -24,8 +24,9 @@ import pyarrow.parquet as pq
 from scipy.io import savemat
 from sqlalchemy import Engine
 
+from app import run_record
 from app.run_record import as_text
-from app.storage import TraceData, iter_trace, read_full_trace, trace_info
+from app.storage import Run, TraceData, TraceInfo, iter_trace, read_full_trace, trace_info
 from core.loop import CHANNEL_UNITS
 
 MEDIA_TYPES = {
@@ -44,6 +45,16 @@ def unit(channel: str) -> str:
 def data_channels(channels: tuple[str, ...]) -> list[str]:
     """The stored channels without ``time`` (it is the time axis in every format)."""
     return [c for c in channels if c != "time"]
+
+
+def export_meta(run: Run, info: TraceInfo) -> dict[str, Any]:
+    """What every export carries about its run (the files' metadata, see the docstring)."""
+    version = run.profile_version
+    return {"run_id": run.id, "state": run.state.value, "bench": run.bench.name,
+            "profile": version.profile.name, "profile_version": version.version,
+            "n_samples": info.n_samples, "complete": info.complete, "verdict": run.verdict,
+            "started_at": run.started_at.isoformat() if run.started_at else None,
+            "record": run_record.for_run(run)}
 
 
 def _batches(engine: Engine, run_id: int, channels: list[str]) -> Iterator[TraceData]:

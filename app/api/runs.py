@@ -14,6 +14,7 @@ from app.api.errors import AUTHED, CONFLICT, NOT_FOUND, conflict, not_found
 from app.api.library import bench_out, get_bench
 from app.api.profiles import resolve_version, with_retry
 from app.api.schemas import (
+    ArchivedOut,
     BenchOut,
     EventOut,
     Id,
@@ -71,6 +72,8 @@ def run_out(session: Session, run: Run) -> RunOut:
         trace=None if trace is None else TraceSummary(
             channels=list(trace.channels), n_samples=trace.n_samples, t_first=trace.t_first,
             t_last=trace.t_last, complete=trace.complete),
+        archived=None if run.archive_path is None else ArchivedOut(path=run.archive_path,
+                                                                   at=run.archived_at),
     )
 
 

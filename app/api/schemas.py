@@ -269,6 +269,12 @@ class TraceSummaryOut(BaseModel):
     complete: bool
 
 
+class ArchivedOut(BaseModel):
+    path: str = Field(description="the directory `trackbench runs archive` wrote the run's MF4 "
+                                  "and report to")
+    at: datetime
+
+
 class RunOut(BaseModel):
     id: int
     state: RunState
@@ -293,6 +299,9 @@ class RunOut(BaseModel):
     record: Json | None = Field(description="the run record (null before the run started)")
     notes: list[Json] = Field(description="operator notes: {user, time, text}")
     trace: TraceSummaryOut | None
+    archived: ArchivedOut | None = Field(
+        None, description="where the run's trace went; null unless archived (its trace and "
+                          "export then answer 410)")
 
 
 class NoteCreate(BaseModel):

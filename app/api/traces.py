@@ -14,10 +14,9 @@ from fastapi.responses import FileResponse, Response
 from sqlalchemy.orm import Session
 from starlette.background import BackgroundTask
 
-from app import run_record
 from app.api.deps import SessionDep, Viewer
-from app.api.errors import AUTHED, CONFLICT, NOT_FOUND, conflict, invalid
-from app.api.exports import MEDIA_TYPES, WRITERS, data_channels, unit
+from app.api.errors import AUTHED, CONFLICT, GONE, NOT_FOUND, conflict, gone, invalid
+from app.api.exports import MEDIA_TYPES, WRITERS, data_channels, export_meta, unit
 from app.api.runs import get_run
 from app.api.schemas import ExportFormat, Id, TraceOut
 from app.storage import TraceData, TraceInfo, read_trace, trace_info
@@ -27,8 +26,12 @@ Time = Annotated[float | None, Query(allow_inf_nan=False, description="s since t
 
 
 def stored_trace(session: Session, run_id: int) -> TraceInfo:
-    """The trace header of an existing run; 404 for an unknown run, 409 if it has no trace."""
+    """The trace header of an existing run; 404 for an unknown run, 409 if it has no trace,
+    410 naming the archive if it was archived (``trackbench runs archive``)."""
     run = get_run(session, run_id)
+    if run.archive_path is not None:
+        gone(f"run {run_id} is archived: its trace went to {run.archive_path} (MF4 and report) "
+             f"at {run.archived_at.isoformat()} and is no longer stored here")
     try:
         return trace_info(session, run_id)
     except ValueError:
@@ -72,7 +75,7 @@ def _json_values(values: np.ndarray) -> np.ndarray:
 
 @router.get("/runs/{run_id}/trace", response_model=TraceOut,
             summary="Time window of some channels, min/max-downsampled to at most `points`",
-            responses=AUTHED | NOT_FOUND | CONFLICT)
+            responses=AUTHED | NOT_FOUND | CONFLICT | GONE)
 def trace(
     run_id: Id, user: Viewer, session: SessionDep,
     channels: str | None = Query(None, description="comma-separated names (default: all)"),
@@ -109,7 +112,7 @@ def trace(
 @router.get(
     "/runs/{run_id}/export",
     summary="The run's full-rate trace as a CSV, Parquet, .mat or MF4 file",
-    responses=AUTHED | NOT_FOUND | CONFLICT | {
+    responses=AUTHED | NOT_FOUND | CONFLICT | GONE | {
         200: {"description": "the file", "content": {t: {} for t in MEDIA_TYPES.values()}}},
     response_class=FileResponse,
 )
@@ -121,12 +124,7 @@ def export(
     channels and no rows, as ``/trace`` answers it with empty arrays: both 200."""
     run = get_run(session, run_id)
     info = stored_trace(session, run_id)
-    version = run.profile_version
-    meta = {"run_id": run.id, "state": run.state.value, "bench": run.bench.name,
-            "profile": version.profile.name, "profile_version": version.version,
-            "n_samples": info.n_samples, "complete": info.complete, "verdict": run.verdict,
-            "started_at": run.started_at.isoformat() if run.started_at else None,
-            "record": run_record.for_run(run)}
+    meta = export_meta(run, info)
     handle, name = tempfile.mkstemp(prefix=f"trackbench-run{run_id}-", suffix=f".{format}")
     os.close(handle)
     path = Path(name)

@@ -282,6 +282,8 @@ class Run(Base):
     verdict: Mapped[str | None] = mapped_column(String(16))  # pass, fail, not judged
     record: Mapped[dict[str, Any] | None]  # the run record at its start (app.run_record)
     notes: Mapped[list[Any] | None]  # operator notes: {"user", "time", "text"}
+    archive_path: Mapped[str | None] = mapped_column(Text)  # `trackbench runs archive` wrote
+    archived_at: Mapped[datetime | None]  # its MF4 and report there; its trace is pruned
 
     profile_version: Mapped[ProfileVersion] = relationship()
     bench: Mapped[BenchRow] = relationship()

@@ -46,7 +46,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
-from sqlalchemy import Connection, Engine, func, insert, select, update
+from sqlalchemy import Connection, Engine, delete, func, insert, select, update
 from sqlalchemy.orm import Session
 
 from app.storage.models import Run, TraceChunk, TraceChunkChannel, TraceRow, TraceSummary
@@ -725,3 +725,19 @@ def iter_trace(
         for i0 in range(0, info.n_samples, batch_samples):
             i1 = min(i0 + batch_samples, info.n_samples)
             yield _result(info, idx, *_read_raw(conn, info, i0, i1, idx), False)
+
+
+def prune_trace(session: Session, run_id: int) -> int:
+    """Delete a run's trace (header, chunks, pyramid) in ``session``'s transaction; the number
+    of samples it held (0 without a trace). Only for a run that has ended and whose data went
+    elsewhere (``trackbench runs archive``): readers assume rows are never removed under them."""
+    conn = session.connection()
+    row = conn.execute(select(_TRACES.c.id, _TRACES.c.n_samples)
+                       .where(_TRACES.c.run_id == run_id)).first()
+    if row is None:
+        return 0
+    for table in (_CHANNELS, _CHUNKS, _SUMMARIES):
+        conn.execute(delete(table).where(table.c.trace_id == row.id))
+    conn.execute(delete(_TRACES).where(_TRACES.c.id == row.id))
+    session.expire_all()  # a loaded Run.trace is gone
+    return row.n_samples
