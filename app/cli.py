@@ -246,7 +246,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     from app.sweep import INTERRUPTED, run_sweep
 
     path, code = run_sweep(args.spec, Path(args.out), workers=args.workers,
-                           scheduler=args.scheduler, progress=not args.no_progress)
+                           scheduler=args.scheduler, progress=not args.no_progress,
+                           report=Path(args.report) if args.report else None)
     if code == INTERRUPTED:
         print("interrupted: the points that finished are written", file=sys.stderr)
     print(path)
@@ -388,6 +389,9 @@ def build_parser(settings: Settings | None = None) -> argparse.ArgumentParser:
     p.add_argument("--scheduler", metavar="ADDR",
                    help="an existing Dask cluster, e.g. tcp://HOST:8786 (then --workers is unused)")
     p.add_argument("--out", required=True, metavar="DIR", help="writes DIR/results.parquet")
+    p.add_argument("--report", metavar="FILE",
+                   help="also write the campaign report of the results (PDF if FILE ends in "
+                        ".pdf, else HTML)")
     p.add_argument("--no-progress", action="store_true", help="do not show a progress bar")
     p.set_defaults(handler=cmd_sweep)
 

@@ -394,8 +394,9 @@ def campaign_pdf(report: CampaignReport) -> bytes:
     for parameter, png in campaign_plots(report):
         story.append(Paragraph(_pdf_text(f"Against {parameter}"), styles["Heading2"]))
         rows_of_panels = math.ceil(len(measurement_names(report.runs)) / 3)
+        # at most 15 cm: the landscape page's frame is 15.5 cm high (17 cm did not fit)
         story.append(Image(io.BytesIO(png), width=24 * cm,
-                           height=min(24 * cm * 2.2 * rows_of_panels / 8.5, 17 * cm)))
+                           height=min(24 * cm * 2.2 * rows_of_panels / 8.5, 15 * cm)))
     buffer = io.BytesIO()
     SimpleDocTemplate(buffer, pagesize=landscape(A4), title=_pdf_text(report.title),
                       leftMargin=1 * cm, rightMargin=1 * cm).build(story)

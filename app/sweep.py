@@ -16,7 +16,7 @@ runs; all invalid points are listed at once. Each point runs ``run_headless`` in
 process; its row in ``DIR/results.parquet`` holds the point's parameters, the metrics exactly as
 ``trackbench simulate --json`` gives them (nested mappings flattened to dotted columns, lists as
 JSON text), ``verdict`` and ``wall_time_s``. A point that raises is a row with its ``error``.
-See docs/sweeps.md.
+``--report FILE`` also writes app/report.py's campaign report of the rows. See docs/sweeps.md.
 """
 
 from __future__ import annotations
@@ -41,6 +41,7 @@ from tqdm import tqdm
 
 from app.api.campaigns import SweepError, set_path, sweep_points
 from app.client import load_campaign_spec
+from app.report import CampaignReport, campaign_html, campaign_pdf
 from app.simulate import resolve_profile, run_headless
 from core.metrics import json_safe
 from core.profiles import ProfileError, TestProfile, profile_from_dict
@@ -49,6 +50,7 @@ from core.validation import finite, in_range, one_of
 RESULTS_FILE = "results.parquet"
 INTERRUPTED = 130  # the shell's code for a run stopped by Ctrl-C
 DISTRIBUTIONS = {"normal": ("mean", "std"), "uniform": ("low", "high")}
+REPORT_VERDICTS = {"passed": "pass", "failed": "fail"}  # a row's verdict as reports spell it
 
 
 @dataclass(frozen=True)
@@ -244,11 +246,37 @@ def write_results(rows: list[dict[str, Any]], out_dir: Path) -> Path:
     return path
 
 
+def sweep_report(title: str, rows: list[dict[str, Any]], points: list[SweepPoint],
+                 ) -> CampaignReport:
+    """app/report.py's campaign report of the sweep's rows: one line per point, its swept and
+    drawn parameters, verdict and measurements (a point that raised: state ``error``)."""
+    parameters = list(dict.fromkeys(path for point in points for path in point.parameters))
+    runs = [{"id": row["point"],
+             "parameters": {path: row.get(path) for path in parameters},
+             "state": "error" if row["error"] else str(row.get("status") or "completed"),
+             "verdict": None if row["error"] else REPORT_VERDICTS.get(row["verdict"],
+                                                                      row["verdict"]),
+             "measurements": json.loads(row.get("measurements") or "[]")}
+            for row in sorted(rows, key=lambda row: row["point"])]
+    return CampaignReport(title=f"Sweep: {title}", parameters=parameters, runs=runs)
+
+
+def write_report(report: CampaignReport, path: Path) -> Path:
+    """``path`` as PDF if it ends in .pdf, else as self-contained HTML."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.suffix.lower() == ".pdf":
+        path.write_bytes(campaign_pdf(report))
+    else:
+        path.write_text(campaign_html(report), encoding="utf-8")
+    return path
+
+
 def run_sweep(spec_path: str | Path, out_dir: Path, *, workers: int = 2,
               scheduler: str | None = None, progress: bool = True,
               simulate: Callable[[dict[str, Any]], dict[str, Any]] = simulate_point,
-              ) -> tuple[Path, int]:
-    """Plan (ValueError for invalid points), run every point on Dask, write the results.
+              report: Path | None = None) -> tuple[Path, int]:
+    """Plan (ValueError for invalid points), run every point on Dask, write the results (and
+    with ``report`` the campaign report of the points that ran: HTML, or PDF for ``.pdf``).
 
     Returns the results file and the exit code: 0 when every point ran (whatever its verdict),
     1 if a point raised, 130 if interrupted (the rows finished so far are written).
@@ -277,4 +305,7 @@ def run_sweep(spec_path: str | Path, out_dir: Path, *, workers: int = 2,
         except KeyboardInterrupt:
             client.cancel(futures)
             code = INTERRUPTED
-    return write_results(rows, out_dir), code
+    results = write_results(rows, out_dir)
+    if report is not None:
+        write_report(sweep_report(str(spec["name"]), rows, points), report)
+    return results, code

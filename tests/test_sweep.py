@@ -17,8 +17,9 @@ import pyarrow.parquet as pq
 import pytest
 import yaml
 
+from app.report import _number, campaign_rows
 from app.storage.engine import REPO_ROOT
-from app.sweep import plan_sweep, run_sweep, simulate_point
+from app.sweep import plan_sweep, run_sweep, simulate_point, sweep_report
 from tests.helpers import eventually
 
 pytestmark = pytest.mark.integration
@@ -51,7 +52,8 @@ def test_a_four_point_sweep_on_two_workers(tmp_path: Path, run_cli: Any) -> None
     assert row["speed_error_pct.left"] == alone["speed_error_pct"]["left"]
     assert json.loads(row["failures"]) == alone["failures"]
     for row in table:
-        assert row["error"] is None and row["verdict"] == ("passed" if row["passed"] else "failed")
+        assert row["error"] is None and row["verdict"] in ("pass", "fail", "not judged")
+        assert (row["verdict"] == "pass") == row["passed"]  # the run's verdict (core/metrics)
         assert row["wall_time_s"] > 0 and row["simulated_time_s"] == pytest.approx(2.0, abs=0.01)
 
 
@@ -64,7 +66,7 @@ def test_every_invalid_point_is_listed_and_nothing_runs(tmp_path: Path, run_cli:
     for index in (1, 2, 3):
         assert f"point {index} (" in result.err
     assert "point 0 (" not in result.err
-    assert "vehicle.mass: Input should be greater than 0" in result.err
+    assert "vehicle.mass: Input should be greater than or equal to 100" in result.err
     assert not (tmp_path / "out").exists()
     missing = run_cli("sweep", str(tmp_path / "nope.yaml"), "--out", str(tmp_path / "out"))
     assert missing.code == 2 and "nope.yaml: no such file" in missing.err
@@ -90,7 +92,33 @@ def test_a_failing_point_is_an_error_row(tmp_path: Path) -> None:
     assert rows[1]["error"] == "RuntimeError: the emulated bench fell over"
     assert rows[1]["sync_deviation_max"] is None
     assert rows[0]["error"] is rows[2]["error"] is None
-    assert {rows[0]["verdict"], rows[2]["verdict"]} <= {"passed", "failed"}
+    assert {rows[0]["verdict"], rows[2]["verdict"]} <= {"pass", "fail", "not judged"}
+
+
+def test_the_report_lists_every_point_with_its_verdict_and_measurements(
+        tmp_path: Path, run_cli: Any) -> None:
+    spec = spec_file(tmp_path, sweep={"segments.0.speed": [1.0, 3.0]})
+    result = run_cli("sweep", str(spec), "--workers", "1", "--out", str(tmp_path / "out"),
+                     "--report", str(tmp_path / "sweep.html"), "--no-progress")
+    assert result.code == 0, result.err
+    rows = pq.read_table(tmp_path / "out" / "results.parquet").to_pylist()
+    page = (tmp_path / "sweep.html").read_text()
+    assert "<h1>Sweep: sweep test</h1>" in page and "segments.0.speed" in page
+    header, lines = campaign_rows(sweep_report("sweep test", rows, plan_sweep(
+        yaml.safe_load(spec.read_text()))))
+    assert header[:4] == ["run", "segments.0.speed", "state", "verdict"]
+    for line, row in zip(lines, rows, strict=True):
+        assert line[:4] == [str(row["point"]), str(row["segments.0.speed"]), "completed",
+                            {"passed": "pass", "failed": "fail"}.get(row["verdict"],
+                                                                     row["verdict"])]
+        measured = {m["name"]: m["value"] for m in json.loads(row["measurements"])}
+        assert measured and line[header.index("sync_deviation_max")] == _number(
+            measured["sync_deviation_max"])
+    # a point that raised is in the report as an error, without a verdict
+    _, code = run_sweep(spec, tmp_path / "out2", workers=1, progress=False,
+                        simulate=fails_above_two_metres_per_second,
+                        report=tmp_path / "sweep.pdf")
+    assert code == 1 and (tmp_path / "sweep.pdf").read_bytes().startswith(b"%PDF")
 
 
 def test_monte_carlo_draws_per_sweep_point() -> None:
