@@ -396,6 +396,12 @@ class TraceSummaryOut(BaseModel):
     complete: bool
 
 
+class ArchivedOut(BaseModel):
+    path: str = Field(description="the directory `trackbench runs archive` wrote the run's MF4 "
+                                  "and report to")
+    at: datetime
+
+
 class RunOut(BaseModel):
     id: int
     state: RunState
@@ -422,6 +428,9 @@ class RunOut(BaseModel):
     notes: list[shaped(NoteOut)] = Field(  # type: ignore[valid-type]
         description="operator notes: {user, time, text}")
     trace: TraceSummaryOut | None
+    archived: ArchivedOut | None = Field(
+        None, description="where the run's trace went; null unless archived (its trace and "
+                          "export then answer 410)")
 
 
 class RunMetricsOut(BaseModel):
