@@ -174,7 +174,7 @@ def test_migration_0005_adds_the_conditioning_state_and_keeps_runs_and_events(
     empty_database_url: str,
 ) -> None:
     url = empty_database_url
-    upgrade(url, "0003")
+    upgrade(url)
     engine = make_engine(url)
     try:
         with make_sessionmaker(engine)() as session, session.begin():
@@ -183,7 +183,8 @@ def test_migration_0005_adds_the_conditioning_state_and_keeps_runs_and_events(
             session.add(run)
             session.flush()
             transition(run, RunState.RUNNING)  # an event that references the run
-        upgrade(url, "0005")
+        downgrade(url, "0004")  # below 0005: no conditioning state
+        upgrade(url)  # through 0005 again, with a run and its event stored
         with make_sessionmaker(engine)() as session, session.begin():
             fresh = Run(bench=session.scalar(select(BenchRow)),
                         profile_version=session.scalar(select(Run)).profile_version)
@@ -196,7 +197,7 @@ def test_migration_0005_adds_the_conditioning_state_and_keeps_runs_and_events(
                 assert connection.exec_driver_sql("PRAGMA integrity_check").scalar() == "ok"
             with pytest.raises(IntegrityError):
                 connection.execute(text("UPDATE runs SET state = 'paused'"))
-        downgrade(url, "0003")
+        downgrade(url, "0004")
         with engine.connect() as connection:
             states = connection.execute(text("SELECT state FROM runs ORDER BY id")).scalars()
             assert states.all() == ["running", "interrupted"]
