@@ -9,7 +9,9 @@ another version gets a clear log line, not a crash of the thread that reads it.
 
 Worker → server: ``Hello`` (first), then ``Heartbeat`` after a second with nothing else to
 send, and per run ``Started``, ``Frames`` (every ``frame_interval`` s of loop time), ``RunEvent``
-and ``Done``. Server → worker: ``Welcome`` or ``Reject`` (the answer to the hello), then
+and ``Done``; ``Stopped`` answers every ``EStop`` and ``Abort`` once the bench is stopped (sent
+by the worker's reader thread, so a stuck loop cannot hold it back). Server → worker:
+``Welcome`` or ``Reject`` (the answer to the hello), then
 ``Start``, ``Abort``, ``EStop`` and ``Shutdown``.
 """
 
@@ -70,6 +72,18 @@ class RunEvent:
     time: float  # s, on the loop's clock
     kind: str  # the loop's kind: "start", "end", "limit_trip", "fault", "abort", ...
     message: str
+
+
+@dataclass(frozen=True)
+class Stopped:
+    """The worker's reader thread (not the loop) stopped the bench on an ``EStop`` or ``Abort``:
+    ``run_id`` is the run it stopped (None: none was running), ``reason`` the command's, ``at``
+    ``time.time()`` when the bench was stopped and ``detail`` what the bench reported."""
+
+    run_id: int | None
+    reason: str
+    at: float
+    detail: str = ""
 
 
 @dataclass(frozen=True)
@@ -136,7 +150,7 @@ class Shutdown:
     """Stop the running run and exit."""
 
 
-WorkerMessage = Hello | Heartbeat | Started | Frames | RunEvent | Done
+WorkerMessage = Hello | Heartbeat | Started | Frames | RunEvent | Stopped | Done
 ServerMessage = Welcome | Reject | Start | Abort | EStop | Shutdown
 WORKER_MESSAGES: tuple[type, ...] = typing.get_args(WorkerMessage)
 SERVER_MESSAGES: tuple[type, ...] = typing.get_args(ServerMessage)

@@ -52,6 +52,22 @@ def _flag(text: str, name: str) -> bool:
     return text.strip().lower() in _TRUE
 
 
+def _positive(text: str, name: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not 0 < value < float("inf"):
+        raise ValueError(f"{name}: expected a positive number, got {text!r}")
+    return value
+
+
+def _count(text: str, name: str) -> int:
+    if not text.strip().isdigit() or int(text) < 1:
+        raise ValueError(f"{name}: expected a whole number >= 1, got {text!r}")
+    return int(text)
+
+
 def _text(text: str, _name: str) -> str:
     return text
 
@@ -88,6 +104,12 @@ class Settings:
     worker_key: str | None = _env("TRACKBENCH_WORKER_KEY", _text, None,
                                   "the shared key workers authenticate with (server: random "
                                   "per start if unset; a worker needs it)", secret=True)
+    stop_grace: float = _env("TRACKBENCH_STOP_GRACE", _positive, 0.5,
+                             "s the server waits for a worker to confirm an e-stop or abort "
+                             "before it kills the worker and puts the bench in its safe state")
+    worker_memory_mb: int = _env("TRACKBENCH_WORKER_MEMORY_MB", _count, 2048,
+                                 "MiB of resident memory above which a worker ends its run "
+                                 "(failed, with the reason)")
     bench: str | None = _env("TRACKBENCH_BENCH", _text, None,
                              "the bench a worker drives (`trackbench worker --bench`)")
     connect: Address | None = _env("TRACKBENCH_CONNECT", _connect, None,

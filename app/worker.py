@@ -30,6 +30,13 @@ Two threads keep the loop away from the network: a reader sets what the loop's
 ``stop_request`` returns (polled every upper step, 10 ms), a sender pickles and sends what the
 loop queues (the loop never waits on a socket). If the connection breaks, the running test is
 stopped (the bench ramps its torque down) and the worker exits.
+
+The stop does not depend on the loop: on an ``EStop`` or ``Abort`` the reader also stops the
+bench itself (``Bench.halt()``, thread-safe: the emulated bench's flag, the CAN drives' shutdown
+sent from the reader's thread) and answers ``Stopped``; the server kills a worker that does not
+answer in time (app/scheduler/supervisor.py). A *memory* thread reads the worker's resident
+size (/proc/self/statm) every MEMORY_PERIOD; above the cap (TRACKBENCH_WORKER_MEMORY_MB) the
+run ends failed with the reason, and a loop that does not end then is ended with the process.
 """
 
 from __future__ import annotations
@@ -60,10 +67,11 @@ from app.protocol import (
     Shutdown,
     Start,
     Started,
+    Stopped,
     Welcome,
 )
 from app.settings import Settings, load_settings
-from core.bench_interface import VirtualClock
+from core.bench_interface import Bench, VirtualClock
 from core.loop import TRACE_COLUMNS, LoopEvent, run_loop
 from core.profiles import TestProfile, preset, profile_from_dict
 from core.realtime_clock import RealTimeClock
@@ -77,13 +85,23 @@ HEARTBEAT_INTERVAL = 1.0  # s without anything to send before a heartbeat
 CONNECT_TIMEOUT = 30.0  # s to keep retrying a refused connection (the server starting up)
 HELLO_TIMEOUT = 10.0  # s to wait for the server's answer to the hello
 BENCH_KINDS = kind_names()  # drivers/registry.py: BenchSpec, how each kind is opened
+MEMORY_PERIOD = 0.25  # s between looks at the worker's resident size
+MEMORY_END_GRACE = 2.0  # s a loop has to end after the cap stopped it, before the process does
+PAGE_SIZE = os.sysconf("SC_PAGE_SIZE")
+
+
+def resident_bytes() -> int:
+    """This process's resident set size (Linux /proc/self/statm: pages, the second field)."""
+    with open("/proc/self/statm") as statm:
+        return int(statm.read().split()[1]) * PAGE_SIZE
 
 
 class _Worker:
     """One connection's worth of worker: the reader and sender threads and the run loop."""
 
     def __init__(self, conn: Connection, bench_name: str, bench: BenchSpec | None = None,
-                 bench_info: Mapping[str, Any] | None = None) -> None:
+                 bench_info: Mapping[str, Any] | None = None,
+                 memory_cap: int | None = None) -> None:
         self.conn = conn
         self.bench_name = bench_name
         self.bench = bench  # from the command line, if the server does not say
@@ -96,6 +114,9 @@ class _Worker:
         self._starts = 0  # start commands received so far (each run's sequence number)
         self._estop: tuple[int, str] | None = None  # (runs it stops: seq <= this, reason)
         self._aborts: dict[int, str] = {}  # run id -> reason
+        self.memory_cap = memory_cap  # bytes of resident memory (None: no cap)
+        self._running: int | None = None  # the run the loop executes
+        self._device: Bench | None = None  # its bench, once activated (halt() target)
 
     # threads
 
@@ -122,13 +143,72 @@ class _Worker:
             elif isinstance(message, EStop):
                 self._estop = (self._starts, f"estop: by {message.user}")
             elif isinstance(message, Shutdown):
-                self.shutdown = True
                 self._estop = (self._starts, "abort: worker shutting down")
+                self.shutdown = True
                 self.commands.put(None)
                 return False
             else:
                 logger.warning("ignoring a %s outside the hello", type(message).__name__)
+                return True
+        if isinstance(message, Abort):
+            self._stop_now(message.run_id, f"abort: by {message.user}")
+        elif isinstance(message, EStop):
+            self._stop_now(None, f"estop: by {message.user}")
         return True
+
+    def _stop_now(self, run_id: int | None, reason: str) -> None:
+        """Stop the bench from this thread, not the loop's (which may be stuck), and confirm
+        it with ``Stopped``: an e-stop stops whatever runs, an abort only its run."""
+        with self._lock:
+            running, device = self._running, self._device
+        if run_id is not None and run_id != running:
+            detail = "the run was not running on the worker"
+        elif device is None:
+            detail = "no bench active (the run stops before its first step)" \
+                if running is not None else "no run was running"
+        else:
+            try:
+                detail = device.halt()
+            except Exception as exc:  # the loop's own stop still follows
+                logger.exception("stopping the bench from the reader failed")
+                detail = f"halt failed ({type(exc).__name__}: {exc})"
+        stopped = running if run_id is None or run_id == running else run_id
+        self.send(Stopped(stopped, reason, time.time(), detail))
+
+    def watch_memory(self) -> None:
+        """End the run whose worker grew above the cap (see the module docstring)."""
+        while not self.lost.is_set() and not self.shutdown:
+            time.sleep(MEMORY_PERIOD)
+            with self._lock:
+                run_id = self._running
+            if run_id is None or self.memory_cap is None:
+                continue
+            rss = resident_bytes()
+            if rss > self.memory_cap:
+                self._over_memory(run_id, rss)
+
+    def _over_memory(self, run_id: int, rss: int) -> None:
+        reason = (f"fault: worker memory {rss / 2**20:.0f} MiB above its cap of "
+                  f"{self.memory_cap / 2**20:.0f} MiB (TRACKBENCH_WORKER_MEMORY_MB)")
+        logger.error("run %d: %s", run_id, reason)
+        with self._lock:
+            self._aborts[run_id] = reason
+            device = self._device
+        if device is not None:
+            device.halt()
+        deadline = time.monotonic() + MEMORY_END_GRACE
+        while time.monotonic() < deadline:
+            with self._lock:
+                if self._running != run_id:
+                    return  # the loop saw the reason and ended the run
+            time.sleep(0.05)
+        # the loop is stuck (allocating, computing): the run ends here, with the process
+        self.send(RunEvent(run_id, 0.0, "fault", f"{reason}; the loop did not end, the worker "
+                                                 f"exits"))
+        self.send(Done(run_id, "failed", None))
+        self.outbox.put(None)
+        time.sleep(1.0)  # the sender's last messages
+        os._exit(3)
 
     def send_messages(self) -> None:
         while True:
@@ -170,7 +250,8 @@ class _Worker:
 
     def serve(self) -> int:
         threads = [threading.Thread(target=self.read_commands, name="worker-reader", daemon=True),
-                   threading.Thread(target=self.send_messages, name="worker-sender", daemon=True)]
+                   threading.Thread(target=self.send_messages, name="worker-sender", daemon=True),
+                   threading.Thread(target=self.watch_memory, name="worker-memory", daemon=True)]
         for thread in threads:
             thread.start()
         while True:
@@ -194,14 +275,28 @@ class _Worker:
         except ValueError as exc:
             self._fail(run_id, f"invalid bench configuration: {exc}")
             return
+        if self.memory_cap is not None and (rss := resident_bytes()) > self.memory_cap:
+            self._fail(run_id, f"worker memory {rss / 2**20:.0f} MiB above its cap of "
+                               f"{self.memory_cap / 2**20:.0f} MiB (TRACKBENCH_WORKER_MEMORY_MB)")
+            return
         frame_interval = FRAME_INTERVAL if start.frame_interval is None else start.frame_interval
-        status, lateness = run_test(
-            profile, start.realtime, self.send_for(run_id), self.stop_request(seq, run_id),
-            frame_interval=frame_interval, bench=bench,
-        )
+        with self._lock:
+            self._running = run_id
+        try:
+            status, lateness = run_test(
+                profile, start.realtime, self.send_for(run_id), self.stop_request(seq, run_id),
+                frame_interval=frame_interval, bench=bench, on_bench=self._bench_active,
+            )
+        finally:
+            with self._lock:
+                self._running = self._device = None
         self.send(Done(run_id, status, lateness))
         with self._lock:
             self._aborts.pop(run_id, None)
+
+    def _bench_active(self, device: Bench | None) -> None:
+        with self._lock:
+            self._device = device
 
     def _fail(self, run_id: int, message: str) -> None:
         self.send(RunEvent(run_id, 0.0, "fault", message))
@@ -229,12 +324,14 @@ def run_test(
     *,
     frame_interval: float = FRAME_INTERVAL,
     bench: BenchSpec | None = None,
+    on_bench: Callable[[Bench | None], None] | None = None,
 ) -> tuple[str, dict[str, Any] | None]:
     """Run ``profile`` on a fresh ``bench`` (default: emulated); return (status, metrics or
     None): a real-time run's lateness, and on a CAN bench its ``can_*`` counters.
 
     ``send`` gets ``("started", t0)``, ``("frames", rows)`` and ``("event", time, kind,
-    message)`` tuples as they happen (the run id is the caller's to add).
+    message)`` tuples as they happen (the run id is the caller's to add). ``on_bench`` gets
+    the bench once it is active and None before it is closed (the worker's stop path).
     """
     spec = bench or BenchSpec()
     dt = profile.control.lower_period
@@ -257,6 +354,9 @@ def run_test(
         try:  # configure, then activate (a CAN bench's bring-up): not counted as lateness
             device = stack.enter_context(spec.open(profile, clock))
             device.activate()
+            if on_bench is not None:
+                on_bench(device)
+                stack.callback(on_bench, None)
         except Exception as exc:
             logger.exception("could not set up the %s bench", spec.kind)
             send(("event", 0.0, "fault", f"bench setup failed: {type(exc).__name__}: {exc}"))
@@ -314,11 +414,13 @@ def main(
     *,
     connect_timeout: float = CONNECT_TIMEOUT,
     bench: BenchSpec | None = None,
+    memory_cap: int | None = None,
 ) -> int:
     """Serve ``bench_name`` for the server at ``address`` until it says shutdown (exit 0) or
     the connection is lost (1); 2 if it cannot connect or is rejected. The worker warms up
     first, so that it is ready for a run when it says hello. ``bench`` is the bench's kind
-    and config if the server's welcome does not say (default: emulated)."""
+    and config if the server's welcome does not say (default: emulated); ``memory_cap`` the
+    bytes of resident memory above which a run ends failed."""
     warm_up()
     try:
         conn = connect(address, authkey, connect_timeout)
@@ -342,7 +444,7 @@ def main(
             logger.error("bench %r: invalid bench configuration: %s", bench_name, exc)
             kind = "invalid"
         logger.info("bench %r (%s): connected to %s:%d", bench_name, kind, *address)
-        return _Worker(conn, bench_name, bench, info).serve()
+        return _Worker(conn, bench_name, bench, info, memory_cap).serve()
 
 
 def _answer_to_hello(conn: Connection) -> Welcome | str:
@@ -395,7 +497,8 @@ def run_worker(bench_name: str | None, address: tuple[str, int] | None, *,
     bench = bench_spec_from_args(kind, config)
     logging.basicConfig(level=logging.INFO,
                         format=f"worker {bench_name}: %(levelname)s %(message)s")
-    return main(bench_name, address, key, bench=bench)
+    return main(bench_name, address, key, bench=bench,
+                memory_cap=settings.worker_memory_mb * 2**20)
 
 
 def cli(argv: Sequence[str] | None = None) -> int:

@@ -50,6 +50,12 @@ class Bench(Protocol):
         """Ramp torque to zero and disable the drives (e-stop / end of run)."""
         ...
 
+    def halt(self) -> str:
+        """Stop from a thread other than the loop's (an e-stop that must not wait for a loop
+        that may be stuck): thread-safe and idempotent, later writes are ignored; returns what
+        it did, for the operator."""
+        ...
+
     def activate(self) -> None:
         """Bring the bench up, ready for read() and write() (idempotent while active)."""
         ...

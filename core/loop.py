@@ -88,7 +88,8 @@ FLAG_BITS = {FLAG_BAD_SAMPLE: 1, FLAG_NO_STEADY_STATE: 2}
 
 TraceArrays = dict[str, np.ndarray]  # a recorded run: one float array per column
 StopRequest = Callable[[], str | None]
-"""Polled every upper step: None to go on, or why to stop ("abort: ..." or "estop: ...")."""
+"""Polled every upper step: None to go on, or why to stop ("abort: ..." or "estop: ...": the run
+ends aborted; "fault: ...": it ends failed)."""
 
 
 @dataclass(frozen=True)
@@ -344,5 +345,7 @@ class _Run:
 
 
 def _stop_kind(reason: str) -> tuple[str, str, str]:
+    if reason.startswith("fault"):  # the worker's own reason (its memory cap): a failure
+        return "failed", "fault", reason
     kind = "estop" if reason.startswith("estop") else "abort"
     return "aborted", kind, reason

@@ -440,6 +440,7 @@ class EmulatedBench:
         ])  # fmt: skip
         self._delay_l, self._delay_r = self._transport_steps
         self._stop_k = -1  # substep at which stop() was called, -1 while running
+        self._halted = False  # halt() from another thread: the next write() stops instead
         self._ramp_steps = max(1, round(self.params.stop_ramp_time * self._inv_h))
         self.stop_time: float | None = None
         self._speed_int = 0.0  # driver's integrated speed error (m)
@@ -611,6 +612,9 @@ class EmulatedBench:
         self._advance_to(self._clock.now())
         if self._stop_k >= 0:
             return
+        if self._halted:  # the ramp starts on the loop's thread: the plant is not thread-safe
+            self.stop()
+            return
         left, right = torque_command
         if not math.isfinite(left + right):  # one test for both; then find the culprit
             for name, value in (("left", left), ("right", right)):
@@ -630,6 +634,12 @@ class EmulatedBench:
         self._stop_k = self._k
         self._sides[:, _U_STOP] = self._sides[:, _U]
         self.stop_time = self._k * self._h
+
+    def halt(self) -> str:
+        """The stop from another thread (an e-stop that must not wait for the loop): a flag
+        the next write() obeys by stopping (the ramp to zero); thread-safe, idempotent."""
+        self._halted = True
+        return "emulated bench: torque commands blocked, ramp to zero from the next cycle"
 
     # the lifecycle
 

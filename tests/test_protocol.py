@@ -24,6 +24,7 @@ from app.protocol import (
     Shutdown,
     Start,
     Started,
+    Stopped,
     Welcome,
 )
 from core.loop import TRACE_COLUMNS
@@ -35,6 +36,8 @@ WORKER_SAMPLES = [
     Started(7, None),
     Frames(7, [(t, *[1.5] * (len(TRACE_COLUMNS) - 1)) for t in (0.0, 0.001)]),
     RunEvent(7, 0.25, "limit_trip", "speed_l above 30 rad/s"),
+    Stopped(7, "estop: by alice", 1.7e9, "drives disabled"),
+    Stopped(None, "estop: by alice", 1.7e9),
     Done(7, "completed", {"lateness_p99": 1e-4, "can_bus_load": 0.35}),
     Done(7, "failed"),
 ]
@@ -67,7 +70,7 @@ def test_each_message_round_trips_over_a_connection(message: object) -> None:
 
 def test_a_message_of_the_other_direction_is_refused() -> None:
     with pytest.raises(ProtocolError, match=r"unexpected message Start\(.*expected one of "
-                                            r"Hello, Heartbeat, Started, Frames, RunEvent, Done"):
+                                            r"Hello, Heartbeat, Started, Frames, RunEvent, Stopped, Done"):
         protocol.decode(protocol.encode(Start(1, {}, False)), WORKER_MESSAGES)
     with pytest.raises(ProtocolError, match="unexpected message Done"):
         protocol.decode(protocol.encode(Done(1, "completed")), SERVER_MESSAGES)
@@ -97,6 +100,7 @@ def test_garbage_is_refused_and_the_connection_stays_usable() -> None:
     (Hello("rig", ["time"]), "Hello.channels: expected "),
     (Hello("rig", ("time", 3)), "Hello.channels: expected "),
     (Done(7, "completed", ["not", "a", "dict"]), "Done.metrics: expected "),
+    (Stopped("7", "estop", 1.0), "Stopped.run_id: expected "),
 ])  # fmt: skip
 def test_a_field_of_the_wrong_type_is_named(message: object, error: str) -> None:
     with pytest.raises(ProtocolError, match=error.replace("(", r"\(")):

@@ -26,6 +26,13 @@ the max torque 0x6072), then sends shutdown until the drives confirm they are di
 ``disable_timeout`` passes: it returns within stop_ramp_time + disable_timeout (+ a cycle). What
 happened is in ``stop_report``.
 
+``halt()`` is the stop from another thread (the worker's reader, on an e-stop, while the loop
+may be stuck): zero torque and shutdown at once, sent from the caller's thread until the drives
+confirm or ``disable_timeout`` passes. Every cycle goes out under the exchange lock and, once
+halted, only halt()'s own: the loop's writes and its stop() send nothing, so no later cycle
+enables a drive again. The watchdog stops judging the feedback then (a disabled drive is what
+was asked for).
+
 ``CanDrives`` is the exchange; ``CanBench`` commands it by torque (CST), as the loop does, and
 ``CanVelocityBench`` by speed in CSV (``write_velocity``): not a core Bench, it has no write.
 
@@ -146,6 +153,8 @@ class CanDrives(BringUp, Watchdog):
         self._hold_stop = threading.Event()
         self._hold_thread = threading.Thread()
         self._stop_started = False
+        self._exchange = threading.RLock()  # one cycle at a time: the loop's or halt()'s
+        self._halted = False  # halt() ran: only its cycles go out
         self.stop_report: StopReport | None = None
         self._sync_count = 0  # SYNCs of write() cycles (the watchdog counts in these)
         self.syncs_sent = 0  # every SYNC this bench has sent, the hold's included
@@ -226,7 +235,8 @@ class CanDrives(BringUp, Watchdog):
         """
         if not self._activated:
             self._check_active("read")
-        self._watch()
+        if not self._halted:  # halted, the drives leave OPERATION ENABLED as asked
+            self._watch()
         with self._lock:
             faults = tuple(self._faults.values())
         arrived = min(min(d.rx_time for d in self._drives),
@@ -267,6 +277,37 @@ class CanDrives(BringUp, Watchdog):
         level = logging.WARNING if reason or not all(self.stop_report.disabled) else logging.INFO
         logger.log(level, "CAN bench stopped: %s", self.stop_report)
 
+    def halt(self) -> str:
+        """Disable the drives now, from any thread (see the module docstring); what it did."""
+        with self._exchange:
+            if self._halted or not self._activated:
+                return "CAN bench: " + ("already halted" if self._halted else "not active")
+            self._halted = self._stop_started = True
+            with self._lock:
+                reason = tuple(self._faults.values())
+        if self._holding:
+            self._release_hold()
+        started, due = self._clock.now(), time.monotonic()
+        disable_from = self._sync_count + 1
+        cycles = 0
+        while cycles < self._timeout_cycles(self.config.disable_timeout):
+            self._send_cycle(p.CW_SHUTDOWN, [0, 0], max_torque=0, halt=True)
+            cycles += 1
+            due += self._period
+            time.sleep(max(0.0, due - time.monotonic()))  # not the loop's clock: its thread's
+            if all(self._confirmed_disabled(d, disable_from) for d in self._drives):
+                break
+        disabled = tuple(self._confirmed_disabled(d, disable_from) for d in self._drives)
+        states = tuple(self._state_of(d) for d in self._drives)
+        self.stop_report = StopReport(
+            reason=reason, started=started, duration=self._clock.now() - started,
+            ramp_cycles=0, disable_cycles=cycles, disabled=disabled, drive_states=states,
+            error_codes=tuple(d.error_code for d in self._drives),
+        )
+        logger.warning("CAN bench halted: %s", self.stop_report)
+        verdict = "drives disabled" if all(disabled) else "drives NOT confirmed disabled"
+        return f"CAN bench: {verdict} after {cycles} cycles ({', '.join(states)})"
+
     # --- more than the protocol --------------------------------------------------------------
 
     @property
@@ -302,9 +343,17 @@ class CanDrives(BringUp, Watchdog):
         self._targets = raw
         self._send_cycle(p.CW_ENABLE_OPERATION, raw)
 
-    def _send_cycle(self, controlword: int, targets: list[int], max_torque: int | None = None
-                    ) -> None:
-        """RPDO1 to each drive, then SYNC: the drives apply the command on that SYNC."""
+    def _send_cycle(self, controlword: int, targets: list[int], max_torque: int | None = None,
+                    *, halt: bool = False) -> None:
+        """RPDO1 to each drive, then SYNC: the drives apply the command on that SYNC. Once
+        halted, only halt()'s cycles go out."""
+        with self._exchange:
+            if self._halted and not halt:
+                return
+            self._send_cycle_unlocked(controlword, targets, max_torque)
+
+    def _send_cycle_unlocked(self, controlword: int, targets: list[int],
+                             max_torque: int | None) -> None:
         try:
             for drive, target in zip(self._drives, targets, strict=True):
                 # while holding, the hold thread sends this frame from now on, so a send of
