@@ -24,6 +24,7 @@ from core.profiles import TestProfile
 from drivers.can.bench import CanBench, can_metrics
 from drivers.can.config import CanBenchConfig, config_from_dict, loop_config
 from drivers.can.rehearsal import can_bench_for
+from drivers.can.safe_state import disable_drives
 from drivers.profile_bench import PLANT_DISTURBANCES, emulated_bench_for
 
 Opener = Callable[[Any, TestProfile, Clock], AbstractContextManager[Bench]]
@@ -41,6 +42,8 @@ class BenchKind:
     realtime_only: bool  # a run asked for as fast as possible runs in real time
     real_plant: bool  # real hardware: the profile's emulator disturbances are not applied
     metrics: Callable[[Bench], dict[str, Any]] = lambda bench: {}  # a run's bench metrics
+    # the server's own way to the safe state once the worker is killed (None: the kill is it)
+    safe_state: Callable[[Any], str] | None = None
 
 
 # --- the kinds -------------------------------------------------------------------------------
@@ -96,11 +99,12 @@ KINDS: dict[str, BenchKind] = {kind.name: kind for kind in (
               real_plant=False),
     BenchKind("can", "CiA 402 drives and DBC sensors on a real bus (drivers/can/)",
               _torque_config, _open_can, local_worker=False, realtime_only=True,
-              real_plant=True, metrics=_can_metrics),
+              real_plant=True, metrics=_can_metrics, safe_state=disable_drives),
     BenchKind("emulated-can", "the CAN bench against emulated nodes on python-can's virtual "
               "bus (drivers/can/rehearsal.py), for demos and CI",
               _emulated_can_config, _open_emulated_can, local_worker=True,
-              realtime_only=True, real_plant=False, metrics=_can_metrics),
+              realtime_only=True, real_plant=False, metrics=_can_metrics,
+              safe_state=disable_drives),
 )}  # fmt: skip
 
 
@@ -124,6 +128,19 @@ def runs_local_worker(name: str) -> bool:
     """The server spawns this kind's worker itself (False for an unknown kind)."""
     kind = KINDS.get(name)
     return kind is not None and kind.local_worker
+
+
+def put_in_safe_state(name: str, config: Mapping[str, Any]) -> str:
+    """The server's stop of a bench whose worker was killed: the kind's own path (CAN: disable
+    the drives over a bus of the server's, drivers/can/safe_state.py); what it did. Never
+    raises: a stop path reports, it does not fail."""
+    kind = KINDS.get(name)
+    if kind is None or kind.safe_state is None:
+        return f"{name} bench: no drives outside the worker, the kill stopped it"
+    try:
+        return kind.safe_state(kind.parse(config))
+    except Exception as exc:  # a bad config, a missing bus: say it, the kill stands
+        return f"{name} bench: safe state NOT reached ({type(exc).__name__}: {exc})"
 
 
 @dataclass(frozen=True)

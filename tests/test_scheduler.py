@@ -234,13 +234,28 @@ def test_abort_of_a_queued_and_of_a_running_run(ready: Scheduler, engine: Engine
         ready.abort(running, "alice")
 
 
-def test_estop_latches_the_bench_until_reset(ready: Scheduler, engine: Engine) -> None:
+def stop_notes(engine: Engine, run_id: int | None = None) -> list[EventRow]:
+    """The events that say which path stopped a bench (of one run, or of every run)."""
+    with make_sessionmaker(engine)() as session:
+        events = session.scalars(select(EventRow).order_by(EventRow.id)).all()
+    return [e for e in events if (e.data or {}).get("stop_path")
+            and (run_id is None or e.run_id == run_id)]
+
+
+def test_estop_latches_the_bench_until_reset_and_resume(ready: Scheduler,
+                                                        engine: Engine) -> None:
     running, waiting = add_runs(engine, (short(30.0), True, {}), (short(0.5), False, {}))
     ready.queue(running)
     wait_samples(engine, running, 1)
     ready.estop(BENCH, "alice")
     assert ready.wait_for(running, TIMEOUT) is RunState.ABORTED
     assert "estop" in get_run(engine, running).message
+    # the worker stopped the bench from its reader thread and said so
+    eventually(lambda: stop_notes(engine, running), TIMEOUT, message="the stop's event")
+    (note,) = stop_notes(engine, running)
+    assert note.data["stop_path"] == "worker" and note.kind is EventKind.INFO
+    assert "emulated bench: torque commands blocked" in note.data["detail"]
+    assert note.message.startswith("e-stop by alice: bench stopped by its worker")
 
     ready.queue(waiting)
     status = ready.bench_status(BENCH)
@@ -249,14 +264,27 @@ def test_estop_latches_the_bench_until_reset(ready: Scheduler, engine: Engine) -
         ready.start_run(waiting)
     assert ready.wait_for(waiting, 1.5) is None  # the latch holds it back
 
+    # a reset never starts motion: the queue stays paused, naming the run that would start
     ready.reset(BENCH, "alice")
+    status = ready.bench_status(BENCH)
+    assert status["state"] == "idle" and status["paused"]
+    assert status["next_run"] == {"id": waiting, "profile": get_run(engine, waiting)
+                                  .profile_version.profile.name}
+    with pytest.raises(BenchBusy, match="paused; resume it first"):
+        ready.start_run(waiting)
+    assert ready.wait_for(waiting, 1.5) is None
+    assert get_run(engine, waiting).state is RunState.QUEUED
+    ready.resume(BENCH, "alice")
     assert ready.wait_for(waiting, TIMEOUT) is RunState.COMPLETED
+    assert not ready.bench_status(BENCH)["paused"] and ready.bench_status(BENCH)["next_run"] \
+        is None
     with make_sessionmaker(engine)() as session:
         bench_events = session.scalars(
             select(EventRow.message).where(EventRow.run_id.is_(None),
                                            EventRow.bench_id.is_not(None))
         ).all()
-    assert bench_events[-2:] == ["e-stop by alice", "e-stop reset by alice"]
+    assert bench_events[-3:] == ["e-stop by alice", "e-stop reset by alice; the queue stays "
+                                 "paused until an operator resumes it", "queue resumed by alice"]
     with pytest.raises(KeyError):
         ready.estop("no-such-bench", "alice")
 
@@ -268,7 +296,12 @@ def bench_latch(engine: Engine) -> tuple[str | None, datetime | None]:
         return bench.estop_reason, bench.estopped_at
 
 
-def test_the_estop_latch_survives_a_server_restart_until_reset(
+def bench_paused(engine: Engine) -> bool:
+    with make_sessionmaker(engine)() as session:
+        return session.scalar(select(BenchRow.paused).where(BenchRow.name == BENCH))
+
+
+def test_the_estop_latch_and_the_pause_survive_a_server_restart(
     tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
     engine = new_database(tmp_path / "trackbench.db")
@@ -304,9 +337,23 @@ def test_the_estop_latch_survives_a_server_restart_until_reset(
         assert second.wait_for(run_id, 1.5) is None  # the latch holds it back
         second.reset(BENCH, "alice")
         assert bench_latch(engine) == (None, None)
-        assert second.wait_for(run_id, TIMEOUT) is RunState.COMPLETED
+        assert second.bench_status(BENCH)["paused"]
     finally:
         second.stop()
+
+    # the pause survives a restart too: only a resume starts the queue
+    assert bench_paused(engine)
+    fourth = Scheduler(engine)
+    fourth.start()
+    try:
+        assert fourth.wait_ready(BENCH, TIMEOUT)
+        assert fourth.bench_status(BENCH)["paused"]
+        assert fourth.wait_for(run_id, 1.5) is None
+        fourth.resume(BENCH, "alice")
+        assert fourth.wait_for(run_id, TIMEOUT) is RunState.COMPLETED
+        assert not bench_paused(engine)
+    finally:
+        fourth.stop()
 
     third = Scheduler(engine, spawn_local_workers=False)
     third.start()
@@ -319,7 +366,8 @@ def test_the_estop_latch_survives_a_server_restart_until_reset(
     with make_sessionmaker(engine)() as session:
         actions = session.scalars(select(EventRow.message).where(
             EventRow.kind == EventKind.OPERATOR_ACTION, EventRow.run_id.is_(None))).all()
-    assert actions == ["e-stop by alice", "e-stop reset by alice"]
+    assert actions == ["e-stop by alice", "e-stop reset by alice; the queue stays paused until "
+                       "an operator resumes it", "queue resumed by alice"]
     engine.dispose()
 
 

@@ -136,9 +136,9 @@ def bench_out(scheduler: Any, bench: BenchRow) -> BenchOut:
         status = bench_status(scheduler, bench.name)
     elif bench.estop_reason is not None:
         status = BenchStatusOut(state="estopped", estop_reason=bench.estop_reason,
-                                estopped_at=bench.estopped_at)
+                                estopped_at=bench.estopped_at, paused=bench.paused)
     else:
-        status = BenchStatusOut(state="offline")
+        status = BenchStatusOut(state="offline", paused=bench.paused)
     return BenchOut(
         id=bench.id, name=bench.name, kind=bench.kind, config=bench.config,
         description=bench.description, enabled=bench.enabled, created_at=bench.created_at,

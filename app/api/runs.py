@@ -1,4 +1,5 @@
-"""Runs: queue, list, status, start, abort, events, metrics; bench e-stop and reset."""
+"""Runs: queue, list, status, start, abort, events, metrics; bench e-stop, reset, pause and
+resume."""
 
 from __future__ import annotations
 
@@ -71,7 +72,20 @@ def run_out(session: Session, run: Run) -> RunOut:
         trace=None if trace is None else TraceSummary(
             channels=list(trace.channels), n_samples=trace.n_samples, t_first=trace.t_first,
             t_last=trace.t_last, complete=trace.complete),
+        waiting=waiting_for(run),
     )
+
+
+def waiting_for(run: Run) -> str | None:
+    """Why a queued run waits for its bench (as stored in the bench's row), else None."""
+    if run.state is not RunState.QUEUED:
+        return None
+    bench = run.bench
+    if bench.estop_reason is not None:
+        return "bench e-stopped"
+    if bench.paused:
+        return "bench paused"
+    return None if bench.enabled else "bench disabled"
 
 
 def choose_bench(session: Session, name: str | None) -> BenchRow:
@@ -182,12 +196,14 @@ def start_run(run_id: Id, user: Operator, session: SessionDep,
 def abort_run(run_id: Id, user: Operator, session: SessionDep,
               scheduler: SchedulerDep) -> RunOut:
     """A queued run ends aborted at once; a running one is stopped by its worker (the bench
-    ramps its torque down) and ends aborted with its data, shortly after this returns."""
+    ramps its torque down) and ends aborted with its data, shortly after this returns. 409 for
+    a run already over; an abort that meets the run's end (it completed first) is recorded as
+    an event of the run and answered 409 saying it had already completed."""
     run = get_run(session, run_id)
-    if run.state in FINAL_STATES:
+    if run.state in FINAL_STATES and run.state is not RunState.COMPLETED:
         conflict(f"run {run_id} is {run.state.value}: only a queued or running run can be "
                  "aborted")
-    try:
+    try:  # a completed run: the scheduler records the late abort and says what happened
         scheduler.abort(run_id, actor(user))
     except ValueError as exc:
         conflict(str(exc))
@@ -258,7 +274,8 @@ def estop(name: Name, user: Operator, session: SessionDep, scheduler: SchedulerD
 
 
 @router.post("/benches/{name}/reset", response_model=BenchOut, tags=["benches"],
-             summary="Release an e-stopped bench", responses=AUTHED | NOT_FOUND | CONFLICT)
+             summary="Release an e-stopped bench; its queue stays paused until resumed",
+             responses=AUTHED | NOT_FOUND | CONFLICT)
 def reset(name: Name, user: Operator, session: SessionDep, scheduler: SchedulerDep) -> BenchOut:
     bench = get_bench(session, name)
     try:
@@ -268,6 +285,39 @@ def reset(name: Name, user: Operator, session: SessionDep, scheduler: SchedulerD
     except ValueError as exc:
         conflict(str(exc))
     return bench_out(scheduler, bench)
+
+
+@router.post("/benches/{name}/pause", response_model=BenchOut, tags=["benches"],
+             operation_id="pause_bench", summary="Pause the bench's queue: no run starts",
+             responses=AUTHED | NOT_FOUND)
+def pause_bench(name: Name, user: Operator, session: SessionDep,
+                scheduler: SchedulerDep) -> BenchOut:
+    """The queue starts no run until resumed; a running run goes on (e-stop or abort it)."""
+    bench = get_bench(session, name)
+    try:
+        scheduler.pause(name, actor(user))
+    except KeyError:
+        not_found(f"bench {name!r} (no worker has registered it)")
+    return bench_out(scheduler, refreshed(session, bench))
+
+
+@router.post("/benches/{name}/resume", response_model=BenchOut, tags=["benches"],
+             operation_id="resume_bench",
+             summary="Resume the bench's queue: its next run starts when the bench is free",
+             responses=AUTHED | NOT_FOUND | CONFLICT)
+def resume_bench(name: Name, user: Operator, session: SessionDep,
+                 scheduler: SchedulerDep) -> BenchOut:
+    """After a reset the queue stays paused (a reset never starts motion): this starts it
+    again, and ``status.next_run`` of the bench (before the call) names the run that starts.
+    409 while the bench is e-stopped (reset it first)."""
+    bench = get_bench(session, name)
+    try:
+        scheduler.resume(name, actor(user))
+    except KeyError:
+        not_found(f"bench {name!r} (no worker has registered it)")
+    except ValueError as exc:
+        conflict(str(exc))
+    return bench_out(scheduler, refreshed(session, bench))
 
 
 @router.get("/benches/{name}/events", response_model=list[EventOut], tags=["benches"],

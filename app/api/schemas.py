@@ -138,12 +138,21 @@ class LibraryOut(_Out):
     created_at: datetime
 
 
+class NextRunOut(BaseModel):
+    id: int
+    profile: str
+
+
 class BenchStatusOut(BaseModel):
     state: Literal["idle", "running", "estopped", "offline"]
     run_id: int | None = None
     worker_alive: bool = False
     estop_reason: str | None = None
     estopped_at: datetime | None = Field(None, description="when the e-stop latch was set")
+    paused: bool = Field(False, description="the queue starts nothing until resumed (a reset "
+                                            "pauses it: a reset never starts motion)")
+    next_run: NextRunOut | None = Field(None, description="the queued run that starts next "
+                                                          "(held runs aside), or null")
     worker: Json | None = Field(None, description="what its worker reported (pid, host)")
 
 
@@ -293,6 +302,9 @@ class RunOut(BaseModel):
     record: Json | None = Field(description="the run record (null before the run started)")
     notes: list[Json] = Field(description="operator notes: {user, time, text}")
     trace: TraceSummaryOut | None
+    waiting: str | None = Field(None, description="why a queued run waits for its bench "
+                                                  "(\"bench paused\", \"bench e-stopped\", "
+                                                  "\"bench disabled\"), else null")
 
 
 class NoteCreate(BaseModel):

@@ -17,7 +17,7 @@ from sqlalchemy import Engine, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.live import LiveHub
-from app.scheduler.slot import ActiveRun
+from app.scheduler.slot import ActiveRun, StopNote
 from app.storage import (
     EventKind,
     EventRow,
@@ -112,6 +112,14 @@ class Recorder:
                               data={"loop_kind": kind}))
         if kind not in QUIET_KINDS:
             active.end_message = message
+
+    def store_note(self, bench_id: int, active: ActiveRun | None, note: StopNote) -> None:
+        """What a stop did, as an event of its run (or of the bench, if it stopped none)."""
+        user_id = active.stop_user_id if active is not None and \
+            active.run_id == note.run_id else None
+        with session_scope(self.sessions) as session:
+            session.add(EventRow(run_id=note.run_id, bench_id=bench_id, kind=EventKind(note.kind),
+                                 message=note.message, user_id=user_id, data=note.data))
 
     def finish(self, active: ActiveRun, status: str, lateness: dict | None, why: str,
                complete: bool) -> tuple[str, dict]:

@@ -5,8 +5,14 @@ no run passes until ``reset``), and wires the other parts together: the worker l
 
 Each bench has a *bench* thread that owns its storage: it takes the bench's inbox (worker
 messages, a lost worker, wake-ups), has the recorder store frames, events and ends, and starts
-the next queued run. The API calls ``queue``, ``start_run``, ``abort``, ``estop``, ``reset``
-and ``bench_status`` from its own threads.
+the next queued run. The API calls ``queue``, ``start_run``, ``abort``, ``estop``, ``reset``,
+``pause``, ``resume`` and ``bench_status`` from its own threads.
+
+A reset never starts motion: it releases the latch and pauses the bench's queue, which starts
+nothing until an operator resumes it (``resume``); ``pause`` pauses it by hand. The pause is
+stored in the bench's row, so a restarted server stays paused. Every e-stop and abort sent to a
+worker is watched by the supervisor (supervisor.py: confirmed by the worker, or the worker is
+killed and the bench put in its safe state by the server).
 """
 
 from __future__ import annotations
@@ -32,6 +38,7 @@ from app.protocol import (
     RunEvent,
     Shutdown,
     Start,
+    Stopped,
     Welcome,
     WorkerMessage,
 )
@@ -49,6 +56,8 @@ from app.scheduler.slot import (
     FromWorker,
     InboxItem,
     StopBench,
+    StopNote,
+    StopWatch,
     UserRef,
     Wake,
     WorkerLost,
@@ -56,11 +65,14 @@ from app.scheduler.slot import (
     user_id,
 )
 from app.scheduler.supervisor import WorkerSupervisor, reap
+from app.settings import load_settings
 from app.storage import (
     FINAL_STATES,
     BenchRow,
     EventKind,
     EventRow,
+    Profile,
+    ProfileVersion,
     Run,
     RunState,
     User,
@@ -97,6 +109,7 @@ class Scheduler:
         spawn_local_workers: bool = True,
         frame_interval: float = FRAME_INTERVAL,
         hub: LiveHub | None = None,
+        stop_grace: float | None = None,
     ) -> None:
         self.engine = engine
         self.sessions = make_sessionmaker(engine)
@@ -104,6 +117,8 @@ class Scheduler:
         self.authkey = authkey if authkey is not None else secrets.token_hex(32).encode()
         self.spawn_local_workers = spawn_local_workers
         self.frame_interval = frame_interval
+        # s for a worker to confirm a stop (default: TRACKBENCH_STOP_GRACE)
+        self.stop_grace = stop_grace if stop_grace is not None else load_settings().stop_grace
         self.recorder = Recorder(engine, self.sessions)
         self._bind = worker_address
         self._listener: WorkerListener | None = None
@@ -139,7 +154,7 @@ class Scheduler:
         self._supervisor = WorkerSupervisor(
             lambda: list(self._slots.values()), address=self.address, authkey=self.authkey,
             spawn_local_workers=self.spawn_local_workers, refresh=self.refresh_benches,
-            stopping=self._stopping)
+            stopping=self._stopping, stop_grace=self.stop_grace)
         self._supervisor.start()
 
     def stop(self, timeout: float = 5.0) -> None:
@@ -245,25 +260,69 @@ class Scheduler:
 
     def abort(self, run_id: int, user: UserRef = None) -> None:
         """A queued run is aborted at once; a running one is told to stop (it ends aborted,
-        its data kept). ValueError for a run already over, KeyError for an unknown run."""
+        its data kept; its worker stops the bench and confirms, see the supervisor).
+        ValueError for a run already over, KeyError for an unknown run. An abort that finds
+        the run completed, here or on its worker (the race with the run's last cycles), is
+        recorded as an event of the run and answered with a ValueError that says so."""
         slot, _ = self._run_slot(run_id)
+        watch = None
         with slot.lock:
             active = slot.active
             if active is not None and active.run_id == run_id:
                 with self.sessions() as session:  # before the worker can answer
                     active.stop_user_id, name = user_id(session, user)
+                active.stop_what = f"abort by {name}"
                 if slot.link is not None:
-                    slot.link.send(Abort(run_id, name))
-                return
-            with session_scope(self.sessions) as session:
-                run = session.get(Run, run_id)
-                if run.state in FINAL_STATES:
-                    raise ValueError(f"run {run_id} is already {run.state.value}")
-                uid, name = user_id(session, user)
+                    watch = self._send_stop(slot, Abort(run_id, name), active.stop_what, run_id)
+            else:
+                name = self._abort_stored(run_id, user)
+        if watch is None:
+            if active is None or active.run_id != run_id:
+                self._publish_end(run_id, "aborted", name, None)
+            return
+        self._answer_late_abort(run_id, watch)
+
+    def _answer_late_abort(self, run_id: int, watch: StopWatch) -> None:
+        """ValueError if the worker says the run had ended when the abort reached it."""
+        if not watch.confirmed.wait(self.stop_grace) or watch.stopped is None:
+            return  # unconfirmed: the supervisor's path stops it
+        if not watch.stopped.detail.startswith("the run was not running"):
+            return
+        state = self.wait_for(run_id, 5.0)
+        if state is RunState.COMPLETED:
+            raise ValueError(f"run {run_id} had already completed when the abort reached its "
+                             f"worker: nothing was stopped (recorded as an event of the run)")
+
+    def _abort_stored(self, run_id: int, user: UserRef) -> str:
+        """Abort a run no worker has: queued, or over (ValueError; recorded if it completed).
+        The message it ended with."""
+        with session_scope(self.sessions) as session:
+            run = session.get(Run, run_id)
+            uid, name = user_id(session, user)
+            state, finished = run.state, iso(run.finished_at)
+            if state is RunState.COMPLETED:
+                session.add(EventRow(run_id=run.id, bench_id=run.bench_id,
+                                     kind=EventKind.INFO, user_id=uid,
+                                     message=f"abort by {name} after the run had completed "
+                                             f"(at {finished}): nothing to abort"))
+            if state not in FINAL_STATES:
                 when = "before it started" if run.state is RunState.QUEUED else "(no worker had it)"
                 transition(run, RunState.ABORTED, message=f"aborted by {name} {when}",
                            user=session.get(User, uid) if uid else None)
-        self._publish_end(run_id, "aborted", f"aborted by {name} {when}", None)
+                return f"aborted by {name} {when}"
+        if state is RunState.COMPLETED:
+            raise ValueError(f"run {run_id} is already completed (at {finished}) when the "
+                             f"abort arrived: nothing to abort (recorded as an event of the run)")
+        raise ValueError(f"run {run_id} is already {state.value}")
+
+    def _send_stop(self, slot: BenchSlot, message: Abort | EStop, what: str,
+                   run_id: int | None) -> StopWatch:
+        """Send a stop to the bench's worker, watched by the supervisor (under slot.lock)."""
+        watch = StopWatch(what, run_id, slot.link)
+        if self._supervisor is not None:  # watched before sent: the answer may come at once
+            self._supervisor.watch_stop(slot, watch)
+        slot.link.send(message)
+        return watch
 
     def estop(self, bench_name: str, user: UserRef = None) -> None:
         """Emergency stop: the running run ends aborted and the bench is latched e-stopped
@@ -275,10 +334,13 @@ class Scheduler:
                 uid, name = user_id(session, user)
             # Latched and sent first: the stop never waits for the database write.
             slot.estopped, slot.estopped_at = f"e-stopped by {name}", utcnow()
+            run_id = None
             if slot.active is not None:
                 slot.active.stop_user_id = uid
+                slot.active.stop_what = f"e-stop by {name}"
+                run_id = slot.active.run_id
             if slot.link is not None:
-                slot.link.send(EStop(name))
+                self._send_stop(slot, EStop(name), f"e-stop by {name}", run_id)
             try:
                 self._store_latch(slot, slot.estopped, slot.estopped_at, f"e-stop by {name}",
                                   uid)
@@ -289,7 +351,8 @@ class Scheduler:
         logger.warning("bench %s: e-stop by %s", bench_name, name)
 
     def reset(self, bench_name: str, user: UserRef = None) -> None:
-        """Release the bench's e-stop latch (a no-op if it is not latched)."""
+        """Release the bench's e-stop latch (a no-op if it is not latched). A reset never
+        starts motion: the bench's queue stays paused until ``resume``."""
         slot = self._slot(bench_name)
         with slot.lock:
             if slot.estopped is None:
@@ -297,9 +360,40 @@ class Scheduler:
             with self.sessions() as session:
                 uid, name = user_id(session, user)
             # Stored first: if that fails, the bench stays latched.
-            self._store_latch(slot, None, None, f"e-stop reset by {name}", uid)
+            self._store_latch(slot, None, None, f"e-stop reset by {name}; the queue stays "
+                                                f"paused until an operator resumes it", uid,
+                              paused=True)
             slot.estopped = slot.estopped_at = None
-        slot.inbox.put(Wake())
+            slot.paused = True
+
+    def pause(self, bench_name: str, user: UserRef = None) -> None:
+        """Pause the bench's queue: no run starts from it until ``resume`` (a running run goes
+        on). A no-op if it is paused already. KeyError for an unknown bench."""
+        self._set_paused(bench_name, True, user)
+
+    def resume(self, bench_name: str, user: UserRef = None) -> None:
+        """Resume the bench's queue: its next queued run starts when the bench is free.
+        ValueError while it is e-stopped (reset first); a no-op if it is not paused."""
+        self._set_paused(bench_name, False, user)
+
+    def _set_paused(self, bench_name: str, paused: bool, user: UserRef) -> None:
+        slot = self._slot(bench_name)
+        with slot.lock:
+            if not paused and slot.estopped is not None:
+                raise ValueError(f"bench {bench_name} is {slot.estopped}: reset it first")
+            if slot.paused == paused:
+                return
+            with self.sessions() as session:
+                uid, name = user_id(session, user)
+            with session_scope(self.sessions) as session:  # stored first, as the latch
+                session.execute(update(BenchRow).where(BenchRow.id == slot.id)
+                                .values(paused=paused))
+                session.add(EventRow(bench_id=slot.id, kind=EventKind.OPERATOR_ACTION,
+                                     message=f"queue {'paused' if paused else 'resumed'} by "
+                                             f"{name}", user_id=uid))
+            slot.paused = paused
+        if not paused:
+            slot.inbox.put(Wake())
 
     def bench_status(self, name: str) -> dict[str, Any]:
         """``state`` (idle | running | estopped | offline), ``run_id``, ``worker_alive`` and
@@ -324,8 +418,25 @@ class Scheduler:
                 "estopped": slot.estopped is not None,
                 "estop_reason": slot.estopped,
                 "estopped_at": iso(slot.estopped_at),
+                "paused": slot.paused,
+                "next_run": self._next_run(slot),
                 "worker": dict(link.info) if link is not None else None,
             }
+
+    def _next_run(self, slot: BenchSlot) -> dict[str, Any] | None:
+        """``{"id", "profile"}`` of the queued run that starts next (not held), or None."""
+        with self.sessions() as session:
+            rows = session.execute(
+                select(Run.id, Run.parameters, Profile.name)
+                .join(ProfileVersion, Run.profile_version_id == ProfileVersion.id)
+                .join(Profile, ProfileVersion.profile_id == Profile.id)
+                .where(Run.bench_id == slot.id, Run.state == RunState.QUEUED)
+                .order_by(Run.created_at, Run.id)
+            ).all()
+        for run_id, parameters, profile in rows:  # held runs wait for start_run(run_id)
+            if not (parameters or {}).get("hold"):
+                return {"id": run_id, "profile": profile}
+        return None
 
     def bench_statuses(self) -> list[dict[str, Any]]:
         """``bench_status`` of every bench the scheduler runs."""
@@ -372,18 +483,22 @@ class Scheduler:
             raise BenchBusy(f"bench {slot.name} is disabled")
         if slot.estopped is not None:
             raise BenchBusy(f"bench {slot.name} is {slot.estopped}; reset it first")
+        if slot.paused:
+            raise BenchBusy(f"bench {slot.name} is paused; resume it first")
         if slot.active is not None:
             raise BenchBusy(f"bench {slot.name} is running run {slot.active.run_id}")
         if slot.link is None:
             raise BenchBusy(f"bench {slot.name} is offline (no worker connected)")
 
     def _store_latch(self, slot: BenchSlot, reason: str | None, at: Any, message: str,
-                     uid: int | None) -> None:
-        """The bench's e-stop latch (None: released) into its row, with the operator's event,
-        in one transaction."""
+                     uid: int | None, paused: bool | None = None) -> None:
+        """The bench's e-stop latch (None: released) into its row (and its pause, if given),
+        with the operator's event, in one transaction."""
+        values: dict[str, Any] = {"estop_reason": reason, "estopped_at": at}
+        if paused is not None:
+            values["paused"] = paused
         with session_scope(self.sessions) as session:
-            session.execute(update(BenchRow).where(BenchRow.id == slot.id)
-                            .values(estop_reason=reason, estopped_at=at))
+            session.execute(update(BenchRow).where(BenchRow.id == slot.id).values(**values))
             session.add(EventRow(bench_id=slot.id, kind=EventKind.OPERATOR_ACTION,
                               message=message, user_id=uid))
 
@@ -421,7 +536,7 @@ class Scheduler:
         if self._stopping.is_set():
             return
         with slot.lock:
-            busy = slot.active is not None or slot.estopped is not None
+            busy = slot.active is not None or slot.estopped is not None or slot.paused
             if busy or slot.link is None or not slot.enabled:
                 return
             with self.sessions() as session:
@@ -463,7 +578,7 @@ class Scheduler:
             if slot.link is not None:
                 return Reject(f"bench {hello.bench!r} already has a worker")
             link.send(Welcome(hello.bench, slot.kind, config))
-            slot.link, slot.failures = link, 0
+            slot.link, slot.failures, slot.config = link, 0, config
         logger.info("bench %s: worker connected (%s)", hello.bench, link.info)
         slot.inbox.put(Wake())
         return None
@@ -481,6 +596,9 @@ class Scheduler:
             slot.inbox.put(FromWorker(link, message))
         elif isinstance(message, Done):
             slot.inbox.put(FromWorker(link, message))
+        elif isinstance(message, Stopped):  # at once, here: the supervisor waits for it
+            if self._supervisor is not None:
+                self._supervisor.confirm_stop(slot, message)
         else:
             logger.warning("bench %s: unexpected %s from its worker", link.bench,
                            type(message).__name__)
@@ -510,6 +628,8 @@ class Scheduler:
     def _handle(self, slot: BenchSlot, item: InboxItem | None) -> None:
         if isinstance(item, WorkerLost):
             self._worker_lost(slot, item.link, item.reason)
+        if isinstance(item, StopNote):
+            self.recorder.store_note(slot.id, slot.active, item)
         if not isinstance(item, FromWorker):
             return
         message, active = item.message, slot.active
@@ -520,6 +640,9 @@ class Scheduler:
         elif isinstance(message, RunEvent):
             self.recorder.store_event(active, message.time, message.kind, message.message)
         elif isinstance(message, Done):
+            if active.stop_what is not None and message.status == "completed":
+                self.recorder.store_event(active, None, "late_stop", f"{active.stop_what} "
+                                          f"arrived in the run's last cycles: it ran to its end")
             self._finish(slot, message.status, message.metrics, "", complete=True)
 
     def _finish(self, slot: BenchSlot, status: str, lateness: dict | None, why: str,
@@ -545,6 +668,11 @@ class Scheduler:
             reason += f"; worker process exited with code {exit_code}"
         logger.warning("bench %s: worker lost (%s)", slot.name, reason)
         if slot.active is None:
+            return
+        forced = slot.active.forced_stop
+        if forced is not None:  # the supervisor's stop path: the run ends as asked, aborted
+            message = f"{slot.active.stop_what}: the server stopped the bench ({forced})"
+            self._finish(slot, "aborted", None, message, complete=False)
             return
         message = f"worker lost mid-run: {reason}"
         try:

@@ -3,7 +3,9 @@ what its bench thread's inbox carries.
 
 The inbox serialises everything that touches a bench's storage on its one thread: worker
 messages (``FromWorker``), a lost worker (``WorkerLost``), a nudge to look at the queue
-(``Wake``) and the order to stop (``StopBench``).
+(``Wake``), what a stop did (``StopNote``) and the order to stop (``StopBench``). A stop the
+server asked a worker for is a ``StopWatch`` until the worker confirms it or the supervisor
+forces it (supervisor.py).
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app.protocol import WorkerMessage
+from app.protocol import Stopped, WorkerMessage
 from app.storage import BenchRow, TraceWriter, User
 from core.profiles import TestProfile
 
@@ -31,7 +33,7 @@ UserRef = User | str | None
 
 # A bench's row as a slot is made from it (see Scheduler._add_slot).
 SLOT_COLUMNS = (BenchRow.id, BenchRow.name, BenchRow.kind, BenchRow.enabled, BenchRow.estop_reason,
-                BenchRow.estopped_at)
+                BenchRow.estopped_at, BenchRow.paused)
 
 
 @dataclass
@@ -46,6 +48,26 @@ class ActiveRun:
     stop_user_id: int | None = None  # who aborted or e-stopped it
     end_message: str = ""  # the last event that says why it ended
     storage_error: bool = False
+    stop_what: str | None = None  # "e-stop by alice", once a stop was asked for
+    forced_stop: str | None = None  # the supervisor killed its worker to stop it: why
+
+
+@dataclass
+class StopWatch:
+    """A stop the server sent a worker (``EStop`` or ``Abort``), until it is confirmed."""
+
+    what: str  # "e-stop by alice", "abort by alice"
+    run_id: int | None  # the run it stops (None: an e-stop with no run running)
+    link: WorkerLink
+    accepted: float = field(default_factory=time.monotonic)
+    confirmed: threading.Event = field(default_factory=threading.Event)
+    stopped: Stopped | None = None  # the worker's confirmation
+    confirmed_after: float | None = None  # s from accepted to the confirmation's arrival
+
+    def confirm(self, message: Stopped) -> None:
+        self.stopped = message
+        self.confirmed_after = time.monotonic() - self.accepted
+        self.confirmed.set()
 
 
 @dataclass(frozen=True)
@@ -74,15 +96,28 @@ class FromWorker:
     table: np.ndarray | None = None
 
 
-InboxItem = Wake | StopBench | WorkerLost | FromWorker
+@dataclass(frozen=True)
+class StopNote:
+    """What a stop did (confirmed by the worker or forced by the supervisor), to store as an
+    event of the run (``run_id``) or of the bench; ``data`` says which path stopped it."""
+
+    run_id: int | None
+    kind: str  # an EventKind value
+    message: str
+    data: dict
+
+
+InboxItem = Wake | StopBench | WorkerLost | FromWorker | StopNote
 
 
 class BenchSlot:
     """A bench as the scheduler runs it: its worker link and process, its run, its latch."""
 
     def __init__(self, bench_id: int, name: str, kind: str, enabled: bool,
-                 estopped: str | None = None, estopped_at: datetime | None = None) -> None:
+                 estopped: str | None = None, estopped_at: datetime | None = None,
+                 paused: bool = False) -> None:
         self.id, self.name, self.kind, self.enabled = bench_id, name, kind, enabled
+        self.config: dict = {}  # the bench's config, as its worker was welcomed with it
         self.lock = threading.RLock()
         self.inbox: Queue[InboxItem] = Queue()
         self.link: WorkerLink | None = None
@@ -92,6 +127,10 @@ class BenchSlot:
         # (estop_reason, estopped_at), so a new server starts with it latched.
         self.estopped = estopped
         self.estopped_at = estopped_at
+        # The queue's pause: set by a reset (a reset never starts motion) or an operator,
+        # cleared by resume; stored in the row (paused) too.
+        self.paused = paused
+        self.stops: list[StopWatch] = []  # stops sent to the worker, not yet confirmed
         self.spawn_after = 0.0  # monotonic time before which no respawn
         self.failures = 0  # spawns in a row that died before saying hello
         self.thread: threading.Thread | None = None
@@ -100,7 +139,7 @@ class BenchSlot:
     def from_row(cls, row: Any) -> BenchSlot:
         """A slot from a row of ``SLOT_COLUMNS`` (with its stored e-stop latch)."""
         return cls(row.id, row.name, row.kind, bool(row.enabled), row.estop_reason,
-                   row.estopped_at)
+                   row.estopped_at, bool(row.paused))
 
 
 def user_name(user: UserRef) -> str:

@@ -29,6 +29,7 @@ from sqlalchemy import (
     Text,
     UniqueConstraint,
     event,
+    false,
     inspect,
 )
 from sqlalchemy.engine import Dialect
@@ -143,6 +144,8 @@ class BenchRow(Base):
 
     ``estop_reason`` is the e-stop latch (``"e-stopped by alice"``; NULL = not latched), kept
     here so that it survives a server restart; only a reset clears it (see ``app.scheduler``).
+    ``paused``: the bench's queue starts nothing (set by a reset and by an operator's pause,
+    cleared by resume), also after a restart.
     """
 
     __tablename__ = "benches"
@@ -156,6 +159,7 @@ class BenchRow(Base):
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     estop_reason: Mapped[str | None] = mapped_column(Text)
     estopped_at: Mapped[datetime | None]
+    paused: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
 
 
 class User(Base):
