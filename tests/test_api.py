@@ -182,6 +182,8 @@ ROUTES: dict[tuple[str, str], str | None] = {
     ("DELETE", "/api/benches/{name}"): "admin",
     ("POST", "/api/benches/{name}/estop"): "operator",
     ("POST", "/api/benches/{name}/reset"): "operator",
+    ("POST", "/api/benches/{name}/pause"): "operator",
+    ("POST", "/api/benches/{name}/resume"): "operator",
     ("GET", "/api/benches/{name}/events"): "viewer",
     ("POST", "/api/runs"): "operator",
     ("GET", "/api/runs"): "viewer",
@@ -450,9 +452,33 @@ def test_estop_latches_until_reset(api: Api) -> None:
     api.ok("PATCH", "/api/benches/emulated", json={"enabled": True})
     run = api.ok("POST", "/api/runs", "operator", json={"preset": "straight", "hold": True})
     api.refused("POST", f"/api/runs/{run['id']}/start", 409, "reset it first", role="operator")
-    assert api.ok("POST", "/api/benches/emulated/reset", "operator")["status"]["state"] != \
-        "estopped"
+    waiting = api.ok("POST", "/api/runs", "operator", json={"preset": "straight"})
+    assert (waiting["state"], waiting["waiting"]) == ("queued", "bench e-stopped")
+    api.refused("POST", "/api/benches/emulated/resume", 409, "reset it first", role="operator")
+    # a reset never starts motion: the queue stays paused, and names the run that would start
+    status = api.ok("POST", "/api/benches/emulated/reset", "operator")["status"]
+    assert status["state"] != "estopped" and status["paused"] is True
+    assert status["next_run"] == {"id": waiting["id"], "profile": "preset:straight"}
+    assert api.ok("GET", f"/api/runs/{waiting['id']}", "viewer")["waiting"] == "bench paused"
+    api.refused("POST", f"/api/runs/{run['id']}/start", 409, "paused; resume it first",
+                role="operator")
+    listed = {b["name"]: b for b in api.ok("GET", "/api/benches", "viewer")}
+    assert listed["emulated"]["status"]["paused"] is True
+    resumed = api.ok("POST", "/api/benches/emulated/resume", "operator")["status"]
+    assert resumed["paused"] is False and resumed["next_run"]["id"] == waiting["id"]
+    assert api.ok("GET", f"/api/runs/{waiting['id']}", "viewer")["waiting"] is None
+    # paused by hand, and resumed
+    assert api.ok("POST", "/api/benches/emulated/pause", "operator")["status"]["paused"]
+    assert api.ok("GET", "/api/benches/emulated", "viewer")["status"]["paused"] is True
+    api.ok("POST", "/api/benches/emulated/resume", "operator")
+    events = api.ok("GET", "/api/benches/emulated/events", params={"kind": "operator_action"})
+    assert [e["message"] for e in events[-4:]] == [
+        "e-stop reset by operator; the queue stays paused until an operator resumes it",
+        "queue resumed by operator", "queue paused by operator", "queue resumed by operator"]
+    api.ok("POST", f"/api/runs/{waiting['id']}/abort", "operator")
     api.refused("POST", "/api/benches/nope/estop", 404, "bench 'nope' not found",
+                role="operator")
+    api.refused("POST", "/api/benches/nope/resume", 404, "bench 'nope' not found",
                 role="operator")
 
 
@@ -479,7 +505,12 @@ def test_run_refusals(api: Api) -> None:
     api.refused("GET", "/api/runs/abc", 422, "valid integer", loc=("path", "run_id"))
     api.refused("POST", "/api/runs/999999/abort", 404, "run 999999 not found", role="operator")
     done = finished_run_with_trace(api, seconds=1.0)
-    api.refused("POST", f"/api/runs/{done}/abort", 409, "is completed", role="operator")
+    # an abort that meets the end of its run (it completed just now) is refused and recorded
+    late = api.call("POST", f"/api/runs/{done}/abort", "operator")
+    assert late.status_code == 409
+    assert f"run {done} had already completed" in late.json()["detail"]
+    recorded = api.ok("GET", f"/api/runs/{done}/events", "viewer")
+    assert recorded[-1]["message"].startswith("abort by operator after the run had completed")
     api.refused("POST", f"/api/runs/{done}/start", 409, "only a queued run", role="operator")
     queued = api.ok("POST", "/api/runs", "operator", json={"preset": "straight", "hold": True})
     api.refused("POST", f"/api/runs/{queued['id']}/start", 409, "offline", role="operator")

@@ -70,7 +70,8 @@ def test_each_message_round_trips_over_a_connection(message: object) -> None:
 
 def test_a_message_of_the_other_direction_is_refused() -> None:
     with pytest.raises(ProtocolError, match=r"unexpected message Start\(.*expected one of "
-                                            r"Hello, Heartbeat, Started, Frames, RunEvent, Stopped, Done"):
+                                            r"Hello, Heartbeat, Started, Frames, RunEvent, "
+                                            r"Stopped, Done"):
         protocol.decode(protocol.encode(Start(1, {}, False)), WORKER_MESSAGES)
     with pytest.raises(ProtocolError, match="unexpected message Done"):
         protocol.decode(protocol.encode(Done(1, "completed")), SERVER_MESSAGES)

@@ -242,6 +242,11 @@ def stop_notes(engine: Engine, run_id: int | None = None) -> list[EventRow]:
             and (run_id is None or e.run_id == run_id)]
 
 
+def profile_name(engine: Engine, run_id: int) -> str:
+    with make_sessionmaker(engine)() as session:
+        return session.get(Run, run_id).profile_version.profile.name
+
+
 def test_estop_latches_the_bench_until_reset_and_resume(ready: Scheduler,
                                                         engine: Engine) -> None:
     running, waiting = add_runs(engine, (short(30.0), True, {}), (short(0.5), False, {}))
@@ -268,8 +273,7 @@ def test_estop_latches_the_bench_until_reset_and_resume(ready: Scheduler,
     ready.reset(BENCH, "alice")
     status = ready.bench_status(BENCH)
     assert status["state"] == "idle" and status["paused"]
-    assert status["next_run"] == {"id": waiting, "profile": get_run(engine, waiting)
-                                  .profile_version.profile.name}
+    assert status["next_run"] == {"id": waiting, "profile": profile_name(engine, waiting)}
     with pytest.raises(BenchBusy, match="paused; resume it first"):
         ready.start_run(waiting)
     assert ready.wait_for(waiting, 1.5) is None

@@ -270,7 +270,7 @@ def test_an_abort_of_a_completed_run_is_recorded_and_answered(ready: Scheduler,
     (run_id,) = add_runs(engine, (short(0.2), False, {}))
     ready.queue(run_id)
     assert ready.wait_for(run_id, TIMEOUT) is RunState.COMPLETED
-    with pytest.raises(ValueError, match="already completed .* nothing to abort"):
+    with pytest.raises(ValueError, match="had already completed .* nothing to abort"):
         ready.abort(run_id, "alice")
     late = [e for e in events(engine, run_id) if e.message.startswith("abort by alice")]
     assert len(late) == 1 and late[0].kind is EventKind.INFO

@@ -197,13 +197,15 @@ def abort_run(run_id: Id, user: Operator, session: SessionDep,
               scheduler: SchedulerDep) -> RunOut:
     """A queued run ends aborted at once; a running one is stopped by its worker (the bench
     ramps its torque down) and ends aborted with its data, shortly after this returns. 409 for
-    a run already over; an abort that meets the run's end (it completed first) is recorded as
-    an event of the run and answered 409 saying it had already completed."""
+    a run already over; an abort that meets the run's end (it completed first, on its worker
+    or within 2 s before) is recorded as an event of the run and answered 409 saying so."""
+    from app.scheduler import just_completed
+
     run = get_run(session, run_id)
-    if run.state in FINAL_STATES and run.state is not RunState.COMPLETED:
+    if run.state in FINAL_STATES and not just_completed(run.state, run.finished_at):
         conflict(f"run {run_id} is {run.state.value}: only a queued or running run can be "
                  "aborted")
-    try:  # a completed run: the scheduler records the late abort and says what happened
+    try:  # a run that has just completed: the scheduler records the late abort, says so
         scheduler.abort(run_id, actor(user))
     except ValueError as exc:
         conflict(str(exc))

@@ -21,6 +21,6 @@ The messages between the scheduler and a worker are app/protocol.py's.
 """
 
 from app.scheduler.recorder import TRACE_CHANNELS
-from app.scheduler.scheduler import DEFAULT_BENCH, BenchBusy, Scheduler
+from app.scheduler.scheduler import DEFAULT_BENCH, BenchBusy, Scheduler, just_completed
 
-__all__ = ["DEFAULT_BENCH", "TRACE_CHANNELS", "BenchBusy", "Scheduler"]
+__all__ = ["DEFAULT_BENCH", "TRACE_CHANNELS", "BenchBusy", "Scheduler", "just_completed"]

@@ -90,6 +90,15 @@ logger = logging.getLogger(__name__)
 DEFAULT_BENCH = "emulated"
 
 
+LATE_ABORT_WINDOW = 2.0  # s after a run completed in which an abort counts as racing its end
+
+
+def just_completed(state: RunState, finished_at: Any) -> bool:
+    """The run completed within LATE_ABORT_WINDOW: an abort now raced its end (recorded)."""
+    return state is RunState.COMPLETED and finished_at is not None and \
+        (utcnow() - finished_at).total_seconds() <= LATE_ABORT_WINDOW
+
+
 class BenchBusy(Exception):
     """The bench cannot start that run now: it is running another, e-stopped or offline."""
 
@@ -300,7 +309,7 @@ class Scheduler:
             run = session.get(Run, run_id)
             uid, name = user_id(session, user)
             state, finished = run.state, iso(run.finished_at)
-            if state is RunState.COMPLETED:
+            if just_completed(run.state, run.finished_at):
                 session.add(EventRow(run_id=run.id, bench_id=run.bench_id,
                                      kind=EventKind.INFO, user_id=uid,
                                      message=f"abort by {name} after the run had completed "
@@ -310,8 +319,8 @@ class Scheduler:
                 transition(run, RunState.ABORTED, message=f"aborted by {name} {when}",
                            user=session.get(User, uid) if uid else None)
                 return f"aborted by {name} {when}"
-        if state is RunState.COMPLETED:
-            raise ValueError(f"run {run_id} is already completed (at {finished}) when the "
+        if just_completed(state, run.finished_at):
+            raise ValueError(f"run {run_id} had already completed (at {finished}) when the "
                              f"abort arrived: nothing to abort (recorded as an event of the run)")
         raise ValueError(f"run {run_id} is already {state.value}")
 
