@@ -80,7 +80,8 @@ def bench_status(http: httpx.Client) -> dict:
 
 
 def make_bench_idle(http: httpx.Client) -> None:
-    """Whatever an earlier test left: its run aborted, the e-stop released."""
+    """Whatever an earlier test left: its run aborted, the e-stop released, the queue
+    resumed."""
     status = bench_status(http)
     if status["run_id"] is not None:
         http.post(f"/api/runs/{status['run_id']}/abort")
@@ -88,6 +89,7 @@ def make_bench_idle(http: httpx.Client) -> None:
                       "the bench to end its run")
     if status["state"] == "estopped":
         http.post("/api/benches/emulated/reset").raise_for_status()
+    http.post("/api/benches/emulated/resume").raise_for_status()  # a reset pauses the queue
     poll(lambda: bench_status(http), lambda s: s["state"] == "idle", "the bench to be idle")
 
 
@@ -272,6 +274,8 @@ def test_the_bench_is_released_and_a_run_aborted_after_a_confirmation(
     page.goto(f"{server.url}/console/#/benches")
     page.click("[data-bench=emulated] button:has-text('Reset e-stop')")
     page.wait_for_selector("[data-bench=emulated] .badge[data-state=idle]")
+    # a reset pauses the queue (issue 12); until the console has its resume, the API resumes it
+    http.post("/api/benches/emulated/resume").raise_for_status()
     page.select_option("#run-source", "preset:straight")
     page.click("#run-start")
     page.wait_for_selector("#run-state .badge[data-state=running]")
