@@ -12,7 +12,8 @@ Its parts, all in the server process:
   live streaming, and nothing the worker sends waits on storage);
 - supervisor.py: a *monitor* thread spawns a local worker for each enabled emulated bench
   (respawned with a backoff when it dies), drops a worker that went silent, and picks up
-  benches added to the database;
+  benches added to the database; it watches every e-stop and abort, and stops a bench whose
+  worker does not confirm in time by its own path (kill, then the bench's safe state);
 - recorder.py: frames into the run's ``TraceWriter`` (flushed every second, also when frames
   stall), events, metrics and the run's end into storage;
 - slot.py: a bench's state as these share it (``BenchSlot``) and its inbox's items.
