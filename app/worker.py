@@ -195,7 +195,10 @@ class _Worker:
             self._aborts[run_id] = reason
             device = self._device
         if device is not None:
-            device.halt()
+            try:
+                device.halt()
+            except Exception:  # the loop's own stop still follows
+                logger.exception("stopping the bench above the memory cap failed")
         deadline = time.monotonic() + MEMORY_END_GRACE
         while time.monotonic() < deadline:
             with self._lock:

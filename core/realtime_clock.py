@@ -19,7 +19,10 @@ Between ``start_run()`` and ``end_run()`` (or inside ``with clock.run():``) the 
   scheduler slice (milliseconds). Threads started during the run inherit their creator's
   policy;
 - records every wait's lateness (return time - deadline) and returns a ``LatenessStats``, the
-  run metrics to store with the run.
+  run metrics to store with the run. Memory stays bounded however long the run: the cycles,
+  the maximum, overruns and missed periods are counted exactly; the percentiles come from at
+  most LATENESS_SAMPLES samples (8 bytes each), all of them up to that many cycles, then every
+  2nd, 4th, ... (the kept samples are thinned by half each time the buffer fills).
 """
 
 from __future__ import annotations
@@ -32,15 +35,17 @@ import math
 import os
 import threading
 import time
+from array import array
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
 logger = logging.getLogger(__name__)
 
 _MCL_CURRENT, _MCL_FUTURE = 1, 2  # <sys/mman.h> on Linux
+LATENESS_SAMPLES = 1 << 18  # kept for the percentiles: 2 MiB, 4.4 min of cycles at 1 kHz
 
 
 @dataclass(frozen=True)
@@ -121,8 +126,7 @@ class RealTimeClock:
         self.priority = priority
         self.lock_memory = lock_memory
         self._t0 = time.perf_counter()
-        self._lateness: list[float] = []
-        self._overruns = 0
+        self._reset_counts()
         self._in_run = False
         self._gc_was_enabled = True
         self._saved_scheduler: tuple[int, int] | None = None
@@ -142,7 +146,7 @@ class RealTimeClock:
         if remaining <= 0.0:
             if self._in_run:
                 self._overruns += 1
-                self._lateness.append(-remaining)
+                self._note(-remaining)
             time.sleep(0)  # late: still let the I/O threads have the GIL for a moment
             return
         if self._in_run and remaining > self.gc_slack and gc.get_count()[0] > 0:
@@ -154,7 +158,30 @@ class RealTimeClock:
         while perf() < t_abs:
             pass
         if self._in_run:
-            self._lateness.append(self.now() - t)
+            self._note(self.now() - t)
+
+    def _note(self, late: float) -> None:
+        """One wait's lateness: counted exactly, kept for the percentiles every stride-th."""
+        self._cycles += 1
+        if late > self._max:
+            self._max = late
+        if self.period is not None and late >= self.period:
+            self._missed += 1
+        self._skip -= 1
+        if self._skip > 0:
+            return
+        self._skip = self._stride
+        self._lateness.append(late)
+        if len(self._lateness) >= LATENESS_SAMPLES:  # thin by half: bounded memory
+            self._lateness = self._lateness[::2]
+            self._stride *= 2
+            self._skip = self._stride
+
+    def _reset_counts(self) -> None:
+        self._lateness = array("d")
+        self._overruns = self._cycles = self._missed = 0
+        self._max = 0.0
+        self._stride = self._skip = 1
 
     # runs
 
@@ -167,8 +194,7 @@ class RealTimeClock:
         """
         if self._in_run:
             raise RuntimeError("RealTimeClock.start_run: a run is already in progress")
-        self._lateness = []
-        self._overruns = 0
+        self._reset_counts()
         gc.collect(1)
         gc.freeze()  # everything alive now is never scanned again during the run
         self._gc_was_enabled = gc.isenabled()
@@ -191,10 +217,13 @@ class RealTimeClock:
         if self._gc_was_enabled:
             gc.enable()
         gc.collect()
-        self.last_stats = lateness_stats(
+        stats = lateness_stats(
             self._lateness, self._overruns, self.period,
             realtime_scheduling=realtime_scheduling, memory_locked=memory_locked,
         )
+        # the exact counts (the kept samples may be a thinned subset of a long run)
+        self.last_stats = replace(stats, cycles=self._cycles, max=self._max,
+                                  missed_periods=self._missed)
         return self.last_stats
 
     @contextmanager

@@ -120,3 +120,18 @@ def test_granted_realtime_is_logged_and_undone(monkeypatch: pytest.MonkeyPatch,
     assert "memory locked (mlockall)" in caplog.text
     assert calls[-1][0] == 0 and calls[-1][1] == os.SCHED_OTHER  # restored at the end
     assert clock.last_stats is not None and clock.last_stats.realtime_scheduling
+
+
+def test_a_long_run_keeps_bounded_samples_and_exact_counts(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(realtime_clock, "LATENESS_SAMPLES", 16)
+    clock = RealTimeClock(period=1e-3, realtime=False)
+    with clock.run():
+        for i in range(1000):  # deadlines already past by 0..999 µs (+ the call's own time)
+            clock.wait_until(clock.now() - i * 1e-6)
+        clock.wait_until(clock.now() - 5e-3)  # one missed period, the worst
+    stats = clock.last_stats
+    assert len(clock._lateness) < 16  # thinned, not grown
+    assert (stats.cycles, stats.overruns, stats.missed_periods) == (1001, 1001, 1)
+    assert 5e-3 <= stats.max < 6e-3
+    assert 350e-6 < stats.p50 < 650e-6  # the thinned samples still span the run

@@ -21,8 +21,10 @@ from app.scheduler import Scheduler
 from app.scheduler.slot import StopNote, StopWatch
 from app.scheduler.supervisor import KILL_WAIT
 from app.storage import (
+    BenchRow,
     EventKind,
     EventRow,
+    Run,
     RunState,
     create_user,
     make_sessionmaker,
@@ -52,6 +54,7 @@ RATE = 500.0
 CONFIG = CanBenchConfig(interface="virtual", channel="", loop_rate=RATE, heartbeat_timeout=0.5,
                         feedback_timeout=0.2)
 GRACE = 0.5  # s: the stop grace the scheduler tests run with (the default)
+RIG = "rig"  # an emulated-can bench
 
 
 # --- Bench.halt() from another thread ----------------------------------------------------------
@@ -206,6 +209,7 @@ def engine(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Engine]:
     engine = new_database(tmp_path_factory.mktemp("stop") / "trackbench.db")
     with session_scope(make_sessionmaker(engine)) as session:
         create_user(session, "alice", "operator", "alice-password")
+        session.add_all([BenchRow(name=BENCH), BenchRow(name=RIG, kind="emulated-can")])
     yield engine
     engine.dispose()
 
@@ -263,6 +267,38 @@ def test_a_stuck_worker_is_killed_and_the_run_ends_aborted_with_its_data(
     eventually(lambda: ready.worker_pid(BENCH) not in (None, pid), TIMEOUT,
                message="a new worker")
     assert ready.bench_status(BENCH)["state"] == "estopped"
+
+
+def queue_on(engine: Engine, scheduler: Scheduler, bench: str, seconds: float) -> int:
+    (run_id,) = add_runs(engine, (short(seconds), True, {}))
+    with session_scope(make_sessionmaker(engine)) as session:
+        session.get(Run, run_id).bench = session.scalar(
+            select(BenchRow).where(BenchRow.name == bench))
+    scheduler.queue(run_id)
+    return run_id
+
+
+def test_a_stuck_can_worker_is_killed_and_the_server_disables_the_drives_itself(
+    scheduler: Scheduler, engine: Engine
+) -> None:
+    assert scheduler.wait_ready(RIG, TIMEOUT)
+    run_id = queue_on(engine, scheduler, RIG, 30.0)
+    wait_samples(engine, run_id, 200)
+    pid = scheduler.worker_pid(RIG)
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        scheduler.estop(RIG, "alice")
+        assert scheduler.wait_for(run_id, TIMEOUT) is RunState.ABORTED
+    finally:
+        if scheduler.worker_pid(RIG) == pid:
+            os.kill(pid, signal.SIGCONT)
+    (note,) = [e for e in events(engine, run_id) if (e.data or {}).get("stop_path")]
+    assert note.data["stop_path"] == "server" and note.kind is EventKind.FAULT
+    assert f"worker process {pid} killed (SIGKILL)" in note.message
+    assert "CAN safe state: disable voltage and NMT stop sent to nodes 1, 2" in note.message
+    assert note.data["stop_s"] <= GRACE + KILL_WAIT + 0.5  # + the safe state's bus and frames
+    scheduler.reset(RIG, "alice")
+    scheduler.resume(RIG, "alice")
 
 
 def test_an_abort_of_a_completed_run_is_recorded_and_answered(ready: Scheduler,

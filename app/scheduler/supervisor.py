@@ -124,10 +124,14 @@ class WorkerSupervisor:
         self._timer(self.stop_grace, self._check_confirmed, slot, watch)
 
     def confirm_stop(self, slot: BenchSlot, message: Stopped) -> StopWatch | None:
-        """The worker's ``Stopped`` (in the order the stops were sent): its watch, confirmed,
-        and the note that says so put in the bench's inbox. None if no stop was waiting."""
+        """The worker's ``Stopped``: the oldest waiting watch of its run (else the oldest),
+        confirmed, and the note that says so put in the bench's inbox. None if no stop was
+        waiting (one the supervisor forced already)."""
         with slot.lock:
-            watch = slot.stops.pop(0) if slot.stops else None
+            mine = [w for w in slot.stops if w.run_id == message.run_id] or slot.stops
+            watch = mine[0] if mine else None
+            if watch is not None:
+                slot.stops.remove(watch)
         if watch is None:
             return None
         watch.confirm(message)
