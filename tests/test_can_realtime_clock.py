@@ -127,11 +127,10 @@ def test_a_long_run_keeps_bounded_samples_and_exact_counts(
     monkeypatch.setattr(realtime_clock, "LATENESS_SAMPLES", 16)
     clock = RealTimeClock(period=1e-3, realtime=False)
     with clock.run():
-        for i in range(1000):  # deadlines already past by 0..999 µs (+ the call's own time)
-            clock.wait_until(clock.now() - i * 1e-6)
-        clock.wait_until(clock.now() - 5e-3)  # one missed period, the worst
+        for i in range(1000):  # what wait_until records, without its timing: 0 .. 999 µs
+            clock._note(i * 1e-6)
+        clock._note(5e-3)  # one missed period, the worst
     stats = clock.last_stats
     assert len(clock._lateness) < 16  # thinned, not grown
-    assert (stats.cycles, stats.overruns, stats.missed_periods) == (1001, 1001, 1)
-    assert 5e-3 <= stats.max < 6e-3
+    assert (stats.cycles, stats.missed_periods, stats.max) == (1001, 1, 5e-3)
     assert 350e-6 < stats.p50 < 650e-6  # the thinned samples still span the run

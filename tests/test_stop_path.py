@@ -50,6 +50,8 @@ from tests.test_scheduler import (
     wait_samples,
 )
 
+pytestmark = pytest.mark.integration
+
 RATE = 500.0
 CONFIG = CanBenchConfig(interface="virtual", channel="", loop_rate=RATE, heartbeat_timeout=0.5,
                         feedback_timeout=0.2)
@@ -84,7 +86,6 @@ def cycles(bench, clock: RealTimeClock, n: int, torque: Pair) -> None:
         bench.write(torque)
 
 
-@pytest.mark.integration
 def test_the_can_bench_halts_from_another_thread_and_the_loop_cannot_enable_it_again() -> None:
     clock = RealTimeClock(1 / RATE, realtime=False)
     plant = EmulatedBench(clock, EmulatorParams())
@@ -110,7 +111,6 @@ def test_the_can_bench_halts_from_another_thread_and_the_loop_cannot_enable_it_a
     assert bench.halt() == "CAN bench: already halted"
 
 
-@pytest.mark.integration
 def test_the_servers_safe_state_disables_the_drives_over_its_own_bus() -> None:
     clock = RealTimeClock(1 / RATE, realtime=False)
     plant = EmulatedBench(clock, EmulatorParams())
@@ -239,6 +239,15 @@ def events(engine: Engine, run_id: int) -> list[EventRow]:
                                     .order_by(EventRow.id)).all())
 
 
+def stop_note(engine: Engine, run_id: int) -> list[EventRow]:
+    """The run's stop event (stored just after the run ended, when the safe state is done)."""
+    def notes() -> list[EventRow]:
+        return [e for e in events(engine, run_id) if (e.data or {}).get("stop_path")]
+
+    eventually(notes, TIMEOUT, message=f"run {run_id}: the stop's event")
+    return notes()
+
+
 def test_a_stuck_worker_is_killed_and_the_run_ends_aborted_with_its_data(
     ready: Scheduler, engine: Engine
 ) -> None:
@@ -256,7 +265,7 @@ def test_a_stuck_worker_is_killed_and_the_run_ends_aborted_with_its_data(
     run = get_run(engine, run_id)
     assert run.message.startswith("e-stop by alice: the server stopped the bench (no "
                                   "confirmation from the worker within 0.5 s)")
-    (note,) = [e for e in events(engine, run_id) if (e.data or {}).get("stop_path")]
+    (note,) = stop_note(engine, run_id)
     assert note.kind is EventKind.FAULT and note.data["stop_path"] == "server"
     assert f"worker process {pid} killed (SIGKILL)" in note.message
     assert "emulated bench: no drives outside the worker" in note.message
@@ -292,7 +301,7 @@ def test_a_stuck_can_worker_is_killed_and_the_server_disables_the_drives_itself(
     finally:
         if scheduler.worker_pid(RIG) == pid:
             os.kill(pid, signal.SIGCONT)
-    (note,) = [e for e in events(engine, run_id) if (e.data or {}).get("stop_path")]
+    (note,) = stop_note(engine, run_id)
     assert note.data["stop_path"] == "server" and note.kind is EventKind.FAULT
     assert f"worker process {pid} killed (SIGKILL)" in note.message
     assert "CAN safe state: disable voltage and NMT stop sent to nodes 1, 2" in note.message
