@@ -202,6 +202,8 @@ def update_bench(name: Name, body: BenchUpdate, user: Admin, session: SessionDep
     for field, value in body.model_dump(exclude_none=True).items():
         setattr(bench, field, value)
     session.commit()
+    if body.enabled is not None:  # now, not at the scheduler's next look (a race otherwise)
+        scheduler.refresh_benches()
     return bench_out(scheduler, bench)
 
 
