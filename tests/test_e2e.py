@@ -231,7 +231,11 @@ def test_bad_input_changes_nothing(lab: Lab) -> None:
     lab.unchanged(lambda: otto.post("/runs", {}), 422, "give exactly one of preset, profile_id")
     lab.unchanged(lambda: otto.create_run(profile_id=987654), 404, "profile 987654 not found")
     lab.unchanged(lambda: otto.run(987654), 404, "run 987654 not found")
-    lab.unchanged(lambda: otto.abort_run(done["id"]), 409, "is completed")
+    # an abort of a run that has just completed is refused, and recorded if it raced the end
+    # (within 2 s of it): so not "unchanged"
+    with pytest.raises(ApiError, match="completed") as late:
+        otto.abort_run(done["id"])
+    assert late.value.status_code == 409
     lab.unchanged(lambda: otto.create_profile({"name": "x", "duration": 0}), 422,
                   "body.spec.duration: Input should be greater than 0")
     lab.unchanged(lambda: otto.trace(done["id"], start=100.0), 422,
