@@ -220,7 +220,14 @@ class Client:
         return self.post(f"/benches/{bench}/estop")
 
     def reset(self, bench: str) -> dict[str, Any]:
+        """Release the e-stop latch; the bench's queue stays paused until ``resume``."""
         return self.post(f"/benches/{bench}/reset")
+
+    def pause(self, bench: str) -> dict[str, Any]:
+        return self.post(f"/benches/{bench}/pause")
+
+    def resume(self, bench: str) -> dict[str, Any]:
+        return self.post(f"/benches/{bench}/resume")
 
     def create_campaign(self, name: str, *, sweep: Mapping[str, list[Any]] | None = None,
                         **fields: Any) -> dict[str, Any]:
