@@ -100,8 +100,8 @@ Environment = Callable[[float], tuple[float, ...]]
 
 TraceArrays = dict[str, np.ndarray]  # a recorded run: one float array per column
 StopRequest = Callable[[], str | None]
-"""Polled every upper step: None to go on, or why to stop ("abort: ...", "estop: ..." end the
-run aborted, "fault: ..." failed)."""
+"""Polled every upper step: None to go on, or why to stop ("abort: ..." or "estop: ...": the run
+ends aborted; "fault: ...": it ends failed)."""
 
 
 @dataclass(frozen=True)
@@ -372,7 +372,7 @@ class _Run:
 
 
 def _stop_kind(reason: str) -> tuple[str, str, str]:
-    if reason.startswith("fault"):
+    if reason.startswith("fault"):  # the worker's own reason (its memory cap): a failure
         return "failed", "fault", reason
     kind = "estop" if reason.startswith("estop") else "abort"
     return "aborted", kind, reason

@@ -140,9 +140,9 @@ def bench_out(scheduler: Any, bench: BenchRow) -> BenchOut:
         status = bench_status(scheduler, bench.name)
     elif bench.estop_reason is not None:
         status = BenchStatusOut(state="estopped", estop_reason=bench.estop_reason,
-                                estopped_at=bench.estopped_at)
+                                estopped_at=bench.estopped_at, paused=bench.paused)
     else:
-        status = BenchStatusOut(state="offline")
+        status = BenchStatusOut(state="offline", paused=bench.paused)
     return BenchOut(
         id=bench.id, name=bench.name, kind=bench.kind, config=bench.config,
         description=bench.description, enabled=bench.enabled, created_at=bench.created_at,
@@ -214,6 +214,8 @@ def update_bench(name: Name, body: BenchUpdate, user: Admin, session: SessionDep
     for field, value in body.model_dump(exclude_none=True).items():
         setattr(bench, field, value)
     session.commit()
+    if body.enabled is not None:  # now, not at the scheduler's next look (a race otherwise)
+        scheduler.refresh_benches()
     return bench_out(scheduler, bench)
 
 

@@ -179,12 +179,21 @@ class WorkerInfo(BaseModel):
     pid: int | None = None
 
 
+class NextRunOut(BaseModel):
+    id: int
+    profile: str
+
+
 class BenchStatusOut(BaseModel):
     state: Literal["idle", "running", "estopped", "offline"]
     run_id: int | None = None
     worker_alive: bool = False
     estop_reason: str | None = None
     estopped_at: datetime | None = Field(None, description="when the e-stop latch was set")
+    paused: bool = Field(False, description="the queue starts nothing until resumed (a reset "
+                                            "pauses it: a reset never starts motion)")
+    next_run: NextRunOut | None = Field(None, description="the queued run that starts next "
+                                                          "(held runs aside), or null")
     worker: shaped(WorkerInfo) | None = Field(  # type: ignore[valid-type]
         None, description="what its worker reported (pid, host)")
 
@@ -432,6 +441,9 @@ class RunOut(BaseModel):
         None, description="where the run's trace went; null unless archived (its trace and "
                           "export then answer 410)")
 
+    waiting: str | None = Field(None, description="why a queued run waits for its bench "
+                                                  "(\"bench paused\", \"bench e-stopped\", "
+                                                  "\"bench disabled\"), else null")
 
 class RunMetricsOut(BaseModel):
     run_id: int
