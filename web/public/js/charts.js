@@ -78,7 +78,7 @@ export function makeChart(container, spec, data, opts = {}) {
   title.textContent = spec.title;
   el.append(title);
   container.append(el);
-  const width = Math.max(300, el.clientWidth - 10);
+  const width = Math.max(200, el.clientWidth - 10);
   const chart = new uPlot(chartOptions(spec, width, opts), data, el);
   return {chart, el};
 }
@@ -87,12 +87,23 @@ export function makeChart(container, spec, data, opts = {}) {
 export function followSize(entries) {
   const observer = new ResizeObserver(() => {
     for (const {chart, el} of entries) {
-      const width = Math.max(300, el.clientWidth - 10);
+      const width = Math.max(200, el.clientWidth - 10);
       if (Math.abs(width - chart.width) > 2) chart.setSize({width, height: chart.height});
     }
   });
   for (const {el} of entries) observer.observe(el);
   return observer;
+}
+
+/**
+ * uPlot draws a gap only at null (a NaN is joined across): a series with NaN (the buffer's
+ * gaps, missing values) becomes a plain array with null there; others stay typed arrays.
+ */
+export function withGaps(data) {
+  return data.map((column, i) => {
+    if (i === 0 || !column.some((v) => v !== v)) return column;
+    return Array.from(column, (v) => (v === v ? v : null));
+  });
 }
 
 // --- live charts ---------------------------------------------------------------------------
@@ -107,7 +118,7 @@ export const DRAW_MEASURE = "trackbench:live-charts-draw";
  * reads with a PerformanceObserver.
  */
 export class LiveCharts {
-  constructor(container, buffer, {windowSeconds = 10, specs = CHARTS} = {}) {
+  constructor(container, buffer, {windowSeconds = 10, specs = CHARTS, markers} = {}) {
     this.buffer = buffer;
     this.windowSeconds = windowSeconds;
     this.following = true;
@@ -118,7 +129,9 @@ export class LiveCharts {
       const end = this.buffer.lastTime ?? 0;
       return [Math.max(end - this.windowSeconds, 0), Math.max(end, this.windowSeconds)];
     };
-    this.entries = specs.map((spec) => makeChart(container, spec, this.data(spec, null), {range}));
+    const hooks = markers ? markerHooks(markers) : undefined;
+    this.entries = specs.map((spec) => makeChart(container, spec, this.data(spec, null),
+                                                 {range, hooks}));
     this.observer = followSize(this.entries);
     this.running = true;
     const tick = () => {
@@ -133,8 +146,8 @@ export class LiveCharts {
   data(spec, chart) {
     const end = this.buffer.lastTime ?? 0;
     const pixels = chart ? chart.bbox.width / devicePixelRatio : 1000;
-    return this.buffer.view(spec.series.map((s) => s.name), end - this.windowSeconds,
-                            Math.max(200, Math.round(2 * pixels)));
+    return withGaps(this.buffer.view(spec.series.map((s) => s.name), end - this.windowSeconds,
+                                     Math.max(200, Math.round(2 * pixels))));
   }
 
   draw() {
@@ -249,4 +262,56 @@ export class TraceCharts {
     this.observer?.disconnect();
     for (const {chart} of this.entries) chart.destroy();
   }
+}
+
+// --- markers: disturbances (bands from start to end, or a line from start on) and events -----
+
+/** The disturbances of a profile spec as markers {start, end, label, colour}. */
+export function disturbanceMarkers(spec) {
+  return (spec?.disturbances || []).map((d) => ({
+    start: d.start,
+    end: d.duration ? d.start + d.duration : null,
+    label: `${d.type} ${d.side ?? ""}`.trim(),
+    colour: "rgba(239, 108, 0, 0.16)",
+  }));
+}
+
+/**
+ * uPlot hooks drawing `markers()` over the plot: a shaded band for a marker with an end, a
+ * dashed vertical line (with its label) for one without.
+ */
+export function markerHooks(markers) {
+  return {draw: [(u) => drawMarkers(u, markers())]};
+}
+
+function drawMarkers(u, list) {
+  if (!list.length) return;
+  const {ctx} = u;
+  const {left, top, width, height} = u.bbox;
+  const [min, max] = [u.scales.x.min, u.scales.x.max];
+  ctx.save();
+  ctx.beginPath();
+  ctx.rect(left, top, width, height);
+  ctx.clip();
+  ctx.font = `${Math.round(10 * devicePixelRatio)}px sans-serif`;
+  for (const m of list) {
+    if (m.start === null || m.start === undefined || m.start > max) continue;
+    if (m.end !== null && m.end !== undefined && m.end < min) continue;
+    const x0 = u.valToPos(m.start, "x", true);
+    if (m.end !== null && m.end !== undefined && m.end > m.start) {
+      ctx.fillStyle = m.colour || "rgba(239, 108, 0, 0.16)";
+      ctx.fillRect(x0, top, u.valToPos(m.end, "x", true) - x0, height);
+    } else {
+      ctx.strokeStyle = m.line || "#ef6c00";
+      ctx.setLineDash([4 * devicePixelRatio, 3 * devicePixelRatio]);
+      ctx.lineWidth = devicePixelRatio;
+      ctx.beginPath();
+      ctx.moveTo(x0, top);
+      ctx.lineTo(x0, top + height);
+      ctx.stroke();
+    }
+    ctx.fillStyle = m.line || "#8d4b00";
+    ctx.fillText(m.label || "", x0 + 3 * devicePixelRatio, top + 11 * devicePixelRatio);
+  }
+  ctx.restore();
 }

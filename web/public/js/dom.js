@@ -9,6 +9,8 @@ export function h(tag, attrs = {}, ...children) {
       el.addEventListener(key.slice(2), value);
     } else if (key === "dataset") {
       Object.assign(el.dataset, value);
+    } else if (key === "style") {
+      el.style.cssText = value; // CSSOM: the CSP (style-src 'self') refuses style attributes
     } else if (key === "value") {
       el.value = value;
     } else if (key === "checked") {

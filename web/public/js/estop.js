@@ -7,6 +7,7 @@
 //   still active after CONFIRM_TIMEOUT_MS. The operator then uses the hardware e-stop.
 
 import {ApiError, api, session} from "./api.js";
+import {refreshLatch} from "./latch.js";
 
 const CONFIRM_TIMEOUT_MS = 5000;
 const POLL_MS = 150;
@@ -16,6 +17,7 @@ let contextBench = null; // the bench of the page shown (a run's), else every be
 let knownBenches = [];
 let statusEl = null;
 let lastPointer = 0;
+let lastTargets = []; // the benches the last e-stop was for
 
 /** The bench the e-stop stops while this page is shown (null: every bench). */
 export function setEstopBench(name) {
@@ -42,6 +44,38 @@ export function installEstop(button, status) {
   });
 }
 
+/**
+ * The benches' states as fetched (every page polls them): feedback that no longer holds goes.
+ * A confirmation goes once no stopped bench is latched any more (it was reset); "not
+ * confirmed" goes once the bench's state is known again (the latch banner then shows it
+ * latched, or this says that it is not).
+ */
+export function benchesKnown(benches) {
+  const kind = statusEl?.dataset.result;
+  if (!kind || kind === "pending") return;
+  const targets = benches.filter((b) => lastTargets.includes(b.name));
+  if (!targets.length) return;
+  const latched = targets.filter((b) => b.status?.state === "estopped");
+  if (kind === "confirmed" && !latched.length) clearReport();
+  if (kind !== "unconfirmed") return;
+  const stopped = (b) => b.status?.state === "estopped" && b.status.run_id === null;
+  if (targets.every(stopped)) {
+    clearReport();
+    return;
+  }
+  const loose = targets.filter((b) => b.status?.state !== "estopped");
+  if (loose.length) {
+    report("unlatched", `State known again: ${loose.map((b) => `${b.name} is ` +
+      `${b.status?.state ?? "unknown"}`).join(", ")}, not e-stopped.`);
+  }
+}
+
+function clearReport() {
+  statusEl.className = "estop-status";
+  delete statusEl.dataset.result;
+  statusEl.textContent = "";
+}
+
 function report(kind, text) {
   if (!statusEl) return;
   statusEl.className = `estop-status ${kind}`;
@@ -64,9 +98,11 @@ export async function estop() {
       benches = ["emulated"];
     }
   }
+  lastTargets = benches;
   const results = await Promise.all(benches.map(stopBench));
   const confirmed = results.every((r) => r.confirmed);
   report(confirmed ? "confirmed" : "unconfirmed", results.map((r) => r.text).join(" · "));
+  refreshLatch(); // the red latch banner at once
   return results;
 }
 

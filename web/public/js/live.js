@@ -6,6 +6,7 @@ import {lowerBound} from "./dom.js";
 import {isFinal} from "./states.js";
 
 const RECONNECT_S = [0.5, 1, 2, 3, 5];
+const GAP_STEPS = 3; // a jump of more than this many sample periods is a gap
 
 /**
  * The last samples of some channels in growable typed arrays: appending is amortised O(1),
@@ -27,7 +28,11 @@ export class SampleBuffer {
     return this.length ? this.time[this.length - 1] : null;
   }
 
-  /** Append a frame: `time` array and {name: array}; returns the number of samples taken. */
+  /**
+   * Append a frame: `time` array and {name: array}; returns the number of samples taken.
+   * Samples missing before the frame (dropped live messages) leave a gap: a row of NaN between
+   * the last sample and the frame's first, which the charts draw as a break in the lines.
+   */
   append(time, channels) {
     let first = 0;
     const last = this.lastTime;
@@ -36,6 +41,10 @@ export class SampleBuffer {
     }
     const n = time.length - first;
     if (n <= 0) return 0;
+    if (n > 1) this.step = (time[time.length - 1] - time[first]) / (n - 1);
+    if (last !== null && this.step && time[first] - last > GAP_STEPS * this.step) {
+      this.appendGap((last + time[first]) / 2);
+    }
     if (this.length + n > this.capacity) this.compact(n);
     this.time.set(first ? time.slice(first) : time, this.length);
     for (const name of this.names) {
@@ -49,6 +58,13 @@ export class SampleBuffer {
     this.length += n;
     this.total += n;
     return n;
+  }
+
+  appendGap(at) {
+    if (this.length + 1 > this.capacity) this.compact(1);
+    this.time[this.length] = at;
+    for (const name of this.names) this.columns[name][this.length] = NaN;
+    this.length += 1;
   }
 
   compact(incoming) {
@@ -88,13 +104,15 @@ export class SampleBuffer {
       time[2 * b + 1] = this.time[e - 1];
       for (let c = 0; c < names.length; c += 1) {
         const column = this.columns[names[c]];
-        let lo = Infinity; let hi = -Infinity; let iLo = s; let iHi = s;
+        let lo = Infinity; let hi = -Infinity; let iLo = s; let iHi = s; let gap = false;
         for (let i = s; i < e; i += 1) {
           const v = column[i];
           if (v < lo) { lo = v; iLo = i; }
           if (v > hi) { hi = v; iHi = i; }
+          if (v !== v) gap = true;
         }
-        if (lo === Infinity) { lo = NaN; hi = NaN; } // only NaN in the bucket
+        // only NaN in the bucket, or a gap inside it (its times would bridge the gap): a break
+        if (lo === Infinity || gap) { lo = NaN; hi = NaN; }
         out[c][2 * b] = iLo <= iHi ? lo : hi;
         out[c][2 * b + 1] = iLo <= iHi ? hi : lo;
       }

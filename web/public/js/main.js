@@ -2,7 +2,8 @@
 
 import {connection, onConnection, session, signOut, whenSignedOut} from "./api.js";
 import {fill, h} from "./dom.js";
-import {installEstop} from "./estop.js";
+import {benchesKnown, installEstop} from "./estop.js";
+import {installLatch, refreshLatch} from "./latch.js";
 import {CHANGING_STATES} from "./states.js";
 import * as benches from "./views/benches.js";
 import * as editor from "./views/editor.js";
@@ -48,6 +49,7 @@ function route() {
   const [pattern, view, nav] = found;
   const params = hash.match(pattern).slice(1);
   showHeader(nav);
+  if (session.token) refreshLatch();
   main.replaceChildren();
   try {
     cleanup = view.render(main, ...params) || null;
@@ -97,4 +99,5 @@ whenSignedOut(() => {
 });
 window.addEventListener("hashchange", route);
 installEstop(document.getElementById("estop"), document.getElementById("estop-status"));
+installLatch(document.getElementById("latch"), benchesKnown);
 route();

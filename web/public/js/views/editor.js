@@ -6,7 +6,7 @@
 import uPlot from "uplot";
 
 import {ApiError, api, session} from "../api.js";
-import {followSize} from "../charts.js";
+import {disturbanceMarkers, followSize, markerHooks} from "../charts.js";
 import {fill, h, hashQuery} from "../dom.js";
 import {setEstopBench} from "../estop.js";
 
@@ -150,11 +150,12 @@ class Editor {
 
   renderForm() {
     const s = this.spec;
+    this.hints = [];
     fill(this.form,
       section("General", this.fields(GENERAL, "")),
       h("fieldset", {"data-path": "segments"},
         h("legend", {}, h("strong", {}, "Segments")),
-        h("div", {class: "scroll"}, this.segmentsTable()),
+        this.segmentsTable(),
         this.readOnly ? null : h("button", {type: "button", id: "add-segment",
           onclick: () => this.addSegment()}, "Add segment")),
       h("fieldset", {"data-path": "disturbances"}, h("legend", {}, h("strong", {}, "Disturbances")),
@@ -176,7 +177,21 @@ class Editor {
   fields(list, prefix) {
     return h("div", {class: "fields"}, list.map(([key, kind, label]) =>
       h("div", {class: "field"}, h("label", {for: fieldId(prefix + key)}, label),
-        this.input(prefix + key, kind), h("div", {class: "field-error"}))));
+        this.input(prefix + key, kind), this.speedHint(prefix + key, label),
+        h("div", {class: "field-error"}))));
+  }
+
+  /** Speeds in m/s also in km/h (the presets speak km/h), kept up to date as one types. */
+  speedHint(path, label) {
+    if (!label.includes("(m/s)")) return null;
+    const hint = h("div", {class: "unit-hint small muted", "data-kmh": path});
+    const show = () => {
+      const value = getPath(this.spec, path);
+      hint.textContent = typeof value === "number" ? `= ${(value * 3.6).toFixed(1)} km/h` : "";
+    };
+    show();
+    this.hints.push(show);
+    return hint;
   }
 
   /** One input bound to the spec at `path`. */
@@ -196,15 +211,16 @@ class Editor {
       oninput: (e) => this.changed(path, parse(kind, e.target.value))});
   }
 
+  /** One form per segment (a table of eleven columns is unreadable on a narrow screen). */
   segmentsTable() {
-    return h("table", {class: "segments", id: "segments"},
-      h("tr", {}, h("th", {}, "#"), SEGMENT.map(([, , label]) => h("th", {}, label)), h("th", {})),
-      this.spec.segments.map((_, i) => h("tr", {"data-path": `segments.${i}`},
-        h("td", {}, String(i)),
-        SEGMENT.map(([key, kind]) => h("td", {}, this.input(`segments.${i}.${key}`, kind),
-          h("div", {class: "field-error"}))),
-        h("td", {}, this.readOnly || this.spec.segments.length < 2 ? null : h("button", {
-          type: "button", title: "Remove", onclick: () => this.removeSegment(i)}, "✕")))));
+    return h("div", {class: "segments", id: "segments"},
+      this.spec.segments.map((_, i) => h("div", {class: "card segment", "data-path": `segments.${i}`},
+        h("div", {class: "row"}, h("strong", {}, `Segment ${i + 1}`), h("span", {class: "spacer"}),
+          this.readOnly || this.spec.segments.length < 2 ? null : h("button", {
+            type: "button", "aria-label": `Remove segment ${i + 1}`,
+            onclick: () => this.removeSegment(i)}, "Remove")),
+        this.fields(SEGMENT, `segments.${i}.`),
+        h("div", {class: "field-error"}))));
   }
 
   disturbanceCard(disturbance, i) {
@@ -239,6 +255,7 @@ class Editor {
 
   changed(path, value) {
     setPath(this.spec, path, value);
+    for (const show of this.hints) show();
     this.scheduleCheck();
   }
 
@@ -328,15 +345,20 @@ class Editor {
     }
     for (const el of this.form.querySelectorAll(".field-error")) el.textContent = "";
     const general = [];
-    for (const error of errors) {
+    const placed = errors.map((error) => {
       const loc = [...(error.loc || [])];
       if (loc[0] === "body") loc.shift();
       if (loc[0] === "spec") loc.shift();
-      const target = this.targetFor(loc.map(String));
+      return {error, loc, target: this.targetFor(loc.map(String))};
+    });
+    const fields = placed.map((p) => p.target).filter((t) => t?.matches("input, select"));
+    for (const {error, loc, target} of placed) {
       if (!target) {
         general.push(`${loc.join(".") || "profile"}: ${error.msg}`);
         continue;
       }
+      // a section's echo of its field's error ("Tuple should have at least 1 item") goes
+      if (!target.matches("input, select") && fields.some((f) => target.contains(f))) continue;
       target.classList.add("invalid");
       target.setAttribute("aria-invalid", "true");
       const box = errorBox(target);
@@ -373,11 +395,12 @@ class Editor {
       const el = h("div", {class: "chart", "data-chart": `preview-${series[0][0]}`}, h("h3", {}, title));
       this.chartsEl.append(el);
       const chart = new uPlot({
-        width: Math.max(300, el.clientWidth - 10), height: 150,
+        width: Math.max(200, el.clientWidth - 10), height: 150,
         scales: {x: {time: false}, y: {range: paddedRange}}, cursor: {sync: {key: "preview"}},
         axes: [{label: "t (s)", size: 36}, {size: 56}],
         series: [{label: "t (s)"}, ...series.map(([label, , stroke]) =>
           ({label, stroke, width: 1, points: {show: false}}))],
+        hooks: markerHooks(() => disturbanceMarkers(this.spec)), // as edited, redrawn with it
       }, [preview.time, ...series.map(([, values]) => values)], el);
       return {chart, el};
     });

@@ -14,16 +14,17 @@ export function render(main) {
   setEstopBench(null);
   const query = hashQuery();
   const selected = new Set();
-  const state = h("select", {id: "filter-state"},
+  const state = h("select", {id: "filter-state", "aria-label": "State"},
     STATES.map((s) => h("option", {value: s, selected: s === (query.get("state") || "")},
       s || "any state")));
-  const bench = h("select", {id: "filter-bench"}, h("option", {value: ""}, "any bench"));
-  const profile = h("input", {id: "filter-profile", placeholder: "profile name contains",
+  const bench = h("select", {id: "filter-bench", "aria-label": "Bench"}, h("option", {value: ""}, "any bench"));
+  const profile = h("input", {id: "filter-profile", "aria-label": "Profile name", placeholder: "profile name contains",
                               value: query.get("profile") || ""});
-  const passed = h("select", {id: "filter-verdict"},
+  const passed = h("select", {id: "filter-verdict", "aria-label": "Verdict"},
     [["", "any verdict"], ["pass", "pass"], ["fail", "fail"], ["not judged", "not judged"]]
       .map(([v, t]) => h("option", {value: v, selected: v === (query.get("verdict") || "")}, t)));
   const campaign = h("input", {id: "filter-campaign", type: "number", min: 1,
+                               "aria-label": "Campaign id",
                                placeholder: "campaign id", value: query.get("campaign") || ""});
   const overlayButton = h("button", {type: "button", class: "primary", id: "overlay",
     disabled: true, onclick: () => {
@@ -93,6 +94,7 @@ export function render(main) {
 function row(run, selected, changed) {
   const m = run.metrics || {};
   const check = h("input", {type: "checkbox", "data-run": run.id, checked: selected.has(run.id),
+    "aria-label": `Select run ${run.id} for the overlay`,
     onchange: (event) => {
       if (event.target.checked) selected.add(run.id); else selected.delete(run.id);
       event.target.closest("tr").classList.toggle("selected", event.target.checked);

@@ -200,7 +200,8 @@ function metricsTable(run) {
   const rows = METRICS.map(([label, value, unit]) => h("tr", {"data-metric": label},
     h("td", {}, label), h("td", {class: "num"}, num(value(m), unit === "" ? 0 : 3)),
     h("td", {}, unit)));
-  return h("div", {class: "panel", id: "metrics"},
+  return h("div", {class: "panel", id: "metrics", tabindex: 0, role: "region",
+                   "aria-label": "Measurements"},
     (run.measurements || []).length ? measurementsTable(run.measurements)
       : h("p", {class: "muted"}, "This run has no judged measurements."),
     h("h3", {}, "Other metrics"),
@@ -211,7 +212,7 @@ function metricsTable(run) {
 async function showTable1(el, runId) {
   try {
     const t = await api("GET", `/console/runs/${runId}/table`);
-    fill(el, h("div", {class: "panel"},
+    fill(el, h("div", {class: "panel", tabindex: 0, role: "region", "aria-label": "Table 1"},
       h("table", {class: "table1"},
         h("tr", {}, h("th", {}, "Simulated object"), h("th", {class: "num"}, "Theoretical speed (km/h)"),
           h("th", {class: "num"}, "Measured speed (km/h)"), h("th", {class: "num"}, "Error (%)"),

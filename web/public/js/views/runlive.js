@@ -1,7 +1,7 @@
 // Run live view: charts that follow the run, status indicators, the event log, abort.
 
 import {api, onConnection, session} from "../api.js";
-import {CHART_CHANNELS, LiveCharts} from "../charts.js";
+import {CHART_CHANNELS, LiveCharts, disturbanceMarkers} from "../charts.js";
 import {fill, h, num} from "../dom.js";
 import {setEstopBench} from "../estop.js";
 import {LiveStream, SampleBuffer} from "../live.js";
@@ -16,6 +16,14 @@ const BENCH_POLL_MS = 2000;
 const MARGIN_SPAN_S = 2; // limit margins over the last seconds
 const RATE_SPAN_MS = 2000; // frames come every 50 ms: count over a few dozen
 const FLAG_TEXT = {1: "bad sample", 2: "no steady state"};
+const MARKED_EVENTS = ["fault", "limit_trip", "operator_action", "estop"]; // lines on the charts
+const READOUTS = [
+  ["Left", [["speed_l", "speed", "rad/s"], ["target_speed_l", "target", "rad/s"],
+            ["torque_l", "torque", "N·m"]]],
+  ["Right", [["speed_r", "speed", "rad/s"], ["target_speed_r", "target", "rad/s"],
+             ["torque_r", "torque", "N·m"]]],
+  ["Both", [["sync_error", "sync error", "rad/s"]]],
+];
 
 export function render(main, runIdText) {
   const runId = Number(runIdText);
@@ -40,7 +48,8 @@ class LiveView {
     this.rate = {total: 0, at: performance.now(), hz: null};
     this.build(main);
     this.buffer = new SampleBuffer([...CHART_CHANNELS, "flags"], Math.max(...WINDOWS) * 2);
-    this.charts = new LiveCharts(this.chartsEl, this.buffer, {windowSeconds: 10});
+    this.charts = new LiveCharts(this.chartsEl, this.buffer,
+                                 {windowSeconds: 10, markers: () => this.markers()});
     this.timers = [setInterval(() => this.showStatus(), STATUS_MS)];
     this.unsubscribe = onConnection(() => this.showState());
     this.start().catch((error) => fill(this.banner, h("div", {class: "banner offline"},
@@ -50,7 +59,7 @@ class LiveView {
   build(main) {
     this.title = h("h1", {}, `Run ${this.runId}`);
     this.stateEl = h("span", {id: "run-state"});
-    this.timeEl = h("span", {id: "run-time", class: "muted"}, "t = —");
+    this.timeEl = h("strong", {id: "run-time", class: "progress-time"}, "t = —");
     this.windowSelect = h("select", {id: "window", onchange: () =>
       this.charts.setWindow(Number(this.windowSelect.value))},
       WINDOWS.map((s) => h("option", {value: s, selected: s === 10}, `${s} s window`)));
@@ -59,20 +68,39 @@ class LiveView {
     this.abortButton = h("button", {type: "button", class: "danger", id: "abort",
       onclick: () => this.abort(), disabled: !session.can("operator")}, "Abort run…");
     this.banner = h("div", {id: "live-banner"});
+    this.progressText = h("span", {class: "row"});
+    this.progressBar = h("span", {});
+    this.progressMeter = h("div", {class: "meter progress-meter", role: "progressbar",
+      "aria-label": "Run progress", "aria-valuemin": 0, "aria-valuemax": 100, "aria-valuenow": 0},
+      this.progressBar);
+    this.descriptionEl = h("div", {class: "small muted"});
+    this.progressEl = h("div", {class: "panel progress", id: "progress", role: "group",
+                                "aria-label": "Progress"},
+      h("div", {class: "row"}, this.timeEl, this.progressText), this.progressMeter,
+      this.descriptionEl);
+    this.readoutsEl = h("div", {class: "readouts idle", id: "readouts", role: "group",
+                                "aria-label": "Readouts"}, READOUTS.map(([side, items]) =>
+      h("div", {class: "readout-side"}, h("h3", {}, side), items.map(([name, label, unit]) =>
+        h("div", {class: "readout", "data-readout": name},
+          h("span", {class: "label"}, label),
+          h("span", {class: "reading"}, "—"), h("span", {class: "unit"}, unit))))));
     this.strip = h("div", {class: "status-strip", id: "indicators"});
     this.chartsEl = h("div", {class: "charts", id: "live-charts"});
     this.eventsEl = h("tbody");
     main.append(
-      h("div", {class: "row"}, this.title, this.stateEl, this.timeEl, h("span", {class: "spacer"}),
+      h("div", {class: "row"}, this.title, this.stateEl, h("span", {class: "spacer"}),
         h("a", {class: "button", href: `#/runs/${this.runId}`}, "Run page"),
         h("button", {type: "button", onclick: () => openView3d(this.runId)}, "3D view")),
-      h("div", {class: "row panel"}, this.windowSelect, this.followButton,
+      this.banner, this.progressEl, this.readoutsEl,
+      h("div", {class: "row panel"}, h("label", {for: "window", class: "sr-only"}, "Chart window"),
+        this.windowSelect, this.followButton,
         h("span", {class: "muted small"}, "Paused: drag over a chart to zoom, double-click to reset."),
         h("span", {class: "spacer"}), this.abortButton),
-      this.banner, this.strip,
+      this.strip,
       this.chartsEl,
       h("h2", {}, "Event log"),
-      h("div", {class: "panel events"}, h("table", {id: "events"},
+      h("div", {class: "panel events", tabindex: 0, role: "region", "aria-label": "Event log"},
+        h("table", {id: "events"},
         h("thead", {}, h("tr", {}, h("th", {class: "num"}, "t (s)"), h("th", {}, "kind"),
                          h("th", {}, "message"), h("th", {}, "who"))), this.eventsEl)));
   }
@@ -90,6 +118,7 @@ class LiveView {
     fill(this.title, `Run ${run.id}: ${run.profile_name} v${run.profile_version} on ${run.bench}`);
     try {
       const version = await api("GET", `/profiles/${run.profile_id}/versions/${run.profile_version}`);
+      this.spec = version.spec;
       this.limits = version.spec.limits;
     } catch { /* the indicators then show the safety limits only */ }
     for (const event of events) this.addEvent(event);
@@ -181,13 +210,18 @@ class LiveView {
     this.pollBench(); // the bench's state now (e-stopped, idle) rather than in 2 s
     const why = h("span", {}, message.message || "");
     const verdict = h("div", {id: "live-verdict"});
-    fill(this.banner, h("div", {class: "banner ended", id: "live-ended"},
+    const stopped = this.benchStatus?.state === "estopped" || /e-stop/i.test(message.message || "");
+    fill(this.banner, h("div", {class: `banner ${stopped ? "stopped" : "ended"}`, id: "live-ended",
+                                role: "status"},
       `Run ended: ${message.state}. `, why, " ",
       h("a", {href: `#/runs/${this.runId}`}, "Open the results"), verdict));
     this.charts.markDirty();
     // the verdict and the reason are in the stored run (a late joiner's end carries no reason)
     api("GET", `/runs/${this.runId}`).then((run) => {
       if (!message.message) why.textContent = run.message;
+      if (/e-stop/i.test(run.message || "")) {
+        this.banner.firstChild?.classList.replace("ended", "stopped");
+      }
       fill(verdict, verdictBanner(run));
     }).catch(() => {});
   }
@@ -234,7 +268,6 @@ class LiveView {
   showStatus() {
     const b = this.buffer;
     const t = b.lastTime;
-    this.timeEl.textContent = t === null ? "t = —" : `t = ${t.toFixed(1)} s`;
     this.timeEl.dataset.t = t ?? "";
     const now = performance.now();
     if (now - this.rate.at >= RATE_SPAN_MS) {
@@ -243,7 +276,20 @@ class LiveView {
       this.rate.at = now;
     }
     const live = this.connected && !this.ended;
-    if (!live && !this.ended) { // nothing shown may look current while the link is down
+    this.showProgress(t);
+    this.showReadouts(live && this.state === "running");
+    if (live && this.state !== "running") { // queued: nothing runs yet, nothing is measured
+      fill(this.strip, ["Loop lag", "Samples", "Drives", "Upper layer", "Limit margins"].map(
+        (label) => indicator(label, "—", "unknown", `run ${this.state}`)));
+      return;
+    }
+    if (this.ended) {
+      const drives = this.driveIndicator();
+      fill(this.strip, drives.classList.contains("bad") ? drives : null,
+        indicator("Run", "ended", "unknown", "nothing runs: the indicators rest"));
+      return;
+    }
+    if (!live) { // nothing shown may look current while the link is down
       fill(this.strip, ["Loop lag", "Samples", "Drives", "Upper layer", "Limit margins"].map(
         (label) => indicator(label, "unknown", "unknown", "not connected")));
       return;
@@ -252,6 +298,49 @@ class LiveView {
       this.lagIndicator(live, t), this.rateIndicator(live),
       this.driveIndicator(), this.flagIndicator(),
       ...this.marginIndicators());
+  }
+
+  /** t of the duration, the time left, the current segment in words, the stable phase. */
+  showProgress(t) {
+    const spec = this.spec;
+    const duration = spec?.duration ?? null;
+    const now = t ?? 0;
+    const segments = spec?.segments || [];
+    const index = segments.findIndex((seg) => now >= seg.start && now < (seg.end ?? Infinity));
+    const current = segments[index === -1 ? segments.length - 1 : index];
+    const stable = spec?.stable_phase;
+    const inStable = stable && now >= stable.start && now <= stable.end;
+    const share = duration ? Math.min(now / duration, 1) : 0;
+    this.timeEl.textContent = t === null ? "t = —"
+      : `t = ${now.toFixed(1)} s of ${duration === null ? "?" : duration.toFixed(1)} s`;
+    fill(this.progressText,
+      duration !== null && t !== null
+        ? h("span", {}, `${Math.max(duration - now, 0).toFixed(1)} s remaining`) : null,
+      current ? h("span", {"data-segment": index}, `segment ${segments.indexOf(current) + 1} ` +
+        `of ${segments.length}: ${segmentWords(current)}`) : null,
+      inStable ? badge("running", "stable phase (Table 1)") : null);
+    this.progressMeter.setAttribute("aria-valuenow", String(Math.round(share * 100)));
+    this.progressBar.style.width = `${share * 100}%`;
+    this.descriptionEl.textContent = spec?.description || "";
+  }
+
+  /** The newest value of each channel, large; grey dashes when nothing runs. */
+  showReadouts(running) {
+    this.readoutsEl.classList.toggle("idle", !running);
+    for (const el of this.readoutsEl.querySelectorAll("[data-readout]")) {
+      const value = running ? this.buffer.last(el.dataset.readout) : null;
+      el.querySelector(".reading").textContent = value === null || Number.isNaN(value)
+        ? "—" : num(value, 2);
+    }
+  }
+
+  /** Chart markers: the profile's disturbances, and faults, trips and operator actions. */
+  markers() {
+    const events = [...this.events.values()]
+      .filter((e) => MARKED_EVENTS.includes(e.kind))
+      .map((e) => ({start: e.run_time ?? (typeof e.time === "number" ? e.time : null), end: null,
+                    label: e.kind, line: e.kind === "operator_action" ? "#37474f" : "#c62828"}));
+    return [...disturbanceMarkers(this.spec), ...events];
   }
 
   lagIndicator(live, t) {
@@ -319,6 +408,20 @@ class LiveView {
     this.charts.destroy();
     setEstopBench(null);
   }
+}
+
+/** "0–30 s: 3.0 m/s (10.8 km/h), κ 0.033 1/m, slope 8°". */
+function segmentWords(seg) {
+  const parts = [];
+  if (seg.speed !== null && seg.speed !== undefined) {
+    parts.push(`${num(seg.speed, 1)} m/s (${num(seg.speed * 3.6, 1)} km/h)`);
+  }
+  if (seg.acceleration) parts.push(`accelerating ${num(seg.acceleration, 2)} m/s²`);
+  if (seg.curvature) parts.push(`turn κ ${num(seg.curvature, 3)} 1/m`);
+  else if (seg.steering_wheel_angle_deg) parts.push(`wheel ${num(seg.steering_wheel_angle_deg, 0)}°`);
+  else parts.push("straight");
+  if (seg.slope_deg) parts.push(`slope ${num(seg.slope_deg, 1)}°`);
+  return `${num(seg.start, 0)}–${num(seg.end, 0)} s, ${parts.join(", ")}`;
 }
 
 /** A limit margin: the largest |value| lately against its limit, with a meter. */
