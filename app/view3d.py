@@ -408,8 +408,10 @@ class View3D:
         *,
         host: str = "127.0.0.1",
         port: int = 8080,
+        console_url: str | None = None,
     ) -> None:
         self._load_run, self._load_trace, self.hub = load_run, load_trace, hub
+        self.console_url = console_url  # the console's address: a link back to the run
         self.host, self.requested_port = host, port
         self.server: Any = None
         self.vehicle_scene: VehicleScene | None = None
@@ -516,11 +518,26 @@ class View3D:
                     self.vehicle_scene.remove()
                 self.vehicle_scene = VehicleScene(self.server.scene, run.vehicle)
             self._gui["run"].value = run_id
+        self._set_time_range(0.0, 1.0, 0.0)  # never the last run's range
         if run.live:
             self._follow(run)
         else:
             self._load_finished(run)
         return run
+
+    def _set_time_range(self, low: float, high: float, value: float) -> None:
+        """The time slider over [low, high] at value, whatever range it had before."""
+        with self._lock:
+            slider = self._gui["time"]
+            slider.min, slider.max = min(low, slider.min), max(high, slider.max)  # never crossed
+            slider.value = value
+            slider.min, slider.max = low, high
+
+    def _title(self, run_id: int, text: str) -> str:
+        """The panel's title: the run, what the view does with it, a link back to the console."""
+        link = (f" [Back to run {run_id} in the console]({self.console_url}#/runs/{run_id})"
+                if self.console_url else "")
+        return f"**Run {run_id}** {text}{link}"
 
     def show_sample(self, sample: Mapping[str, float], t: float) -> SceneState | None:
         """Put one trace sample on the scene; None (and nothing changes) for a bad sample."""
@@ -543,19 +560,17 @@ class View3D:
             t, channels = self._load_trace(run.run_id)
         except ValueError as exc:  # no trace yet
             with self._lock:
-                self._gui["title"].content = f"**Run {run.run_id}**: {exc}"
+                self._gui["title"].content = self._title(run.run_id, f": {exc}")
             return
         with self._lock:
             self.time, self.samples = t, channels
-            slider = self._gui["time"]
             if t.size:
                 end = float(t[-1])
-                slider.min, slider.max = float(t[0]), max(end, float(t[0]) + 0.01)
-                slider.disabled = False
+                self._set_time_range(float(t[0]), max(end, float(t[0]) + 0.01), end)
+                self._gui["time"].disabled = False
                 self._gui["play"].disabled = False
-                slider.value = end
-            self._gui["title"].content = (f"**Run {run.run_id}** (finished): drag the time "
-                                          "slider or press play.")
+            self._gui["title"].content = self._title(
+                run.run_id, "(finished): drag the time slider or press play.")
         if t.size:
             self._scrub()
 
@@ -573,7 +588,7 @@ class View3D:
         with self._lock:
             self._gui["time"].disabled = True
             self._gui["play"].disabled = True
-            self._gui["title"].content = f"**Run {run.run_id}** (live): following the bench."
+            self._gui["title"].content = self._title(run.run_id, "(live): following the bench.")
         self._stop_follow = threading.Event()
         subscription = self.hub.subscribe(run.run_id, rate_hz=LIVE_RATE_HZ,
                                           channels=STATE_CHANNELS)

@@ -19,8 +19,17 @@ import httpx
 import pytest
 
 from tests.server_process import Server
-from tests.test_console import (CHROMIUM, SHOTS, TIMEOUT_MS, VIEW3D, api_client, bench_status,
-                                make_bench_idle, short_spec, wait_run)
+from tests.test_console import (
+    CHROMIUM,
+    SHOTS,
+    TIMEOUT_MS,
+    VIEW3D,
+    api_client,
+    bench_status,
+    make_bench_idle,
+    short_spec,
+    wait_run,
+)
 
 pytestmark = pytest.mark.browser
 

@@ -158,17 +158,20 @@ def trace(seconds: float = 4.0) -> tuple[np.ndarray, dict[str, np.ndarray]]:
 
 def test_a_finished_run_is_scrubbed_and_a_running_one_followed() -> None:
     hub = LiveHub()
-    runs = {1: RunInfo(1, VEHICLE, SOIL, live=False), 2: RunInfo(2, VEHICLE, SOIL, live=True)}
+    runs = {1: RunInfo(1, VEHICLE, SOIL, live=False), 2: RunInfo(2, VEHICLE, SOIL, live=True),
+            4: RunInfo(4, VEHICLE, SOIL, live=False)}
 
     def load_run(run_id: int) -> RunInfo:
         return runs[run_id]
 
-    view = View3D(load_run, lambda run_id: trace(), hub, host="127.0.0.1", port=0)
+    view = View3D(load_run, lambda run_id: trace(4.0 if run_id == 1 else 9.0), hub,
+                  host="127.0.0.1", port=0, console_url="http://127.0.0.1:8000/console/")
     try:
         view.show_run(1)
         assert view.port and view.run.run_id == 1
         slider = view._gui["time"]
         assert (slider.min, slider.max, slider.disabled) == (0.0, 4.0, False)
+        assert "(http://127.0.0.1:8000/console/#/runs/1)" in view._gui["title"].content
         first: SceneState = view.vehicle_scene.state
         assert first.time == pytest.approx(4.0)  # the end of the run
         assert first.normal_load.left > first.normal_load.right  # heading +90°
@@ -191,6 +194,10 @@ def test_a_finished_run_is_scrubbed_and_a_running_one_followed() -> None:
         hub.publish(2, {"type": "end", "run_id": 2, "state": "completed"})
         eventually(lambda: not view.run.live and not view._gui["time"].disabled, 10.0,
                    interval=0.02, message="the 3D view did not end the live run")
+        assert view._gui["time"].max == pytest.approx(9.0)  # the ended run's range
+        view.show_run(4)
+        view.show_run(1)  # a shorter run after a longer one: its own range, not the last one's
+        assert (slider.min, slider.max, slider.value) == (0.0, 4.0, 4.0)
     finally:
         view.stop()
     assert not [t for t in threading.enumerate() if t.name == "view3d-run2"]

@@ -160,7 +160,8 @@ def view3d(request: Request) -> Any:
             settings = load_settings()  # TRACKBENCH_VIEW3D_HOST, TRACKBENCH_VIEW3D_PORT
             host = settings.view3d_host or _local_host(request)
             view = View3D(*storage_loaders(state.engine), state.scheduler.hub,
-                          host=host, port=settings.view3d_port)
+                          host=host, port=settings.view3d_port,
+                          console_url=f"{str(request.base_url).rstrip('/')}/console/")
             view.start()
             state.view3d = view
         return state.view3d

@@ -153,10 +153,17 @@ function compareTable(runs) {
         m ? `${num(m.value, 3)} ${m.unit} ` : "—", m ? verdictBadge(m.outcome) : null);
     })));
   const recordRows = keys.map((key) => h("tr", {"data-record": key}, h("td", {}, key),
-    records.map((rec) => h("td", {class: "num"}, key in rec ? String(rec[key]) : "—"))));
+    records.map((rec) => h("td", {class: "num", title: key in rec ? String(rec[key]) : ""},
+      key in rec ? short(rec[key]) : "—"))));
   return h("table", {class: "compare"}, head, verdicts, rows,
     keys.length ? h("tr", {}, h("th", {colspan: runs.length + 1}, "Run record")) : null,
     recordRows);
+}
+
+/** A record value as shown: a hash by its first 12 digits (the whole in the title). */
+function short(value) {
+  const text = String(value);
+  return /^[0-9a-f]{40,}$/.test(text) ? `${text.slice(0, 12)}…` : text;
 }
 
 /** {a: {b: 1}} → {"a.b": 1}; lists as text. */

@@ -96,8 +96,8 @@ class LiveView {
         this.windowSelect, this.followButton,
         h("span", {class: "muted small"}, "Paused: drag over a chart to zoom, double-click to reset."),
         h("span", {class: "spacer"}), this.abortButton),
-      this.strip,
       this.chartsEl,
+      h("h2", {}, "Status"), this.strip,
       h("h2", {}, "Event log"),
       h("div", {class: "panel events", tabindex: 0, role: "region", "aria-label": "Event log"},
         h("table", {id: "events"},
@@ -210,7 +210,7 @@ class LiveView {
     this.pollBench(); // the bench's state now (e-stopped, idle) rather than in 2 s
     const why = h("span", {}, message.message || "");
     const verdict = h("div", {id: "live-verdict"});
-    const stopped = this.benchStatus?.state === "estopped" || /e-stop/i.test(message.message || "");
+    const stopped = this.benchStatus?.state === "estopped" || /e-?stop/i.test(message.message || "");
     fill(this.banner, h("div", {class: `banner ${stopped ? "stopped" : "ended"}`, id: "live-ended",
                                 role: "status"},
       `Run ended: ${message.state}. `, why, " ",
@@ -219,7 +219,7 @@ class LiveView {
     // the verdict and the reason are in the stored run (a late joiner's end carries no reason)
     api("GET", `/runs/${this.runId}`).then((run) => {
       if (!message.message) why.textContent = run.message;
-      if (/e-stop/i.test(run.message || "")) {
+      if (/e-?stop/i.test(run.message || "")) {
         this.banner.firstChild?.classList.replace("ended", "stopped");
       }
       fill(verdict, verdictBanner(run));
