@@ -259,11 +259,11 @@ def test_gaps_in_the_live_data_stay_gaps(browser: Any, server: Server) -> None:
     page.context.close()
 
 
-def with_pause(route: Any, next_run: dict[str, Any]) -> None:
-    """The server's bench list, with the emulated bench's queue paused (the reset policy)."""
+def with_pause(route: Any, paused: bool, next_run: dict[str, Any] | None) -> None:
+    """The server's bench list, with the reset policy's fields: the queue paused or not."""
     benches = route.fetch().json()
     for bench in benches:
-        bench["status"].update(paused=True, next_run=next_run)
+        bench["status"].update(paused=paused, next_run=next_run)
     route.fulfill(status=200, content_type="application/json", body=json.dumps(benches))
 
 
@@ -285,10 +285,17 @@ def test_an_estop_shows_a_red_banner_until_reset_then_resume_names_the_next_run(
     page.wait_for_selector("#estop-status[data-result]", state="detached")  # feedback cleared
     assert bench_status(http)["state"] == "idle"
 
-    page.route(re.compile(r".*/api/benches$"),
-               lambda route: with_pause(route, {"id": 41, "profile": "load-steering-test"}))
-    page.route(re.compile(r".*/api/benches/emulated/resume$"),
+    page.route(re.compile(r".*/api/benches/emulated/(pause|resume)$"),
                lambda route: route.fulfill(status=200, content_type="application/json", body="{}"))
+    bench_list = re.compile(r".*/api/benches$")
+    page.route(bench_list, lambda route: with_pause(route, False, None))
+    page.wait_for_selector("[data-bench=emulated] button[data-pause=emulated]")
+    with page.expect_request(re.compile(r".*/api/benches/emulated/pause$")) as pause:
+        page.click("[data-bench=emulated] button[data-pause=emulated]")  # no confirmation
+    assert pause.value.method == "POST"
+    page.unroute(bench_list)
+    page.route(bench_list, lambda route: with_pause(
+        route, True, {"id": 41, "profile": "load-steering-test"}))
     page.wait_for_selector("#latch [data-paused=emulated]")
     assert "run 41" in page.inner_text("#latch [data-paused=emulated]")
     page.click("#latch [data-resume=emulated]")

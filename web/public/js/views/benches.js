@@ -3,6 +3,7 @@
 import {ApiError, api, onConnection, session} from "../api.js";
 import {fill, h, num, seconds, when} from "../dom.js";
 import {rememberBenches, setEstopBench} from "../estop.js";
+import {pauseBench, resumeBench} from "../latch.js";
 import {badge, confirmDialog, indicator, markUnknown} from "../widgets.js";
 
 const REFRESH_MS = 2000;
@@ -62,14 +63,28 @@ async function benchCard(bench) {
   ]);
   return h("section", {class: "panel bench", "data-bench": bench.name},
     h("div", {class: "row"},
-      h("h2", {}, bench.name), badge(status.state), h("span", {class: "spacer"}),
+      h("h2", {}, bench.name), badge(status.state),
+      status.paused ? badge("queued", "queue paused") : null,
+      h("span", {class: "spacer"}),
       status.state === "estopped" && session.can("operator")
-        ? h("button", {type: "button", onclick: () => reset(bench.name)}, "Reset e-stop") : null),
+        ? h("button", {type: "button", onclick: () => reset(bench.name)}, "Reset e-stop") : null,
+      queueButton(bench.name, status)),
     h("p", {class: "muted small"}, `${bench.kind} bench. ${bench.description || ""}`),
     status.estop_reason ? h("p", {class: "error"}, status.estop_reason) : null,
     currentRun(current),
     health(status, last.items[0], faults),
     queueList(queue.items));
+}
+
+/** Pause or resume the bench's queue (a server without the pause reports no `paused`). */
+function queueButton(name, status) {
+  if (!session.can("operator") || status.paused === undefined) return null;
+  if (status.paused) {
+    return h("button", {type: "button", class: "primary", "data-resume": name,
+                        onclick: () => resumeBench(name, status.next_run)}, "Resume queue…");
+  }
+  return h("button", {type: "button", "data-pause": name, onclick: () => pauseBench(name)},
+    "Pause queue");
 }
 
 function currentRun(run) {
