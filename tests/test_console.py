@@ -259,7 +259,8 @@ def test_the_estop_stops_the_run_and_the_bench_confirms_it(operator: Any, server
     page.wait_for_selector("#estop-status[data-result=confirmed]")
     assert "bench confirmed the stop" in page.inner_text("#estop-status")
     page.wait_for_selector("#run-state .badge[data-state=aborted]")
-    page.wait_for_selector("#live-ended")
+    page.wait_for_selector("#live-ended.stopped")  # red: the bench was e-stopped
+    assert "by admin" in page.inner_text("#latch [data-latched=emulated]")  # the red banner
     shot(page, "estop")
     assert bench_status(http)["state"] == "estopped"
     assert http.get(f"/api/runs/{run_id}").json()["state"] == "aborted"

@@ -272,7 +272,8 @@ def test_an_estop_shows_a_red_banner_until_reset_then_resume_names_the_next_run(
     page = new_page(browser, "phone")
     sign_in(page, server)
     make_bench_idle(http)
-    page.click("#estop")
+    page.focus("#estop")
+    page.keyboard.press("Enter")  # the keyboard fires it too
     page.wait_for_selector("#estop-status[data-result=confirmed]")
     for route in ("#/profiles", "#/results", "#/benches"):  # on every page
         page.goto(f"{server.url}/console/{route}")
@@ -323,4 +324,23 @@ def test_the_overlay_table_lists_each_measurement_of_both_runs(
     page.wait_for_selector("#overlay-diff [data-chart] canvas")  # B − A of one channel
     page.click(f"#overlay-runs button[data-remove='{b}']")
     page.wait_for_url(re.compile(rf"runs={a}$|runs={a}&"))
+    page.context.close()
+
+
+def test_not_confirmed_goes_once_the_bench_state_is_known_again(
+        browser: Any, server: Server, http: httpx.Client) -> None:
+    page = new_page(browser, "desktop")
+    sign_in(page, server)
+    make_bench_idle(http)
+    unreachable = re.compile(r".*/api/benches.*")
+    page.route(unreachable, lambda route: route.abort())  # the server cannot be reached
+    page.click("#estop")
+    page.wait_for_selector("#estop-status[data-result=unconfirmed]")
+    assert "Use the hardware e-stop" in page.inner_text("#estop-status")
+    http.post("/api/benches/emulated/estop").raise_for_status()  # the hardware path latched it
+    page.unroute(unreachable)
+    page.wait_for_selector("#latch [data-latched=emulated]")
+    page.wait_for_selector("#estop-status[data-result]", state="detached")
+    make_bench_idle(http)
+    page.wait_for_selector("#latch [data-latched]", state="detached")
     page.context.close()
