@@ -203,14 +203,30 @@ def test_a_wrong_password_is_refused_then_the_benches_show(page: Any, server: Se
     shot(page, "profiles")
 
 
+def with_section_echo(route: Any) -> None:
+    """The preview's answer, a refusal also naming the whole segments list (as pydantic's
+    union errors did: "Tuple should have at least 1 item" beside the bad cell's own)."""
+    answer = route.fetch()
+    body = answer.json()
+    if answer.status == 422:
+        body["detail"].append({"loc": ["body", "spec", "segments"],
+                               "msg": "Tuple should have at least 1 item"})
+    route.fulfill(response=answer, json=body)
+
+
 def test_the_editor_shows_each_server_message_at_its_field(operator: Any, server: Server) -> None:
     page = operator
+    page.route(re.compile(r".*/api/profiles/preview$"), with_section_echo)
     page.goto(f"{server.url}/console/#/profiles/new?preset=straight")
     page.wait_for_selector("#profile-valid")
     page.fill("[data-path='segments.0.end']", "ten")
     page.wait_for_selector("#profile-invalid")
     assert "valid number" in field_error(page, "segments.0.end")
     assert page.get_attribute("[data-path='segments.0.end']", "aria-invalid") == "true"
+    # at its own field only: not echoed on the segments box ("Tuple should have at least 1 item")
+    assert page.locator(".field-error:not(:empty)").all_inner_texts() == [
+        field_error(page, "segments.0.end")]
+    assert page.locator("[aria-invalid=true]").count() == 1
     page.fill("[data-path='segments.0.end']", "5")
     page.fill("[data-path='segments.1.slope_deg']", "60")
     page.wait_for_selector("[data-path='segments.1.slope_deg'][aria-invalid=true]")
