@@ -140,6 +140,11 @@ def check(page: Any, name: str, size: str) -> list[str]:
     page.evaluate("window.scrollTo(0, 0)")
     problems = [f"{name}: {p}" for p in layout_problems(page) + axe_violations(page)]
     page.screenshot(path=str(SHOTS / f"{name}-{size}.png"), full_page=True)
+    if size == "phone":  # the narrowest screen the console is made for, too
+        page.set_viewport_size({"width": 360, "height": 640})
+        page.wait_for_timeout(300)  # the charts follow their panels' width
+        problems += [f"{name} at 360 px: {p}" for p in layout_problems(page)]
+        page.set_viewport_size({"width": SIZES[size][0], "height": SIZES[size][1]})
     return problems
 
 
