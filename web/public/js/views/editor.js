@@ -21,8 +21,8 @@ const SEGMENT = [["start", "number", "start (s)"], ["end", "number", "end (s)"],
   ["speed", "number?", "speed (m/s)"], ["acceleration", "number?", "accel. (m/s²)"],
   ["steering_wheel_angle_deg", "number?", "wheel (°)"], ["curvature", "number?", "κ (1/m)"],
   ["slope_deg", "number", "slope (°)"], ["heading_mode", ["fixed", "follow-yaw"], "heading"],
-  ["heading_deg", "number?", "heading (°)"], ["adhesion.left", "number", "φ left"],
-  ["adhesion.right", "number", "φ right"]];
+  ["heading_deg", "number?", "heading (°)"], ["adhesion.left", "number", "φ left (1)"],
+  ["adhesion.right", "number", "φ right (1)"]];
 const SIDE = ["side", ["left", "right"], "Side"];
 const DISTURBANCES = {
   "torque-pulse": [SIDE, ["amplitude", "number", "Amplitude (N·m)"], ["start", "number", "Start (s)"],
@@ -30,7 +30,7 @@ const DISTURBANCES = {
   "delay": [SIDE, ["delay", "number", "Delay (s)"], ["start", "number", "Start (s)"]],
   "sensor-bias": [SIDE, ["channel", ["speed", "torque"], "Sensor"],
                   ["value", "number", "Bias (rad/s or N·m)"], ["start", "number", "Start (s)"]],
-  "adhesion-change": [SIDE, ["value", "number", "Adhesion φ"], ["start", "number", "Start (s)"]],
+  "adhesion-change": [SIDE, ["value", "number", "Adhesion φ (1)"], ["start", "number", "Start (s)"]],
 };
 const DISTURBANCE_DEFAULTS = {
   "torque-pulse": {amplitude: 500, duration: 0.5}, "delay": {delay: 0.1},
@@ -41,11 +41,11 @@ const LIMITS = [["max_sync_error", "number?", "Max sync error (rad/s)"],
   ["max_torque_error_pct", "number?", "Max torque error (%)"],
   ["max_response_time_ms", "number?", "Max response time (ms)"]];
 const CONTROL = [["cross_coupling", "bool", "Cross-coupling (Eq. 51)"],
-  ["mode", ["speed", "torque"], "Lower-layer mode"], ["ccc_kp", "number", "CCC k_p"],
-  ["ccc_ki", "number", "CCC k_i"], ["upper_rate_hz", "number", "Upper rate (Hz)"],
+  ["mode", ["speed", "torque"], "Lower-layer mode"], ["ccc_kp", "number", "CCC k_p (1)"],
+  ["ccc_ki", "number", "CCC k_i (1/s)"], ["upper_rate_hz", "number", "Upper rate (Hz)"],
   ["lower_rate_hz", "number", "Lower rate (Hz)"],
   ["tracking_reach_time", "number", "Tracking reach time (s)"],
-  ["tracking_kp", "number", "Tracking k_p"], ["tracking_ki", "number", "Tracking k_i"],
+  ["tracking_kp", "number", "Tracking k_p (N·m per rad/s)"], ["tracking_ki", "number", "Tracking k_i (N·m per rad)"],
   ["dob_cutoff_hz", "number", "DOB cut-off (Hz)"], ["bench_inertia", "number", "J_b (kg·m²)"],
   ["max_torque", "number", "Max torque (N·m)"]];
 const STEERING = [["free_travel_deg", "number", "Free travel (°)"],
@@ -54,11 +54,11 @@ const VEHICLE = [["mass", "number", "Mass (kg)"], ["track_gauge", "number", "Tra
   ["sprocket_radius", "number", "Sprocket radius (m)"], ["cg_height", "number", "CG height (m)"],
   ["contact_length", "number", "Contact length L (m)"], ["track_width", "number", "Track width b (m)"],
   ["yaw_inertia", "number?", "Yaw inertia (kg·m², blank: box)"],
-  ["drag_coefficient", "number", "Drag coefficient"], ["frontal_area", "number", "Frontal area (m²)"],
+  ["drag_coefficient", "number", "Drag coefficient (1)"], ["frontal_area", "number", "Frontal area (m²)"],
   ["air_density", "number", "Air density (kg/m³)"], ["track_mass", "number", "Track mass (kg)"],
   ["rotating_inertia", "number", "Rotating inertia (kg·m²)"]];
-const SOIL = [["name", "text", "Soil name"], ["k_c", "number", "k_c"], ["k_phi", "number", "k_φ"],
-  ["n", "number", "n"], ["E1", "number", "E1"], ["E2", "number", "E2"]];
+const SOIL = [["name", "text", "Soil name"], ["k_c", "number", "k_c (N/m^(n+1))"], ["k_phi", "number", "k_φ (N/m^(n+2))"],
+  ["n", "number", "n (1)"], ["E1", "number", "E1 (1)"], ["E2", "number", "E2 (1)"]];
 
 export function render(main, profileIdText) {
   setEstopBench(null);
