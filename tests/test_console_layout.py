@@ -323,8 +323,9 @@ def test_the_overlay_table_lists_each_measurement_of_both_runs(
     for column, run_id in enumerate(runs):
         for m in http.get(f"/api/runs/{run_id}").json()["measurements"]:
             row = page.locator(f"#compare tr[data-measurement='{m['name']}']")
-            cell = row.locator("td.num").nth(column).inner_text()
-            assert cell.startswith(f"{m['value']:.3f}"[:4]), (m, cell)
+            cell = row.locator("td.num").nth(column)
+            assert float(cell.get_attribute("data-value")) == pytest.approx(m["value"]), m
+            assert m["unit"] in cell.inner_text()
     assert page.locator("#compare tr[data-record]").count() > 3  # the run records too
     page.wait_for_selector("#overlay-diff [data-chart] canvas")  # B − A of one channel
     page.click(f"#overlay-runs button[data-remove='{b}']")
@@ -348,4 +349,23 @@ def test_not_confirmed_goes_once_the_bench_state_is_known_again(
     page.wait_for_selector("#estop-status[data-result]", state="detached")
     make_bench_idle(http)
     page.wait_for_selector("#latch [data-latched]", state="detached")
+    page.context.close()
+
+
+def test_a_queued_run_shows_nothing_green(browser: Any, server: Server,
+                                          http: httpx.Client) -> None:
+    page = new_page(browser, "phone")
+    sign_in(page, server)
+    profile = http.post("/api/profiles", json={"spec": short_spec("held", 5.0, 2.0)}).json()
+    held = http.post("/api/runs", json={"profile_id": profile["id"], "hold": True}).json()
+    page.goto(f"{server.url}/console/#/runs/{held['id']}/live")
+    page.wait_for_selector("#run-state .badge[data-state=queued]")
+    page.wait_for_selector("#indicators .indicator")
+    assert page.locator("#indicators .indicator").count() == \
+        page.locator("#indicators .indicator.unknown").count()  # grey: nothing runs yet
+    assert set(page.locator("#readouts .reading").all_inner_texts()) == {"—"}
+    assert page.locator("#readouts.idle").count() == 1
+    http.post(f"/api/runs/{held['id']}/abort").raise_for_status()
+    page.wait_for_selector("#run-state .badge[data-state=aborted]")
+    assert not page.errors, page.errors
     page.context.close()
