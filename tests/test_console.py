@@ -183,6 +183,20 @@ DRAWN_RIGHT = """() => {
 }"""
 
 
+# Pixels of the speed preview's canvas in the shade of a disturbance band (translucent orange).
+BAND_PIXELS = """() => {
+  const canvas = document.querySelector("[data-chart=preview-speed] canvas");
+  const pixels = canvas.getContext("2d").getImageData(0, 0, canvas.width, canvas.height).data;
+  let n = 0;
+  for (let i = 0; i < pixels.length; i += 4) {
+    const [r, g, b, a] = [pixels[i], pixels[i + 1], pixels[i + 2], pixels[i + 3]];
+    // the band's orange, translucent (the canvas is transparent where nothing else is drawn)
+    if (Math.abs(r - 239) < 20 && Math.abs(g - 108) < 25 && b < 30 && a > 10 && a < 90) n += 1;
+  }
+  return n;
+}"""
+
+
 def test_a_wrong_password_is_refused_then_the_benches_show(page: Any, server: Server) -> None:
     page.goto(f"{server.url}/")
     page.wait_for_selector("#username")
@@ -237,6 +251,10 @@ def test_the_editor_shows_each_server_message_at_its_field(operator: Any, server
     page.wait_for_selector("#profile-valid")
     assert page.locator("[aria-invalid=true]").count() == 0
     page.wait_for_selector("[data-chart=preview-speed] canvas")
+    assert page.evaluate(BAND_PIXELS) == 0
+    page.click("button:has-text('Add torque-pulse')")  # 0.5 s from 0 s
+    page.fill("[data-path='disturbances.0.start']", "5")
+    page.wait_for_function(f"({BAND_PIXELS})() > 100")  # the pulse drawn on the preview
 
 
 def test_a_saved_profile_runs_and_its_live_charts_advance(operator: Any, server: Server,
