@@ -87,7 +87,9 @@ def _address_option(option: str, free_port_ok: bool = False) -> Any:
 def cmd_serve(args: argparse.Namespace) -> int:
     """Start the server (REST API, live WebSocket) and its bench workers."""
     from app.server import serve
+    from app.storage import check_connection, database_url
 
+    check_connection(database_url(args.database))  # a clear error (exit 2) before anything starts
     serve(args.host, args.port, args.database, worker_address=args.worker_listen,
           authkey=load_settings().worker_key_bytes,
           spawn_local_workers=not args.no_local_workers)
@@ -132,9 +134,10 @@ def cmd_users_add(args: argparse.Namespace) -> int:
 
 def cmd_db_upgrade(args: argparse.Namespace) -> int:
     """Migrate the database to the newest schema (creates a fresh one)."""
-    from app.storage import current_revision, database_url, upgrade
+    from app.storage import check_connection, current_revision, database_url, upgrade
 
     url = database_url(args.database)
+    check_connection(url)
     upgrade(url)
     print(f"database at revision {current_revision(url)}")
     return 0
@@ -218,6 +221,20 @@ def cmd_chamber_emulate(args: argparse.Namespace) -> int:
         plc.stop()
     print("emulated chamber PLC stopped", file=sys.stderr)
     return 0
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    """Run a campaign spec's simulations in parallel on Dask; write DIR/results.parquet.
+
+    Exit 0 when every point ran (whatever the verdicts), 1 if a point raised, 2 for bad input."""
+    from app.sweep import INTERRUPTED, run_sweep
+
+    path, code = run_sweep(args.spec, Path(args.out), workers=args.workers,
+                           scheduler=args.scheduler, progress=not args.no_progress)
+    if code == INTERRUPTED:
+        print("interrupted: the points that finished are written", file=sys.stderr)
+    print(path)
+    return code
 
 
 def build_parser(settings: Settings | None = None) -> argparse.ArgumentParser:
@@ -334,6 +351,14 @@ def build_parser(settings: Settings | None = None) -> argparse.ArgumentParser:
     q.add_argument("--time-constant", type=float, metavar="S",
                    help="first-order time constant of the air temperature (default 120 s)")
     q.set_defaults(handler=cmd_chamber_emulate)
+    p = commands.add_parser("sweep", help="run a campaign spec's simulations in parallel on Dask")
+    p.add_argument("spec", metavar="SPEC.yaml", help="the campaign (see docs/sweeps.md)")
+    p.add_argument("--workers", type=int, default=2, help="local worker processes (default 2)")
+    p.add_argument("--scheduler", metavar="ADDR",
+                   help="an existing Dask cluster, e.g. tcp://HOST:8786 (then --workers is unused)")
+    p.add_argument("--out", required=True, metavar="DIR", help="writes DIR/results.parquet")
+    p.add_argument("--no-progress", action="store_true", help="do not show a progress bar")
+    p.set_defaults(handler=cmd_sweep)
 
     return parser
 

@@ -24,6 +24,10 @@ const READOUTS = [
              ["torque_r", "torque", "N·m"]]],
   ["Both", [["sync_error", "sync error", "rad/s"]]],
 ];
+// the environmental chamber's channels (core/loop.py; null/NaN: the run has no chamber)
+const CHAMBER_CHANNELS = ["chamber_temperature", "chamber_humidity",
+  "chamber_temperature_setpoint", "chamber_humidity_setpoint", "chamber_state"];
+const CHAMBER_STATES = ["stopped", "running", "alarm", "fault"];
 
 export function render(main, runIdText) {
   const runId = Number(runIdText);
@@ -47,7 +51,8 @@ class LiveView {
     this.events = new Map();
     this.rate = {total: 0, at: performance.now(), hz: null};
     this.build(main);
-    this.buffer = new SampleBuffer([...CHART_CHANNELS, "flags"], Math.max(...WINDOWS) * 2);
+    this.buffer = new SampleBuffer([...CHART_CHANNELS, "flags", ...CHAMBER_CHANNELS],
+      Math.max(...WINDOWS) * 2);
     this.charts = new LiveCharts(this.chartsEl, this.buffer,
                                  {windowSeconds: 10, markers: () => this.markers()});
     this.timers = [setInterval(() => this.showStatus(), STATUS_MS)];
@@ -125,7 +130,7 @@ class LiveView {
     for (const event of events) this.addEvent(event);
     this.setState(run.state);
     this.stream = new LiveStream(this.runId, {
-      channels: [...CHART_CHANNELS, "flags"],
+      channels: [...CHART_CHANNELS, "flags", ...CHAMBER_CHANNELS],
       onMessage: (message) => this.receive(message),
       onStatus: (status) => {
         this.connected = status.connected;
@@ -235,6 +240,7 @@ class LiveView {
     this.events.set(key, event);
     const kind = event.kind;
     if (kind === "fault") this.faults.push(event);
+    if (/chamber/.test(event.message || "")) this.chamberEvent = event;
     this.eventsEl.prepend(h("tr", {class: kind},
       h("td", {class: "num"}, typeof t === "number" ? num(t, 3) : ""),
       h("td", {}, event.loop_kind ? `${kind} (${event.loop_kind})` : kind),
@@ -279,25 +285,28 @@ class LiveView {
     const live = this.connected && !this.ended;
     this.showProgress(t);
     this.showReadouts(live && this.state === "running");
-    if (live && this.state !== "running") { // queued: nothing runs yet, nothing is measured
+    if (live && this.state !== "running") { // queued or conditioning: the drives do not run yet
       fill(this.strip, ["Loop lag", "Samples", "Drives", "Upper layer", "Limit margins"].map(
-        (label) => indicator(label, "—", "unknown", `run ${this.state}`)));
+        (label) => indicator(label, "—", "unknown", `run ${this.state}`)),
+        this.chamberIndicator()); // conditioning: the chamber is what runs
       return;
     }
-    if (this.ended) {
-      const drives = this.driveIndicator();
-      fill(this.strip, drives.classList.contains("bad") ? drives : null,
+    if (this.ended) { // nothing runs: the indicators rest, but a stop's cause stays red
+      const causes = [this.driveIndicator(), this.chamberIndicator()]
+        .filter((el) => el.classList.contains("bad"));
+      fill(this.strip, causes,
         indicator("Run", "ended", "unknown", "nothing runs: the indicators rest"));
       return;
     }
     if (!live) { // nothing shown may look current while the link is down
-      fill(this.strip, ["Loop lag", "Samples", "Drives", "Upper layer", "Limit margins"].map(
+      fill(this.strip, ["Loop lag", "Samples", "Drives", "Upper layer", "Chamber",
+                        "Limit margins"].map(
         (label) => indicator(label, "unknown", "unknown", "not connected")));
       return;
     }
     fill(this.strip,
       this.lagIndicator(live, t), this.rateIndicator(live),
-      this.driveIndicator(), this.flagIndicator(),
+      this.driveIndicator(), this.flagIndicator(), this.chamberIndicator(),
       ...this.marginIndicators());
   }
 
@@ -381,6 +390,26 @@ class LiveView {
     const set = Object.entries(FLAG_TEXT).filter(([bit]) => flags & Number(bit)).map(([, t]) => t);
     return indicator("Upper layer", set.length ? set.join(", ") : "ok", set.length ? "warn" : "ok",
       "holds the last good values while flagged");
+  }
+
+  /** The chamber panel: air temperature and humidity, their set-points, state, alarms. */
+  chamberIndicator() {
+    const value = (name) => {
+      const v = this.buffer.last(name);
+      return v === null || v === undefined || Number.isNaN(v) ? null : v;
+    };
+    const [t, rh, tSet, rhSet, code] = CHAMBER_CHANNELS.map(value);
+    const alarm = this.chamberEvent?.message || "";
+    if (t === null) {
+      return indicator("Chamber", alarm ? "stopped the run" : "none", alarm ? "bad" : "unknown",
+        alarm || (this.state === "conditioning" ? "conditioning (see the event log)" : "no chamber"));
+    }
+    const state = CHAMBER_STATES[code] ?? "unknown";
+    const level = state === "alarm" || state === "fault" || alarm ? "bad" : "ok";
+    const el = indicator("Chamber", `${num(t, 1)} °C · ${num(rh, 0)} %`, level,
+      `set ${num(tSet, 1)} °C · ${num(rhSet, 0)} %, ${state}${alarm ? `: ${alarm}` : ""}`);
+    el.id = "chamber-panel";
+    return el;
   }
 
   marginIndicators() {
