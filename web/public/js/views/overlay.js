@@ -24,6 +24,10 @@ const GROUPS = [
   ["Inertia", [["inertia_l", "J_equ left", "kg·m²"], ["inertia_r", "J_equ right", "kg·m²"]]],
   ["Course", [["curvature", "Curvature", "1/m"], ["slope", "Slope", "rad"],
     ["heading", "Heading", "rad"]]],
+  ["Chamber", [["chamber_temperature", "Chamber temperature", "°C"],
+    ["chamber_temperature_setpoint", "Chamber temperature set-point", "°C"],
+    ["chamber_humidity", "Chamber humidity", "%"],
+    ["chamber_humidity_setpoint", "Chamber humidity set-point", "%"]]],
 ];
 const CHANNELS = GROUPS.flatMap(([, list]) => list);
 const NAMES = Object.fromEntries(CHANNELS.map(([c, name, unit]) => [c, `${name} (${unit})`]));
