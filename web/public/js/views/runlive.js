@@ -340,7 +340,7 @@ class LiveView {
     for (const el of this.readoutsEl.querySelectorAll("[data-readout]")) {
       const value = running ? this.buffer.last(el.dataset.readout) : null;
       el.querySelector(".reading").textContent = value === null || Number.isNaN(value)
-        ? "—" : num(value, 2);
+        ? "—" : reading(value);
     }
   }
 
@@ -438,6 +438,11 @@ class LiveView {
     this.charts.destroy();
     setEstopBench(null);
   }
+}
+
+/** A readout: fixed point with two decimals, never an exponent nor "-0.00". */
+function reading(value) {
+  return Math.abs(value) < 0.005 ? "0.00" : value.toFixed(2);
 }
 
 /** "0–30 s: 3.0 m/s (10.8 km/h), κ 0.033 1/m, slope 8°". */
