@@ -143,11 +143,27 @@ def cmd_db_upgrade(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_runs_archive(args: argparse.Namespace) -> int:
+    """Write each run that ended before --before as MF4 and report under --to, prune its trace."""
+    from app.archive import archive_runs, parse_before
+    from app.storage import check_connection, database_url
+
+    before = parse_before(args.before)
+    url = database_url(args.database)
+    check_connection(url)
+    archived = archive_runs(url, before, Path(args.to))
+    for item in archived:
+        print(f"run {item.run_id}: {item.samples} samples -> {item.directory}")
+    print(f"{len(archived)} run(s) archived to {Path(args.to).resolve()}", file=sys.stderr)
+    return 0
+
+
 def cmd_worker(args: argparse.Namespace) -> int:
     """Run a bench worker that connects to a server (key from $TRACKBENCH_WORKER_KEY)."""
     from app.worker import run_worker
 
-    return run_worker(args.bench, args.connect, kind=args.kind, config=args.config)
+    return run_worker(args.bench, args.connect, kind=args.kind, config=args.config,
+                      reconnect=not args.no_reconnect)
 
 
 def _client(args: argparse.Namespace) -> Any:  # an app.client.Client
@@ -230,11 +246,25 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     from app.sweep import INTERRUPTED, run_sweep
 
     path, code = run_sweep(args.spec, Path(args.out), workers=args.workers,
-                           scheduler=args.scheduler, progress=not args.no_progress)
+                           scheduler=args.scheduler, progress=not args.no_progress,
+                           report=Path(args.report) if args.report else None)
     if code == INTERRUPTED:
         print("interrupted: the points that finished are written", file=sys.stderr)
     print(path)
     return code
+
+
+def cmd_can_check(args: argparse.Namespace) -> int:
+    """Check a drive EDS (and a sensor DBC) for everything the CAN bench uses; 1 on problems."""
+    from drivers.can.file_check import check_files
+
+    problems = check_files(args.eds, args.dbc, args.mode.upper())
+    for problem in problems:
+        print(problem)
+    checked = f"{args.eds}" + (f" and {args.dbc}" if args.dbc else "")
+    print(f"{len(problems)} problem(s) in {checked} for {args.mode.upper()}" if problems
+          else f"ok: {checked} offer everything the bench uses in {args.mode.upper()}")
+    return 1 if problems else 0
 
 
 def build_parser(settings: Settings | None = None) -> argparse.ArgumentParser:
@@ -307,6 +337,18 @@ def build_parser(settings: Settings | None = None) -> argparse.ArgumentParser:
     q.add_argument("--database", metavar="URL", help=DATABASE_HELP)
     q.set_defaults(handler=cmd_db_upgrade)
 
+    p = commands.add_parser("runs", help="manage stored runs")
+    runs = p.add_subparsers(dest="runs_command", metavar="ACTION", required=True)
+    q = runs.add_parser("archive", help="write the MF4 and report of each run that ended "
+                                        "before DATE to DIR, prune its trace from the database")
+    q.add_argument("--before", required=True, metavar="DATE",
+                   help="runs that finished before this ISO date or date-time (UTC unless "
+                        "it names a zone)")
+    q.add_argument("--to", required=True, metavar="DIR",
+                   help="writes DIR/run-<id>/run-<id>.mf4 and run-<id>-report.html")
+    q.add_argument("--database", metavar="URL", help=DATABASE_HELP)
+    q.set_defaults(handler=cmd_runs_archive)
+
     p = commands.add_parser("worker", help="run a bench worker that connects to a server "
                                            "(also: python -m app.worker)")
     p.add_argument("--bench", default=env.bench,
@@ -318,6 +360,9 @@ def build_parser(settings: Settings | None = None) -> argparse.ArgumentParser:
                                   "(default), can or emulated-can")
     p.add_argument("--config", help="the bench's config if the server does not say: a JSON "
                                     "object, or @FILE holding one")
+    p.add_argument("--no-reconnect", action="store_true",
+                   help="exit when the connection to the server is lost (default: connect "
+                        "again, with a backoff, until the server says shut down)")
     p.set_defaults(handler=cmd_worker)
 
     p = commands.add_parser("campaign", help="scripted campaigns on a server")
@@ -357,8 +402,22 @@ def build_parser(settings: Settings | None = None) -> argparse.ArgumentParser:
     p.add_argument("--scheduler", metavar="ADDR",
                    help="an existing Dask cluster, e.g. tcp://HOST:8786 (then --workers is unused)")
     p.add_argument("--out", required=True, metavar="DIR", help="writes DIR/results.parquet")
+    p.add_argument("--report", metavar="FILE",
+                   help="also write the campaign report of the results (PDF if FILE ends in "
+                        ".pdf, else HTML)")
     p.add_argument("--no-progress", action="store_true", help="do not show a progress bar")
     p.set_defaults(handler=cmd_sweep)
+
+    p = commands.add_parser("can", help="the CAN bench's files (see docs/can.md)")
+    can = p.add_subparsers(dest="can_command", metavar="ACTION", required=True)
+    q = can.add_parser("check", help="check a drive EDS and a sensor DBC for every object, "
+                                     "frame and signal the bench uses; lists every problem")
+    q.add_argument("--eds", required=True, metavar="FILE", help="the drives' EDS")
+    q.add_argument("--dbc", metavar="FILE", help="the sensor node's DBC (default: not checked)")
+    q.add_argument("--mode", choices=("cst", "pt", "csv"), default="cst",
+                   help="the drive mode (default cst, what a run uses; pt: profile torque, "
+                        "for a drive without cst)")
+    q.set_defaults(handler=cmd_can_check)
 
     return parser
 

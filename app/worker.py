@@ -19,12 +19,18 @@ an event says so). The kind and config come from the server — the ``Welcome``'
 that sends neither, from the worker's command line (``--kind``, ``--config``); the default is
 ``emulated``.
 
-The messages are app/protocol.py's (Hello, Started, Frames, RunEvent, Done, Heartbeat one way;
-Welcome, Reject, Start, Abort, EStop, Shutdown the other). ``Done.metrics`` holds a real-time
-run's lateness (RealTimeClock's ``as_metrics()``) and on a CAN bench the ``can_*`` counters of
-drivers/can/bench.can_metrics. ``run_test`` itself reports through an in-process callback of
-tuples without the run id (``("started", t0)``, ``("frames", rows)``, ``("event", time, kind,
-message)``), which ``_Worker.send_for`` turns into those messages.
+The messages are app/protocol.py's (Hello, Started, Frames, RunEvent, CanLog, Done, Heartbeat
+one way; Welcome, Reject, Start, Abort, EStop, Shutdown the other). A CAN run's bus log is
+written to a temporary file during the run (drivers/can/bus_log.py) and sent in ``CanLog``
+pieces after it, before its ``Done``; the server stores it with the run. ``Done.metrics``
+holds a real-time run's lateness (RealTimeClock's ``as_metrics()``) and on a CAN bench the
+``can_*`` counters of drivers/can/bench.can_metrics. Before a real-time run, and once when it
+starts, the worker checks its computer for real-time operation (app/realtime_host.py:
+PREEMPT_RT, isolated CPUs, SCHED_FIFO and memory-lock permission, the CPU governor) and logs
+what is missing; a run gets the same lines as ``start`` events. ``run_test`` itself reports
+through an in-process callback of tuples without the run id (``("started", t0)``,
+``("frames", rows)``, ``("event", time, kind, message)``), which ``_Worker.send_for`` turns
+into those messages.
 
 Two threads keep the loop away from the network: a reader sets what the loop's
 ``stop_request`` returns (polled every upper step, 10 ms), a sender pickles and sends what the
@@ -39,6 +45,7 @@ import logging
 import os
 import queue
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -51,6 +58,7 @@ from app import protocol
 from app.chamber_run import chamber_for_run
 from app.protocol import (
     Abort,
+    CanLog,
     Done,
     EStop,
     Frames,
@@ -63,11 +71,13 @@ from app.protocol import (
     Started,
     Welcome,
 )
+from app.realtime_host import host_warnings, read_host_facts
 from app.settings import Settings, load_settings
 from core.bench_interface import VirtualClock
 from core.loop import TRACE_COLUMNS, LoopEvent, run_loop
 from core.profiles import TestProfile, preset, profile_from_dict
 from core.realtime_clock import RealTimeClock
+from drivers.can.bench import CanDrives
 from drivers.profile_bench import emulated_bench_for
 from drivers.registry import BenchSpec, kind_names
 
@@ -77,6 +87,8 @@ FRAME_INTERVAL = 0.05  # s of loop time per frames message
 HEARTBEAT_INTERVAL = 1.0  # s without anything to send before a heartbeat
 CONNECT_TIMEOUT = 30.0  # s to keep retrying a refused connection (the server starting up)
 HELLO_TIMEOUT = 10.0  # s to wait for the server's answer to the hello
+CAN_LOG_PIECE = 1 << 20  # bytes of the bus log per CanLog message
+RECONNECT_BACKOFF = (1.0, 30.0)  # s: first and longest wait before reconnecting after a loss
 BENCH_KINDS = kind_names()  # drivers/registry.py: BenchSpec, how each kind is opened
 
 
@@ -196,13 +208,25 @@ class _Worker:
             self._fail(run_id, f"invalid bench configuration: {exc}")
             return
         frame_interval = FRAME_INTERVAL if start.frame_interval is None else start.frame_interval
-        status, lateness = run_test(
-            profile, start.realtime, self.send_for(run_id), self.stop_request(seq, run_id),
-            frame_interval=frame_interval, bench=bench,
-        )
+        # a CAN bench's bus log: written here during the run, sent to the server after it
+        with tempfile.TemporaryDirectory(prefix="trackbench-canlog-") as directory:
+            can_log = Path(directory) / f"run-{run_id}.blf"
+            status, lateness = run_test(
+                profile, start.realtime, self.send_for(run_id), self.stop_request(seq, run_id),
+                frame_interval=frame_interval, bench=bench, can_log=can_log,
+            )
+            self.send_can_log(run_id, can_log)
         self.send(Done(run_id, status, lateness))
         with self._lock:
             self._aborts.pop(run_id, None)
+
+    def send_can_log(self, run_id: int, path: Path) -> None:
+        """The run's bus log (if its bench wrote one) in CanLog pieces."""
+        if not path.exists():
+            return
+        with path.open("rb") as file:
+            for seq, piece in enumerate(iter(lambda: file.read(CAN_LOG_PIECE), b"")):
+                self.send(CanLog(run_id, seq, piece))
 
     def _fail(self, run_id: int, message: str) -> None:
         self.send(RunEvent(run_id, 0.0, "fault", message))
@@ -230,9 +254,11 @@ def run_test(
     *,
     frame_interval: float = FRAME_INTERVAL,
     bench: BenchSpec | None = None,
+    can_log: Path | None = None,
 ) -> tuple[str, dict[str, Any] | None]:
     """Run ``profile`` on a fresh ``bench`` (default: emulated); return (status, metrics or
-    None): a real-time run's lateness, and on a CAN bench its ``can_*`` counters.
+    None): a real-time run's lateness, and on a CAN bench its ``can_*`` counters. A CAN bench
+    records its bus traffic to ``can_log`` (.blf or .asc; complete when this returns).
 
     ``send`` gets ``("started", t0)``, ``("frames", rows)`` and ``("event", time, kind,
     message)`` tuples as they happen (the run id is the caller's to add).
@@ -245,6 +271,9 @@ def run_test(
     clock: RealTimeClock | VirtualClock
     if realtime:
         clock = RealTimeClock(period=dt)
+        for warning in host_warnings(read_host_facts()):  # kept with the run as start events
+            logger.warning("real-time host: %s", warning)
+            send(("event", 0.0, "start", f"real-time host: {warning}"))
     else:
         clock = VirtualClock()
         send(("started", None))
@@ -262,6 +291,8 @@ def run_test(
             return chamber.ended[0], None
         try:  # configure, then activate (a CAN bench's bring-up): not counted as lateness
             device = stack.enter_context(spec.open(profile, clock))
+            if can_log is not None and isinstance(device, CanDrives):
+                device.record_bus(can_log)
             device.activate()
         except Exception as exc:
             logger.exception("could not set up the %s bench", spec.kind)
@@ -387,11 +418,17 @@ def bench_spec_from_args(kind: str | None, config: str | None) -> BenchSpec | No
 
 def run_worker(bench_name: str | None, address: tuple[str, int] | None, *,
                kind: str | None = None, config: str | None = None,
-               settings: Settings | None = None) -> int:
+               settings: Settings | None = None, reconnect: bool = True) -> int:
     """The one worker entry point, behind ``trackbench worker`` and ``python -m app.worker``:
     serve ``bench_name`` for the server at ``address`` (see ``main``), the shared key from
     $TRACKBENCH_WORKER_KEY; ``kind`` and ``config`` as ``--kind``/``--config`` take them
-    (``bench_spec_from_args``). ValueError naming what is missing or bad."""
+    (``bench_spec_from_args``). ValueError naming what is missing or bad.
+
+    With ``reconnect`` (``trackbench worker`` without ``--no-reconnect``), a worker that lost
+    its server (a network cut, a server restart) connects again, waiting RECONNECT_BACKOFF
+    between attempts, until the server tells it to shut down; one that never got in (no
+    server, a wrong key, an unknown bench) still exits 2. The server's own local workers are
+    started with ``--no-reconnect``: the server respawns those."""
     settings = settings if settings is not None else load_settings()
     if not bench_name or address is None:
         raise ValueError("--bench and --connect are needed (or $TRACKBENCH_BENCH, "
@@ -403,7 +440,20 @@ def run_worker(bench_name: str | None, address: tuple[str, int] | None, *,
     bench = bench_spec_from_args(kind, config)
     logging.basicConfig(level=logging.INFO,
                         format=f"worker {bench_name}: %(levelname)s %(message)s")
-    return main(bench_name, address, key, bench=bench)
+    for warning in host_warnings(read_host_facts()):  # once at start; again with each run
+        logger.warning("real-time host: %s", warning)
+    code = main(bench_name, address, key, bench=bench)
+    losses = 0
+    while reconnect and code != 0 and (code == 1 or losses):  # 1: it was connected and lost it
+        first, longest = RECONNECT_BACKOFF
+        wait = min(longest, first * 2 ** losses)
+        losses += 1
+        logger.info("reconnecting to %s:%d in %.0f s", *address, wait)
+        time.sleep(wait)
+        code = main(bench_name, address, key, bench=bench)
+        if code == 1:
+            losses = 0  # it was connected again: the next loss starts the backoff afresh
+    return code
 
 
 def cli(argv: Sequence[str] | None = None) -> int:

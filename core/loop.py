@@ -202,6 +202,7 @@ def run_loop(
     keep_trace: bool = True,
     on_start: Callable[[], None] | None = None,
     environment: Environment | None = None,
+    compiled_upper: bool = True,
 ) -> LoopResult:
     """Run ``profile`` on ``bench`` from clock time 0 to the profile's duration.
 
@@ -211,13 +212,15 @@ def run_loop(
     ``on_event`` as they happen; ``progress`` gets the simulated time once per upper step;
     ``on_start`` is called once just before the first wait (a real-time clock's run starts
     there, so the loop's own set-up is not counted as lateness). ``environment`` gives the
-    chamber channels at each upper step (None: NaN, no chamber).
+    chamber channels at each upper step (None: NaN, no chamber). ``compiled_upper=False`` runs
+    the upper layer's Python path only (the reference its compiled step is tested against).
     Any safety trip, bench fault or stop request stops the bench (torque ramps to zero) and
     ends the run with an event; the data up to that moment is kept. An exception inside the
     loop also stops the bench first.
     """
     lower = lower_config or lower_layer_config(profile, cross_coupling)
-    run = _Run(profile, bench, clock, lower, safety or SafetyLimits(), on_event, environment)
+    run = _Run(profile, bench, clock, lower, safety or SafetyLimits(), on_event, environment,
+               compiled_upper)
     rows: list[tuple] = []
     block: list[tuple] = []
     try:
@@ -238,6 +241,9 @@ def run_loop(
 
 
 def _recorder(rows, block, on_block, block_steps, keep_trace) -> Callable[[tuple], None]:
+    if on_block is None:  # headless: a bound append, no Python frame per period
+        return rows.append if keep_trace else _discard
+
     def record(row: tuple) -> None:
         if keep_trace:
             rows.append(row)
@@ -250,6 +256,10 @@ def _recorder(rows, block, on_block, block_steps, keep_trace) -> Callable[[tuple
     return record
 
 
+def _discard(row: tuple) -> None:
+    pass
+
+
 def rows_to_trace(rows: list[tuple]) -> TraceArrays:
     """Recorded rows as one float array per channel."""
     table = np.array(rows, dtype=float).reshape(-1, len(TRACE_COLUMNS))
@@ -260,7 +270,7 @@ class _Run:
     """The state of one run; ``execute`` is the loop itself."""
 
     def __init__(self, profile, bench, clock, lower_config, safety, on_event,
-                 environment=None) -> None:
+                 environment=None, compiled=True) -> None:
         self.profile, self.bench, self.clock, self.safety = profile, bench, clock, safety
         self.environment = environment
         self.on_event = on_event
@@ -268,7 +278,7 @@ class _Run:
         self.last_time = 0.0
         r = profile.vehicle.sprocket_radius
         start = profile.initial_speed / r
-        self.upper = UpperLayer(upper_config(profile), initial_speed=Pair(start, start))
+        self.upper = UpperLayer(upper_config(profile), Pair(start, start), compiled=compiled)
         self.lower = LowerLayer(lower_config)
         self.delays = (_DelayLine(), _DelayLine())
         self.heading = _HeadingTracker()

@@ -63,7 +63,7 @@ pytestmark = pytest.mark.integration
 TABLES = {
     "vehicles", "soils", "benches", "users", "api_tokens", "profiles", "profile_versions",
     "campaigns", "runs", "events", "traces", "trace_chunks", "trace_chunk_channels",
-    "trace_summaries",
+    "trace_summaries", "can_log_chunks",
 }  # fmt: skip
 
 
@@ -171,10 +171,10 @@ def test_migration_0003_adds_verdict_record_and_notes_and_its_downgrade_keeps_th
 
 
 def test_migration_0005_adds_the_conditioning_state_and_keeps_runs_and_events(
-    tmp_path: Path,
+    empty_database_url: str,
 ) -> None:
-    url = sqlite_url(tmp_path / "conditioning.db")
-    upgrade(url, "0003")
+    url = empty_database_url
+    upgrade(url)
     engine = make_engine(url)
     try:
         with make_sessionmaker(engine)() as session, session.begin():
@@ -183,7 +183,8 @@ def test_migration_0005_adds_the_conditioning_state_and_keeps_runs_and_events(
             session.add(run)
             session.flush()
             transition(run, RunState.RUNNING)  # an event that references the run
-        upgrade(url, "0005")
+        downgrade(url, "0004")  # below 0005: no conditioning state
+        upgrade(url)  # through 0005 again, with a run and its event stored
         with make_sessionmaker(engine)() as session, session.begin():
             fresh = Run(bench=session.scalar(select(BenchRow)),
                         profile_version=session.scalar(select(Run)).profile_version)
@@ -192,10 +193,11 @@ def test_migration_0005_adds_the_conditioning_state_and_keeps_runs_and_events(
             transition(fresh, RunState.CONDITIONING)
         with engine.connect() as connection:  # nothing copied away, the CHECK still holds
             assert connection.execute(text("SELECT count(*) FROM events")).scalar() == 2
-            assert connection.exec_driver_sql("PRAGMA integrity_check").scalar() == "ok"
+            if engine.dialect.name == "sqlite":  # the CHECK text was edited in place
+                assert connection.exec_driver_sql("PRAGMA integrity_check").scalar() == "ok"
             with pytest.raises(IntegrityError):
                 connection.execute(text("UPDATE runs SET state = 'paused'"))
-        downgrade(url, "0003")
+        downgrade(url, "0004")
         with engine.connect() as connection:
             states = connection.execute(text("SELECT state FROM runs ORDER BY id")).scalars()
             assert states.all() == ["running", "interrupted"]

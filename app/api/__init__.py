@@ -6,23 +6,38 @@ versioned profiles, preview), ``runs`` (runs, events, bench e-stop), ``campaigns
 ``traces`` and ``exports`` (trace queries, file exports), ``reports`` (run and campaign test
 reports), ``live_ws`` (the live WebSocket), ``security`` (body limit, strict JSON, security
 headers, token redaction in logs) and ``throttle`` (log-in backoff).
+
+A route's OpenAPI operation id is its function's name (``operation_id``), which generated
+clients call: name a route function verb first, one verb per action (``create_run``,
+``list_bench_events``, ``export_run``), and tag it with its resource (``runs``, ``benches``...).
 """
 
 from __future__ import annotations
 
 from alembic.runtime.migration import MigrationContext
 from fastapi import APIRouter, Request
+from fastapi.routing import APIRoute
 from sqlalchemy import select
 
 from app import __version__
-from app.api import auth, campaigns, library, live_ws, profiles, reports, runs, traces
+from app.api import (
+    auth,
+    campaigns,
+    can_logs,
+    library,
+    live_ws,
+    profiles,
+    reports,
+    runs,
+    traces,
+)
 from app.api.schemas import HealthOut
 from app.storage import BenchRow
 
 API_PREFIX = "/api"
 
 
-def health(request: Request) -> HealthOut:
+def get_health(request: Request) -> HealthOut:
     """No token needed: for load balancers and the compose healthcheck."""
     state = request.app.state
     with state.engine.connect() as connection:
@@ -41,10 +56,17 @@ def health(request: Request) -> HealthOut:
                      benches=benches)
 
 
+def operation_id(route: APIRoute) -> str:
+    """A route's OpenAPI operation id: its function's name (``create_run``, ``export_run``),
+    what generated clients call their functions, one verb per action."""
+    return route.name
+
+
 def build_router() -> APIRouter:
-    router = APIRouter(prefix=API_PREFIX)
-    router.add_api_route("/health", health, methods=["GET"], response_model=HealthOut,
+    router = APIRouter(prefix=API_PREFIX, generate_unique_id_function=operation_id)
+    router.add_api_route("/health", get_health, methods=["GET"], response_model=HealthOut,
                          tags=["health"], summary="Server health (no token needed)")
-    for module in (auth, profiles, library, runs, campaigns, traces, reports, live_ws):
+    for module in (auth, profiles, library, runs, campaigns, traces, can_logs, reports,
+                   live_ws):
         router.include_router(module.router)
     return router

@@ -8,7 +8,7 @@ violations, so a client reads bad input the same way whoever found it.
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from typing import Any, NoReturn
 
@@ -31,7 +31,7 @@ REDACTED = "[redacted]"
 
 
 class ErrorOut(BaseModel):
-    """The body of a 401, 403, 404 or 409 answer."""
+    """The body of a 401, 403, 404, 409 or 410 answer."""
 
     detail: str
 
@@ -44,10 +44,24 @@ UNAUTHORIZED = {401: _doc("no token, or an invalid or expired one")}
 FORBIDDEN = {403: _doc("the user's role may not do this")}
 NOT_FOUND = {404: _doc("no such resource")}
 CONFLICT = {409: _doc("not possible in the resource's current state, or the name is taken")}
+GONE = {410: _doc("the run is archived: its trace is no longer stored here; the message names "
+                  "the archive")}
 TOO_MANY = {429: {**_doc("too many failed log-ins: wait Retry-After seconds"),
                   "headers": {"Retry-After": {"schema": {"type": "integer"},
                                               "description": "seconds to wait"}}}}
 AUTHED = UNAUTHORIZED | FORBIDDEN  # every route behind a role
+
+
+BINARY = {"schema": {"type": "string", "format": "binary"}}
+OCTET_STREAM = "application/octet-stream"
+
+
+def binary_content(media_types: Iterable[str]) -> dict[str, Any]:
+    """The OpenAPI ``content`` of a file answer: bytes in each media type, so a generated
+    client hands back the file's bytes. ``application/octet-stream`` first when it is one of
+    them: openapi-python-client reads the answer as the first media type it knows."""
+    ordered = sorted(media_types, key=lambda media: media != OCTET_STREAM)
+    return {media: BINARY for media in ordered}
 
 
 def not_found(what: str) -> NoReturn:
@@ -57,6 +71,10 @@ def not_found(what: str) -> NoReturn:
 
 def conflict(message: str) -> NoReturn:
     raise HTTPException(status.HTTP_409_CONFLICT, message)
+
+
+def gone(message: str) -> NoReturn:
+    raise HTTPException(status.HTTP_410_GONE, message)
 
 
 def unauthorized(message: str) -> NoReturn:

@@ -26,14 +26,16 @@ from app.api.schemas import (
     BenchStatusOut,
     BenchUpdate,
     Id,
-    LibraryOut,
     Name,
     SoilIn,
+    SoilOut,
     VehicleIn,
+    VehicleOut,
 )
 from app.chamber_run import connection_problem
 from app.storage import BenchRow, EventRow, Run, Soil, Vehicle
 from core.profiles import SoilSpec, VehicleSpec
+from drivers.can.file_check import FileCheckError
 from drivers.registry import BenchSpec
 
 router = APIRouter()
@@ -70,18 +72,19 @@ def _get(session: Session, model: Item, item_id: int) -> Any:
 
 
 def _library_routes(model: Item, body_model: type[VehicleIn] | type[SoilIn],
-                    spec: type[BaseModel], path: str) -> None:
+                    out_model: type[VehicleOut] | type[SoilOut], spec: type[BaseModel],
+                    path: str) -> None:
     noun = model.__tablename__[:-1]
     tag = [model.__tablename__]
 
-    @router.get(f"/{path}", response_model=list[LibraryOut], tags=tag, summary=f"List {path}",
+    @router.get(f"/{path}", response_model=list[out_model], tags=tag, summary=f"List {path}",
                 responses=AUTHED, name=f"list_{path}")
     def list_items(user: Viewer, session: SessionDep) -> list[Any]:
         return list(session.scalars(select(model).order_by(model.id)))
 
-    @router.post(f"/{path}", response_model=LibraryOut, status_code=status.HTTP_201_CREATED,
+    @router.post(f"/{path}", response_model=out_model, status_code=status.HTTP_201_CREATED,
                  tags=tag, summary=f"Add a {noun}", responses=AUTHED | CONFLICT,
-                 name=f"add_{noun}")
+                 name=f"create_{noun}")
     def add_item(body: body_model, user: Operator, session: SessionDep) -> Any:  # type: ignore[valid-type]
         params = _validated_params(spec, body.params)
         _check_unique(session, model, body.name, None)
@@ -91,14 +94,14 @@ def _library_routes(model: Item, body_model: type[VehicleIn] | type[SoilIn],
             session.commit()
         return item
 
-    @router.get(f"/{path}/{{item_id}}", response_model=LibraryOut, tags=tag,
+    @router.get(f"/{path}/{{item_id}}", response_model=out_model, tags=tag,
                 summary=f"One {noun}", responses=AUTHED | NOT_FOUND, name=f"get_{noun}")
     def get_item(item_id: Id, user: Viewer, session: SessionDep) -> Any:
         return _get(session, model, item_id)
 
-    @router.put(f"/{path}/{{item_id}}", response_model=LibraryOut, tags=tag,
+    @router.put(f"/{path}/{{item_id}}", response_model=out_model, tags=tag,
                 summary=f"Replace a {noun}", responses=AUTHED | NOT_FOUND | CONFLICT,
-                name=f"put_{noun}")
+                name=f"replace_{noun}")
     def put_item(item_id: Id, body: body_model, user: Operator, session: SessionDep) -> Any:  # type: ignore[valid-type]
         item = _get(session, model, item_id)
         params = _validated_params(spec, body.params)
@@ -116,8 +119,8 @@ def _library_routes(model: Item, body_model: type[VehicleIn] | type[SoilIn],
         session.commit()
 
 
-_library_routes(Vehicle, VehicleIn, VehicleSpec, "vehicles")
-_library_routes(Soil, SoilIn, SoilSpec, "soils")
+_library_routes(Vehicle, VehicleIn, VehicleOut, VehicleSpec, "vehicles")
+_library_routes(Soil, SoilIn, SoilOut, SoilSpec, "soils")
 
 
 # --- benches -----------------------------------------------------------------------------------
@@ -147,7 +150,7 @@ def bench_out(scheduler: Any, bench: BenchRow) -> BenchOut:
     )
 
 
-def get_bench(session: Session, name: str) -> BenchRow:
+def find_bench(session: Session, name: str) -> BenchRow:
     bench = session.scalar(select(BenchRow).where(BenchRow.name == name))
     if bench is None:
         not_found(f"bench {name!r}")
@@ -167,7 +170,8 @@ def list_benches(user: Viewer, session: SessionDep, scheduler: SchedulerDep) -> 
 @router.post("/benches", response_model=BenchOut, status_code=status.HTTP_201_CREATED,
              tags=bench_tag, summary="Add a bench (the scheduler takes it up within seconds)",
              responses=AUTHED | CONFLICT)
-def add_bench(body: BenchIn, user: Admin, session: SessionDep, scheduler: SchedulerDep) -> BenchOut:
+def create_bench(body: BenchIn, user: Admin, session: SessionDep,
+                 scheduler: SchedulerDep) -> BenchOut:
     _check_unique(session, BenchRow, body.name, None)
     _check_bench_config(body.kind, body.config)
     bench = BenchRow(**body.model_dump())
@@ -181,6 +185,9 @@ def _check_bench_config(kind: str, config: Any) -> None:
     """422 at body.config unless the worker could drive this kind with this config."""
     try:
         BenchSpec(kind, config)
+    except FileCheckError as exc:  # every problem of the EDS and DBC, each at its file's field
+        invalid_many([error_item(("body", "config", problem.file), str(problem))
+                      for problem in exc.problems])
     except ValueError as exc:  # every problem its own item (BenchSpec joins them with "; ")
         invalid_many([error_item(("body", "config"), problem, config)
                       for problem in str(exc).split("; ")])
@@ -191,9 +198,9 @@ def _check_bench_config(kind: str, config: Any) -> None:
 
 @router.get("/benches/{name}", response_model=BenchOut, tags=bench_tag,
             summary="One bench with its state", responses=AUTHED | NOT_FOUND)
-def bench_detail(name: Name, user: Viewer, session: SessionDep,
-                 scheduler: SchedulerDep) -> BenchOut:
-    return bench_out(scheduler, get_bench(session, name))
+def get_bench(name: Name, user: Viewer, session: SessionDep,
+              scheduler: SchedulerDep) -> BenchOut:
+    return bench_out(scheduler, find_bench(session, name))
 
 
 @router.patch("/benches/{name}", response_model=BenchOut, tags=bench_tag,
@@ -201,7 +208,7 @@ def bench_detail(name: Name, user: Viewer, session: SessionDep,
               responses=AUTHED | NOT_FOUND)
 def update_bench(name: Name, body: BenchUpdate, user: Admin, session: SessionDep,
                  scheduler: SchedulerDep) -> BenchOut:
-    bench = get_bench(session, name)
+    bench = find_bench(session, name)
     if body.config is not None:
         _check_bench_config(bench.kind, body.config)
     for field, value in body.model_dump(exclude_none=True).items():
@@ -214,7 +221,7 @@ def update_bench(name: Name, body: BenchUpdate, user: Admin, session: SessionDep
                summary="Delete a disabled bench that never ran anything",
                responses=AUTHED | NOT_FOUND | CONFLICT)
 def delete_bench(name: Name, user: Admin, session: SessionDep) -> None:
-    bench = get_bench(session, name)
+    bench = find_bench(session, name)
     if bench.enabled:
         conflict(f"bench {name!r} is enabled: disable it first (PATCH enabled=false)")
     runs = session.scalar(select(func.count(Run.id)).where(Run.bench_id == bench.id))

@@ -6,20 +6,22 @@ from typing import Any
 
 from fastapi import APIRouter, Query, status
 from sqlalchemy import func, select
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, joinedload, selectinload
 
 from app import run_record
 from app.api.deps import Operator, SchedulerDep, SessionDep, Viewer
 from app.api.errors import AUTHED, CONFLICT, NOT_FOUND, conflict, not_found
-from app.api.library import bench_out, get_bench
+from app.api.library import bench_out, find_bench
 from app.api.profiles import resolve_version, with_retry
 from app.api.schemas import (
+    ArchivedOut,
     BenchOut,
     EventOut,
     Id,
     Name,
     NoteCreate,
     RunCreate,
+    RunMetricsOut,
     RunOut,
     RunPage,
     Verdict,
@@ -34,7 +36,6 @@ from app.storage import (
     ProfileVersion,
     Run,
     RunState,
-    TraceRow,
     User,
     utcnow,
 )
@@ -48,15 +49,27 @@ def actor(user: User) -> str:
     return user.name
 
 
-def get_run(session: Session, run_id: int) -> Run:
-    run = session.get(Run, run_id)
+def find_run(session: Session, run_id: int, *options: Any) -> Run:
+    """The run (loader ``options`` as Session.get takes them), or 404."""
+    run = session.get(Run, run_id, options=options)
     if run is None:
         not_found(f"run {run_id}")
     return run
 
 
+# what run_out reads of a run, loaded with the runs of a page in a few queries (instead of
+# five lazy loads per run, issue 18: 35 ms for a page of 50 runs); of the profile version only
+# what RunOut shows, once per version: its spec is a large JSON document decoded per row
+RUN_OUT_LOADS = (
+    joinedload(Run.bench), joinedload(Run.created_by), selectinload(Run.trace),
+    selectinload(Run.profile_version)
+    .load_only(ProfileVersion.profile_id, ProfileVersion.version)
+    .selectinload(ProfileVersion.profile),
+)  # fmt: skip
+
+
 def run_out(session: Session, run: Run) -> RunOut:
-    trace = session.scalar(select(TraceRow).where(TraceRow.run_id == run.id))
+    trace = run.trace
     parameters = {k: v for k, v in (run.parameters or {}).items() if k != "hold"}
     version = run.profile_version
     return RunOut(
@@ -72,13 +85,15 @@ def run_out(session: Session, run: Run) -> RunOut:
         trace=None if trace is None else TraceSummary(
             channels=list(trace.channels), n_samples=trace.n_samples, t_first=trace.t_first,
             t_last=trace.t_last, complete=trace.complete),
+        archived=None if run.archive_path is None else ArchivedOut(path=run.archive_path,
+                                                                   at=run.archived_at),
     )
 
 
 def choose_bench(session: Session, name: str | None) -> BenchRow:
     """The named bench, else ``emulated``, else the first enabled one; 409 if disabled."""
     if name is not None:
-        bench = get_bench(session, name)
+        bench = find_bench(session, name)
     else:
         bench = session.scalar(select(BenchRow).where(BenchRow.name == DEFAULT_BENCH)) or \
             session.scalar(select(BenchRow).where(BenchRow.enabled.is_(True)).order_by(BenchRow.id))
@@ -152,15 +167,16 @@ def list_runs(
     if verdict is not None:
         query = query.where(Run.verdict == verdict)
     total = session.scalar(select(func.count()).select_from(query.subquery())) or 0
-    runs = session.scalars(query.order_by(Run.id.desc()).limit(limit).offset(offset))
+    runs = session.scalars(
+        query.order_by(Run.id.desc()).limit(limit).offset(offset).options(*RUN_OUT_LOADS))
     return RunPage(total=total, items=[run_out(session, r) for r in runs])
 
 
 @router.get("/runs/{run_id}", response_model=RunOut, tags=["runs"],
             summary="A run: state, profile version, metrics, trace size",
             responses=AUTHED | NOT_FOUND)
-def run_detail(run_id: Id, user: Viewer, session: SessionDep) -> RunOut:
-    return run_out(session, get_run(session, run_id))
+def get_run(run_id: Id, user: Viewer, session: SessionDep) -> RunOut:
+    return run_out(session, find_run(session, run_id, *RUN_OUT_LOADS))
 
 
 @router.post("/runs/{run_id}/start", response_model=RunOut, tags=["runs"],
@@ -170,7 +186,7 @@ def start_run(run_id: Id, user: Operator, session: SessionDep,
     """409 if the run is not queued, or its bench is running another run or is e-stopped."""
     from app.scheduler import BenchBusy
 
-    run = get_run(session, run_id)
+    run = find_run(session, run_id)
     if run.state is not RunState.QUEUED:
         conflict(f"run {run_id} is {run.state.value}: only a queued run can be started")
     try:
@@ -188,7 +204,7 @@ def abort_run(run_id: Id, user: Operator, session: SessionDep,
               scheduler: SchedulerDep) -> RunOut:
     """A queued run ends aborted at once; a running one is stopped by its worker (the bench
     ramps its torque down) and ends aborted with its data, shortly after this returns."""
-    run = get_run(session, run_id)
+    run = find_run(session, run_id)
     if run.state in FINAL_STATES:
         conflict(f"run {run_id} is {run.state.value}: only a queued or running run can be "
                  "aborted")
@@ -218,29 +234,29 @@ def _events(session: Session, where: Any, kind: EventKind | None, after: int,
 @router.get("/runs/{run_id}/events", response_model=list[EventOut], tags=["runs"],
             summary="A run's events (state changes, limit trips, faults, operator actions)",
             responses=AUTHED | NOT_FOUND)
-def run_events(
+def list_run_events(
     run_id: Id, user: Viewer, session: SessionDep, kind: EventKind | None = None,
     after_id: int = Query(0, ge=0, le=2**62, description="only events with a larger id"),
     limit: int = Query(1000, ge=1, le=10000),
 ) -> list[EventOut]:
-    get_run(session, run_id)
+    find_run(session, run_id)
     return _events(session, EventRow.run_id == run_id, kind, after_id, limit)
 
 
-@router.get("/runs/{run_id}/metrics", response_model=dict[str, Any], tags=["runs"],
+@router.get("/runs/{run_id}/metrics", response_model=RunMetricsOut, tags=["runs"],
             summary="A finished run's metrics and pass/fail (null until it ends)",
             responses=AUTHED | NOT_FOUND)
-def run_metrics(run_id: Id, user: Viewer, session: SessionDep) -> dict[str, Any]:
-    run = get_run(session, run_id)
-    return {"run_id": run.id, "state": run.state.value, "passed": run.passed,
-            "metrics": run.metrics}
+def get_run_metrics(run_id: Id, user: Viewer, session: SessionDep) -> RunMetricsOut:
+    run = find_run(session, run_id)
+    return RunMetricsOut(run_id=run.id, state=run.state, passed=run.passed, metrics=run.metrics)
 
 
 @router.post("/runs/{run_id}/notes", response_model=RunOut, tags=["runs"],
+             status_code=status.HTTP_201_CREATED,
              summary="Add an operator note to a run (who and when are recorded)",
              responses=AUTHED | NOT_FOUND)
-def add_note(run_id: Id, body: NoteCreate, user: Operator, session: SessionDep) -> RunOut:
-    run = get_run(session, run_id)
+def create_run_note(run_id: Id, body: NoteCreate, user: Operator, session: SessionDep) -> RunOut:
+    run = find_run(session, run_id)
     note = {"user": user.name, "time": utcnow().isoformat(), "text": body.text}
     run.notes = [*(run.notes or []), note]  # a new list: JSON columns track assignment only
     session.commit()
@@ -253,8 +269,9 @@ def add_note(run_id: Id, body: NoteCreate, user: Operator, session: SessionDep) 
 @router.post("/benches/{name}/estop", response_model=BenchOut, tags=["benches"],
              summary="Emergency stop: stop the bench now and latch it until reset",
              responses=AUTHED | NOT_FOUND)
-def estop(name: Name, user: Operator, session: SessionDep, scheduler: SchedulerDep) -> BenchOut:
-    bench = get_bench(session, name)
+def estop_bench(name: Name, user: Operator, session: SessionDep,
+                scheduler: SchedulerDep) -> BenchOut:
+    bench = find_bench(session, name)
     try:
         scheduler.estop(name, actor(user))
     except KeyError:
@@ -264,8 +281,9 @@ def estop(name: Name, user: Operator, session: SessionDep, scheduler: SchedulerD
 
 @router.post("/benches/{name}/reset", response_model=BenchOut, tags=["benches"],
              summary="Release an e-stopped bench", responses=AUTHED | NOT_FOUND | CONFLICT)
-def reset(name: Name, user: Operator, session: SessionDep, scheduler: SchedulerDep) -> BenchOut:
-    bench = get_bench(session, name)
+def reset_bench(name: Name, user: Operator, session: SessionDep,
+                scheduler: SchedulerDep) -> BenchOut:
+    bench = find_bench(session, name)
     try:
         scheduler.reset(name, actor(user))
     except KeyError:
@@ -278,9 +296,9 @@ def reset(name: Name, user: Operator, session: SessionDep, scheduler: SchedulerD
 @router.get("/benches/{name}/events", response_model=list[EventOut], tags=["benches"],
             summary="A bench's events (e-stops, resets, worker faults, its runs' events)",
             responses=AUTHED | NOT_FOUND)
-def bench_events(
+def list_bench_events(
     name: Name, user: Viewer, session: SessionDep, kind: EventKind | None = None,
     after_id: int = Query(0, ge=0, le=2**62), limit: int = Query(1000, ge=1, le=10000),
 ) -> list[EventOut]:
-    bench = get_bench(session, name)
+    bench = find_bench(session, name)
     return _events(session, EventRow.bench_id == bench.id, kind, after_id, limit)

@@ -19,6 +19,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.live import LiveHub
 from app.scheduler.slot import ActiveRun
 from app.storage import (
+    CanLogChunk,
     EventKind,
     EventRow,
     Run,
@@ -113,6 +114,11 @@ class Recorder:
         if kind not in QUIET_KINDS:
             active.end_message = message
 
+    def store_can_log(self, active: ActiveRun, seq: int, data: bytes) -> None:
+        """A piece of the run's CAN bus log (GET /api/runs/{id}/canlog joins them)."""
+        with session_scope(self.sessions) as session:
+            session.add(CanLogChunk(run_id=active.run_id, seq=seq, data=data))
+
     def finish(self, active: ActiveRun, status: str, lateness: dict | None, why: str,
                complete: bool) -> tuple[str, dict]:
         """Store the run's end: flush (and close) the trace, metrics, final state. Returns
@@ -141,7 +147,8 @@ class Recorder:
         wall_time = time.perf_counter() - active.started
         try:
             data = read_full_trace(self.engine, active.run_id)
-            metrics = run_metrics({**data.channels, "time": data.time}, active.profile, status)
+            metrics = run_metrics({**data.channels, "time": data.time}, active.profile, status,
+                                  timing=lateness)
             metrics["samples"] = len(data)
         except Exception:
             logger.exception("run %d: metrics failed", active.run_id)

@@ -25,6 +25,7 @@ from app.chamber_run import default_chamber
 from app.live import LiveHub
 from app.protocol import (
     Abort,
+    CanLog,
     Done,
     EStop,
     Frames,
@@ -490,7 +491,7 @@ class Scheduler:
             publish_event(self.hub, message.run_id, message.time, message.kind,
                           message.message)
             slot.inbox.put(FromWorker(link, message))
-        elif isinstance(message, Done):
+        elif isinstance(message, CanLog | Done):
             slot.inbox.put(FromWorker(link, message))
         else:
             logger.warning("bench %s: unexpected %s from its worker", link.bench,
@@ -533,6 +534,8 @@ class Scheduler:
             if message.kind == "conditioned" and self.recorder.conditioned(active):
                 self.hub.publish(active.run_id, {"type": "state", "run_id": active.run_id,
                                                  "state": "running"})
+        elif isinstance(message, CanLog):
+            self.recorder.store_can_log(active, message.seq, message.data)
         elif isinstance(message, Done):
             self._finish(slot, message.status, message.metrics, "", complete=True)
 
@@ -565,7 +568,21 @@ class Scheduler:
             self.recorder.store_event(slot.active, None, "fault", message)
         except Exception:
             logger.exception("run %d: storing the fault event failed", slot.active.run_id)
+        if exit_code is None:  # a link cut, no process seen dying: the run's end is unknown
+            self._interrupt(slot, f"{message}; its data is kept")
+            return
         self._finish(slot, "failed", None, message, complete=False)
+
+    def _interrupt(self, slot: BenchSlot, why: str) -> None:
+        """The bench's active run ends interrupted, the frames that came kept."""
+        active = slot.active
+        try:
+            self.recorder.interrupt(active, why)
+        finally:
+            with slot.lock:
+                slot.active = None
+        self._publish_end(active.run_id, "interrupted", why, False)
+        logger.info("bench %s: run %d interrupted (%s)", slot.name, active.run_id, why)
 
     def _shutdown_bench(self, slot: BenchSlot) -> None:
         active = slot.active

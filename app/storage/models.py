@@ -282,6 +282,8 @@ class Run(Base):
     verdict: Mapped[str | None] = mapped_column(String(16))  # pass, fail, not judged
     record: Mapped[dict[str, Any] | None]  # the run record at its start (app.run_record)
     notes: Mapped[list[Any] | None]  # operator notes: {"user", "time", "text"}
+    archive_path: Mapped[str | None] = mapped_column(Text)  # `trackbench runs archive` wrote
+    archived_at: Mapped[datetime | None]  # its MF4 and report there; its trace is pruned
 
     profile_version: Mapped[ProfileVersion] = relationship()
     bench: Mapped[BenchRow] = relationship()
@@ -372,6 +374,19 @@ class TraceChunk(Base):
     t_first: Mapped[float] = mapped_column(Float)
     t_last: Mapped[float] = mapped_column(Float)
     time: Mapped[bytes] = mapped_column(LargeBinary)
+
+
+class CanLogChunk(Base):
+    """A piece of a CAN run's bus log (BLF, python-can's BLFWriter), in the order the worker
+    sent it: the file is the pieces joined by ``seq``. Deleted with its run."""
+
+    __tablename__ = "can_log_chunks"
+
+    run_id: Mapped[int] = mapped_column(
+        ForeignKey("runs.id", ondelete="CASCADE"), primary_key=True
+    )
+    seq: Mapped[int] = mapped_column(primary_key=True, autoincrement=False)
+    data: Mapped[bytes] = mapped_column(LargeBinary)
 
 
 class TraceChunkChannel(Base):

@@ -42,16 +42,19 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass
+from pathlib import Path
 
-import canopen
 import numpy as np
+from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from core.bench_interface import BenchSample, Clock
 from core.pair import Pair
 from core.validation import in_range
 from drivers.can import protocol as p
 from drivers.can.bringup import BringUp, CanBenchError
+from drivers.can.bus_log import BusLog, LoggedNetwork
 from drivers.can.config import CanBenchConfig, expected_bus_load, load_dbc
+from drivers.can.file_check import require_files
 from drivers.can.watchdog import DriveView, ErrorFrames, Watchdog
 
 logger = logging.getLogger(__name__)
@@ -126,15 +129,17 @@ class CanDrives(BringUp, Watchdog):
     torque, CanVelocityBench by speed."""
 
     MODE = ""
+    MODES: tuple[str, ...] = ()  # the modes it runs in: MODE, and its fallback
 
     def __init__(self, config: CanBenchConfig, clock: Clock) -> None:
-        if config.mode != self.MODE:
+        if config.mode not in self.MODES:
             other = "CanVelocityBench" if config.mode == "CSV" else "CanBench"
             raise ValueError(f"CanBenchConfig.mode: {type(self).__name__} runs in {self.MODE}, "
                              f"got {config.mode!r} (use {other})")
         self.config = config
         self._clock = clock
         self._db = load_dbc(config.dbc)
+        require_files(config.eds, config.dbc, config.mode, config.node_ids)
         self.bus_load = expected_bus_load(config, self._db)
         self._period = config.period
         self._lock = threading.Lock()
@@ -150,6 +155,7 @@ class CanDrives(BringUp, Watchdog):
         self._sync_count = 0  # SYNCs of write() cycles (the watchdog counts in these)
         self.syncs_sent = 0  # every SYNC this bench has sent, the hold's included
         self.first_command_sync: int | None = None  # the SYNC of the first command
+        self.set_point_rate: float | None = None  # Hz, PT by SDO: measured at bring-up
         self._sync_at_start = 0
         self._speed = [0.0, 0.0]
         self._torque = [0.0, 0.0]
@@ -164,7 +170,8 @@ class CanDrives(BringUp, Watchdog):
         self._drives = tuple(DriveView(side, node_id, config.eds)
                              for side, node_id in zip(p.SIDES, config.node_ids, strict=True))
         self._frames = self._frame_watches()
-        self._network = canopen.Network()  # not connected until activate()
+        self._network = LoggedNetwork()  # not connected until activate()
+        self.bus_log: BusLog | None = None
         self._network.NOTIFIER_CYCLE = 0.1  # s: lets close() return quickly
         self._network.listeners.append(ErrorFrames(self._on_error_frame))
 
@@ -195,10 +202,22 @@ class CanDrives(BringUp, Watchdog):
         self._activated = False
         self._deactivated = True
 
+    def record_bus(self, path: str | Path) -> BusLog:
+        """Record the bus traffic (every frame sent and received, from the bring-up on) to
+        ``path``, .blf or .asc (drivers/can/bus_log.py); before activate(). The file is
+        complete once the bench is closed."""
+        if self._activated or self._deactivated:
+            raise RuntimeError("CanBench.record_bus: call it before activate()")
+        self.bus_log = BusLog(path)
+        self._network.record(self.bus_log)
+        return self.bus_log
+
     def close(self) -> None:
-        """Deactivate and leave the bus; idempotent."""
+        """Deactivate and leave the bus (and close the bus log); idempotent."""
         self.deactivate()
         self._disconnect()
+        if self.bus_log is not None:
+            self.bus_log.stop()
 
     def __enter__(self) -> CanDrives:
         self.activate()
@@ -312,6 +331,9 @@ class CanDrives(BringUp, Watchdog):
                 self._set_rpdo(drive, controlword, target, max_torque)
             if self._holding:
                 self._release_hold()
+            for drive, target in zip(self._drives, targets, strict=True):
+                if drive.sdo_target and target != drive.sdo_last:
+                    self._send_target_by_sdo(drive, target)
             for drive in self._drives:
                 drive.node.rpdo[1].transmit()
             self._cycle_start = self._clock.now()
@@ -325,19 +347,28 @@ class CanDrives(BringUp, Watchdog):
     @staticmethod
     def _set_rpdo(drive: DriveView, controlword: int, target: int, max_torque: int | None = None
                   ) -> None:
-        values = [controlword, target]
+        values = [controlword] if drive.sdo_target else [controlword, target]
         if len(drive.vars) == 3:  # CSV: max torque rides along
             values.append(drive.max_raw if max_torque is None else max_torque)
         for var, value in zip(drive.vars, values, strict=True):
             var.raw = value
 
     def _send_ramp(self, fraction: float) -> None:
-        if self.config.mode == "CST":
+        if self.config.mode in p.TORQUE_MODES:
             self._send_cycle(p.CW_ENABLE_OPERATION, [round(t * fraction) for t in self._targets])
         else:
             limit = min(d.max_raw for d in self._drives)
             self._send_cycle(p.CW_ENABLE_OPERATION, self._targets,
                              max_torque=round(limit * fraction))
+
+    def _send_target_by_sdo(self, drive: DriveView, target: int) -> None:
+        """PT on a drive that cannot map 0x6071: the set-point by SDO, before the cycle's SYNC."""
+        try:
+            drive.node.sdo[p.TARGET_TORQUE].raw = target
+            drive.sdo_last = target
+        except (SdoAbortedError, SdoCommunicationError) as exc:
+            self._latch((drive.side, "sdo"), f"{drive.label}: SDO write 0x6071 target torque "
+                        f"failed ({exc})")
 
     def _confirmed_disabled(self, drive: DriveView, since_sync: int) -> bool:
         return (drive.rx_sync >= since_sync and drive.statusword is not None
@@ -389,9 +420,11 @@ class CanDrives(BringUp, Watchdog):
 
 
 class CanBench(CanDrives):
-    """The Bench protocol over CAN: the drives in CST follow the loop's load torque."""
+    """The Bench protocol over CAN: the drives in CST (or, on a drive without it, profile
+    torque PT) follow the loop's load torque."""
 
     MODE = "CST"
+    MODES = p.TORQUE_MODES
 
     def write(self, torque_command: Pair) -> None:
         """Load torque per side (N·m, > 0 brakes forward rotation), clamped to max_torque, sent
@@ -416,6 +449,7 @@ class CanVelocityBench(CanDrives):
     """
 
     MODE = "CSV"
+    MODES = ("CSV",)
 
     def write_velocity(self, speed: Pair) -> None:
         """Target sprocket speed per side (rad/s), sent as RPDO1 + SYNC; ignored after stop()."""
@@ -430,7 +464,8 @@ class CanVelocityBench(CanDrives):
 
 
 def open_can_bench(config: CanBenchConfig, clock: Clock) -> CanDrives:
-    """The bench class of ``config.mode`` (CST: CanBench, CSV: CanVelocityBench), configured."""
+    """The bench class of ``config.mode`` (CST, PT: CanBench; CSV: CanVelocityBench),
+    configured."""
     cls = CanVelocityBench if config.mode == CanVelocityBench.MODE else CanBench
     return cls(config, clock)
 
@@ -440,6 +475,8 @@ def can_metrics(bench: CanDrives) -> dict[str, float | int | bool]:
     stats = bench.stats()
     metrics: dict[str, float | int | bool] = {
         f"can_{name}": value for name, value in dataclasses.asdict(stats).items()}
+    if bench.set_point_rate is not None:
+        metrics["can_set_point_rate"] = bench.set_point_rate
     report = bench.stop_report
     if report is not None:
         metrics["can_stop_duration"] = report.duration

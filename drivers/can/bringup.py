@@ -3,7 +3,8 @@
 ``CanBench.activate()`` runs it (construction touches no bus):
 
 1. NMT reset communication of each drive, waiting for its boot-up message;
-2. over SDO: device type (CiA 402), supported drive modes, rated torque 0x6076, max torque
+2. over SDO: device type (CiA 402) and identity (0x1000, 0x1018 vendor and product as in the
+   EDS), supported drive modes, rated torque 0x6076, max torque
    0x6072, communication cycle 0x1006 and interpolation period 0x60C2, modes of operation
    (CST or CSV, read back from 0x6061), the PDO mapping (RPDO1 and TPDO1 synchronous, the other
    PDOs disabled) and the heartbeat producer time 0x1017;
@@ -42,8 +43,17 @@ from drivers.can.watchdog import NMT_NAMES, NMT_OPERATIONAL, DriveView, FrameVie
 logger = logging.getLogger("drivers.can.bench")
 
 
+SDO_RATE_SAMPLES = 20  # set-point cycles timed at bring-up (PT by SDO)
+SDO_SHARE = 0.5  # of a period the set-point SDOs may take
+
+
 class CanBenchError(RuntimeError):
     """The bench could not be brought up: the text names the node, object and problem."""
+
+
+def _first(*values: Any) -> Any:
+    """The first value that is not None (an EDS's DeviceInfo before its 0x1018 default)."""
+    return next((value for value in values if value is not None), None)
 
 
 class _DropModeWarnings(logging.Filter):
@@ -76,6 +86,7 @@ class BringUp:
             self._reset_communication(drive)
         for drive in self._drives:
             self._configure(drive)
+        self._check_set_point_rate()
         for drive in self._drives:
             self._start_node(drive)
         self._enable()
@@ -130,6 +141,7 @@ class BringUp:
         if device_type & 0xFFFF != p.CIA402_DEVICE_TYPE:
             raise CanBenchError(f"{drive.label}: not a CiA 402 drive (0x1000 device type = "
                                 f"0x{device_type:08X})")
+        self._check_identity(drive, device_type)
         mode = self.config.mode
         supported = self._sdo_read(drive, p.SUPPORTED_MODES, None, "read 0x6502 supported "
                                    "drive modes")
@@ -152,6 +164,29 @@ class BringUp:
         self._check_fault(drive)
         with _quiet_mode_warnings():
             drive.node.setup_402_state_machine(read_pdos=False)
+
+    def _check_identity(self, drive: DriveView, device_type: int) -> None:
+        """The drive is the one its EDS describes (0x1000, 0x1018 vendor and product): another
+        drive's objects and units would be misread. Before any torque is applied."""
+        od = drive.node.object_dictionary
+        info = od.device_information
+        checks = (  # (what, sub-index of 0x1018 or None for 0x1000, the EDS's value)
+            ("0x1000 device type", None, od[p.DEVICE_TYPE].default),
+            ("0x1018:01 vendor-ID", 1, _first(info.vendor_number, od[p.IDENTITY][1].default)),
+            ("0x1018:02 product code", 2, _first(info.product_number,
+                                                  od[p.IDENTITY][2].default)),
+        )
+        wrong = []
+        for what, sub, eds_value in checks:
+            if not isinstance(eds_value, int):
+                continue  # the EDS does not say
+            value = device_type if sub is None else self._sdo_read(drive, p.IDENTITY, sub,
+                                                                   f"read {what}")
+            if value != eds_value:
+                wrong.append(f"{what} 0x{value:08X}, the EDS says 0x{eds_value:08X}")
+        if wrong:
+            raise CanBenchError(f"{drive.label}: not the drive the EDS {self.config.eds} "
+                                f"describes: {'; '.join(wrong)}")
 
     def _configure_torque(self, drive: DriveView) -> None:
         rated = self._sdo_read(drive, p.RATED_TORQUE, None, "read 0x6076 motor rated torque")
@@ -182,8 +217,11 @@ class BringUp:
             self._sdo_write(drive, 0x1800 + n, 1, 0x80000000 | (0x180 + 0x100 * n + node_id),
                             f"write 0x{0x1800 + n:04X}:01 (disable TPDO{n + 1})")
         rpdo, tpdo = drive.node.rpdo[1], drive.node.tpdo[1]
-        drive.vars = self._map(drive, rpdo, "RPDO1", 0x200 + node_id,
-                               p.RPDO_MAPPING[self.config.mode])
+        mapping = p.RPDO_MAPPING[self.config.mode]
+        target = drive.node.object_dictionary.get(p.TARGET_TORQUE)
+        if self.config.mode == "PT" and target is not None and not target.pdo_mappable:
+            mapping, drive.sdo_target = mapping[:1], True  # the controlword; the target by SDO
+        drive.vars = self._map(drive, rpdo, "RPDO1", 0x200 + node_id, mapping)
         drive.status_var = self._map(drive, tpdo, "TPDO1", 0x180 + node_id, p.TPDO_MAPPING)[0]
         tpdo.add_callback(self._bind(self._on_tpdo, drive))
 
@@ -203,6 +241,32 @@ class BringUp:
         self._sdo(drive, f"configure {name} mapping ({content}) at COB-ID 0x{cob_id:03X}",
                   pdo_map.save)
         return variables
+
+    def _check_set_point_rate(self) -> None:
+        """PT by SDO: time the set-point writes of a cycle; refuse a loop they cannot follow
+        (they may take SDO_SHARE of a period, the rest is the cycle's)."""
+        by_sdo = [d for d in self._drives if d.sdo_target]
+        if not by_sdo:
+            return
+        start = time.perf_counter()
+        for _ in range(SDO_RATE_SAMPLES):
+            for drive in by_sdo:
+                self._sdo_write(drive, p.TARGET_TORQUE, None, 0,
+                                "write 0x6071 target torque (timing the set-point rate)")
+        cycle = (time.perf_counter() - start) / SDO_RATE_SAMPLES
+        self.set_point_rate = SDO_SHARE / cycle
+        logger.info("CAN bench: PT set-points by SDO take %.2f ms a cycle: up to %.0f Hz",
+                    1000 * cycle, self.set_point_rate)
+        if self.set_point_rate < self.config.loop_rate:
+            labels = ", ".join(d.label for d in by_sdo)
+            raise CanBenchError(
+                f"{labels}: profile torque with the target torque by SDO (0x6071 cannot be "
+                f"mapped into RPDO1): a cycle's set-points take {1000 * cycle:.2f} ms, so the "
+                f"bench holds {self.set_point_rate:.0f} updates a second ({SDO_SHARE:.0%} of a "
+                f"period for them); the profile's lower loop runs at "
+                f"{self.config.loop_rate:g} Hz, which the drive cannot follow: lower "
+                f"control.lower_rate_hz to {self.set_point_rate:.0f} Hz or less, or use a "
+                f"drive that maps 0x6071")
 
     def _check_fault(self, drive: DriveView) -> None:
         statusword = self._sdo_read(drive, p.STATUSWORD, None, "read 0x6041 statusword")
