@@ -324,6 +324,9 @@ def test_the_overlay_table_lists_each_measurement_of_both_runs(
         for m in http.get(f"/api/runs/{run_id}").json()["measurements"]:
             row = page.locator(f"#compare tr[data-measurement='{m['name']}']")
             cell = row.locator("td.num").nth(column)
+            if m["value"] is None:  # not measured (the run had no such phase)
+                assert cell.get_attribute("data-value") == "" and "—" in cell.inner_text(), m
+                continue
             assert float(cell.get_attribute("data-value")) == pytest.approx(m["value"]), m
             assert m["unit"] in cell.inner_text()
     assert page.locator("#compare tr[data-record]").count() > 3  # the run records too

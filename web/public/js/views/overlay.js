@@ -153,7 +153,7 @@ function compareTable(runs) {
     h("td", {title: name}, measurementTitle(name)),
     runs.map((r) => {
       const m = (r.measurements || []).find((x) => x.name === name);
-      return h("td", {class: "num", "data-value": m ? m.value : ""},
+      return h("td", {class: "num", "data-value": m?.value ?? ""},
         m ? `${num(m.value, 3)} ${m.unit} ` : "—", m ? verdictBadge(m.outcome) : null);
     })));
   const recordRows = keys.map((key) => h("tr", {"data-record": key}, h("td", {}, key),
