@@ -185,6 +185,20 @@ DRAWN_RIGHT = """() => {
 }"""
 
 
+# Pixels of the speed preview's canvas in the shade of a disturbance band (translucent orange).
+BAND_PIXELS = """() => {
+  const canvas = document.querySelector("[data-chart=preview-speed] canvas");
+  const pixels = canvas.getContext("2d").getImageData(0, 0, canvas.width, canvas.height).data;
+  let n = 0;
+  for (let i = 0; i < pixels.length; i += 4) {
+    const [r, g, b, a] = [pixels[i], pixels[i + 1], pixels[i + 2], pixels[i + 3]];
+    // the band's orange, translucent (the canvas is transparent where nothing else is drawn)
+    if (Math.abs(r - 239) < 20 && Math.abs(g - 108) < 25 && b < 30 && a > 10 && a < 90) n += 1;
+  }
+  return n;
+}"""
+
+
 def test_a_wrong_password_is_refused_then_the_benches_show(page: Any, server: Server) -> None:
     page.goto(f"{server.url}/")
     page.wait_for_selector("#username")
@@ -205,14 +219,30 @@ def test_a_wrong_password_is_refused_then_the_benches_show(page: Any, server: Se
     shot(page, "profiles")
 
 
+def with_section_echo(route: Any) -> None:
+    """The preview's answer, a refusal also naming the whole segments list (as pydantic's
+    union errors did: "Tuple should have at least 1 item" beside the bad cell's own)."""
+    answer = route.fetch()
+    body = answer.json()
+    if answer.status == 422:
+        body["detail"].append({"loc": ["body", "spec", "segments"],
+                               "msg": "Tuple should have at least 1 item"})
+    route.fulfill(response=answer, json=body)
+
+
 def test_the_editor_shows_each_server_message_at_its_field(operator: Any, server: Server) -> None:
     page = operator
+    page.route(re.compile(r".*/api/profiles/preview$"), with_section_echo)
     page.goto(f"{server.url}/console/#/profiles/new?preset=straight")
     page.wait_for_selector("#profile-valid")
     page.fill("[data-path='segments.0.end']", "ten")
     page.wait_for_selector("#profile-invalid")
     assert "valid number" in field_error(page, "segments.0.end")
     assert page.get_attribute("[data-path='segments.0.end']", "aria-invalid") == "true"
+    # at its own field only: not echoed on the segments box ("Tuple should have at least 1 item")
+    assert page.locator(".field-error:not(:empty)").all_inner_texts() == [
+        field_error(page, "segments.0.end")]
+    assert page.locator("[aria-invalid=true]").count() == 1
     page.fill("[data-path='segments.0.end']", "5")
     page.fill("[data-path='segments.1.slope_deg']", "60")
     page.wait_for_selector("[data-path='segments.1.slope_deg'][aria-invalid=true]")
@@ -223,6 +253,10 @@ def test_the_editor_shows_each_server_message_at_its_field(operator: Any, server
     page.wait_for_selector("#profile-valid")
     assert page.locator("[aria-invalid=true]").count() == 0
     page.wait_for_selector("[data-chart=preview-speed] canvas")
+    assert page.evaluate(BAND_PIXELS) == 0
+    page.click("button:has-text('Add torque-pulse')")  # 0.5 s from 0 s
+    page.fill("[data-path='disturbances.0.start']", "5")
+    page.wait_for_function(f"({BAND_PIXELS})() > 100")  # the pulse drawn on the preview
 
 
 def test_a_saved_profile_runs_and_its_live_charts_advance(operator: Any, server: Server,
@@ -261,7 +295,8 @@ def test_the_estop_stops_the_run_and_the_bench_confirms_it(operator: Any, server
     page.wait_for_selector("#estop-status[data-result=confirmed]")
     assert "bench confirmed the stop" in page.inner_text("#estop-status")
     page.wait_for_selector("#run-state .badge[data-state=aborted]")
-    page.wait_for_selector("#live-ended")
+    page.wait_for_selector("#live-ended.stopped")  # red: the bench was e-stopped
+    assert "by admin" in page.inner_text("#latch [data-latched=emulated]")  # the red banner
     shot(page, "estop")
     assert bench_status(http)["state"] == "estopped"
     assert http.get(f"/api/runs/{run_id}").json()["state"] == "aborted"

@@ -6,7 +6,7 @@
 import uPlot from "uplot";
 
 import {ApiError, api, session} from "../api.js";
-import {followSize} from "../charts.js";
+import {disturbanceMarkers, followSize, markerHooks} from "../charts.js";
 import {fill, h, hashQuery} from "../dom.js";
 import {setEstopBench} from "../estop.js";
 
@@ -21,8 +21,8 @@ const SEGMENT = [["start", "number", "start (s)"], ["end", "number", "end (s)"],
   ["speed", "number?", "speed (m/s)"], ["acceleration", "number?", "accel. (m/s²)"],
   ["steering_wheel_angle_deg", "number?", "wheel (°)"], ["curvature", "number?", "κ (1/m)"],
   ["slope_deg", "number", "slope (°)"], ["heading_mode", ["fixed", "follow-yaw"], "heading"],
-  ["heading_deg", "number?", "heading (°)"], ["adhesion.left", "number", "φ left"],
-  ["adhesion.right", "number", "φ right"]];
+  ["heading_deg", "number?", "heading (°)"], ["adhesion.left", "number", "φ left (1)"],
+  ["adhesion.right", "number", "φ right (1)"]];
 const SIDE = ["side", ["left", "right"], "Side"];
 const DISTURBANCES = {
   "torque-pulse": [SIDE, ["amplitude", "number", "Amplitude (N·m)"], ["start", "number", "Start (s)"],
@@ -30,7 +30,7 @@ const DISTURBANCES = {
   "delay": [SIDE, ["delay", "number", "Delay (s)"], ["start", "number", "Start (s)"]],
   "sensor-bias": [SIDE, ["channel", ["speed", "torque"], "Sensor"],
                   ["value", "number", "Bias (rad/s or N·m)"], ["start", "number", "Start (s)"]],
-  "adhesion-change": [SIDE, ["value", "number", "Adhesion φ"], ["start", "number", "Start (s)"]],
+  "adhesion-change": [SIDE, ["value", "number", "Adhesion φ (1)"], ["start", "number", "Start (s)"]],
 };
 const DISTURBANCE_DEFAULTS = {
   "torque-pulse": {amplitude: 500, duration: 0.5}, "delay": {delay: 0.1},
@@ -41,11 +41,11 @@ const LIMITS = [["max_sync_error", "number?", "Max sync error (rad/s)"],
   ["max_torque_error_pct", "number?", "Max torque error (%)"],
   ["max_response_time_ms", "number?", "Max response time (ms)"]];
 const CONTROL = [["cross_coupling", "bool", "Cross-coupling (Eq. 51)"],
-  ["mode", ["speed", "torque"], "Lower-layer mode"], ["ccc_kp", "number", "CCC k_p"],
-  ["ccc_ki", "number", "CCC k_i"], ["upper_rate_hz", "number", "Upper rate (Hz)"],
+  ["mode", ["speed", "torque"], "Lower-layer mode"], ["ccc_kp", "number", "CCC k_p (1)"],
+  ["ccc_ki", "number", "CCC k_i (1/s)"], ["upper_rate_hz", "number", "Upper rate (Hz)"],
   ["lower_rate_hz", "number", "Lower rate (Hz)"],
   ["tracking_reach_time", "number", "Tracking reach time (s)"],
-  ["tracking_kp", "number", "Tracking k_p"], ["tracking_ki", "number", "Tracking k_i"],
+  ["tracking_kp", "number", "Tracking k_p (N·m per rad/s)"], ["tracking_ki", "number", "Tracking k_i (N·m per rad)"],
   ["dob_cutoff_hz", "number", "DOB cut-off (Hz)"], ["bench_inertia", "number", "J_b (kg·m²)"],
   ["max_torque", "number", "Max torque (N·m)"]];
 const STEERING = [["free_travel_deg", "number", "Free travel (°)"],
@@ -54,11 +54,11 @@ const VEHICLE = [["mass", "number", "Mass (kg)"], ["track_gauge", "number", "Tra
   ["sprocket_radius", "number", "Sprocket radius (m)"], ["cg_height", "number", "CG height (m)"],
   ["contact_length", "number", "Contact length L (m)"], ["track_width", "number", "Track width b (m)"],
   ["yaw_inertia", "number?", "Yaw inertia (kg·m², blank: box)"],
-  ["drag_coefficient", "number", "Drag coefficient"], ["frontal_area", "number", "Frontal area (m²)"],
+  ["drag_coefficient", "number", "Drag coefficient (1)"], ["frontal_area", "number", "Frontal area (m²)"],
   ["air_density", "number", "Air density (kg/m³)"], ["track_mass", "number", "Track mass (kg)"],
   ["rotating_inertia", "number", "Rotating inertia (kg·m²)"]];
-const SOIL = [["name", "text", "Soil name"], ["k_c", "number", "k_c"], ["k_phi", "number", "k_φ"],
-  ["n", "number", "n"], ["E1", "number", "E1"], ["E2", "number", "E2"]];
+const SOIL = [["name", "text", "Soil name"], ["k_c", "number", "k_c (N/m^(n+1))"], ["k_phi", "number", "k_φ (N/m^(n+2))"],
+  ["n", "number", "n (1)"], ["E1", "number", "E1 (1)"], ["E2", "number", "E2 (1)"]];
 
 export function render(main, profileIdText) {
   setEstopBench(null);
@@ -150,11 +150,12 @@ class Editor {
 
   renderForm() {
     const s = this.spec;
+    this.hints = [];
     fill(this.form,
       section("General", this.fields(GENERAL, "")),
       h("fieldset", {"data-path": "segments"},
         h("legend", {}, h("strong", {}, "Segments")),
-        h("div", {class: "scroll"}, this.segmentsTable()),
+        this.segmentsTable(),
         this.readOnly ? null : h("button", {type: "button", id: "add-segment",
           onclick: () => this.addSegment()}, "Add segment")),
       h("fieldset", {"data-path": "disturbances"}, h("legend", {}, h("strong", {}, "Disturbances")),
@@ -176,7 +177,21 @@ class Editor {
   fields(list, prefix) {
     return h("div", {class: "fields"}, list.map(([key, kind, label]) =>
       h("div", {class: "field"}, h("label", {for: fieldId(prefix + key)}, label),
-        this.input(prefix + key, kind), h("div", {class: "field-error"}))));
+        this.input(prefix + key, kind), this.speedHint(prefix + key, label),
+        h("div", {class: "field-error"}))));
+  }
+
+  /** Speeds in m/s also in km/h (the presets speak km/h), kept up to date as one types. */
+  speedHint(path, label) {
+    if (!label.includes("(m/s)")) return null;
+    const hint = h("div", {class: "unit-hint small muted", "data-kmh": path});
+    const show = () => {
+      const value = getPath(this.spec, path);
+      hint.textContent = typeof value === "number" ? `= ${(value * 3.6).toFixed(1)} km/h` : "";
+    };
+    show();
+    this.hints.push(show);
+    return hint;
   }
 
   /** One input bound to the spec at `path`. */
@@ -196,15 +211,16 @@ class Editor {
       oninput: (e) => this.changed(path, parse(kind, e.target.value))});
   }
 
+  /** One form per segment (a table of eleven columns is unreadable on a narrow screen). */
   segmentsTable() {
-    return h("table", {class: "segments", id: "segments"},
-      h("tr", {}, h("th", {}, "#"), SEGMENT.map(([, , label]) => h("th", {}, label)), h("th", {})),
-      this.spec.segments.map((_, i) => h("tr", {"data-path": `segments.${i}`},
-        h("td", {}, String(i)),
-        SEGMENT.map(([key, kind]) => h("td", {}, this.input(`segments.${i}.${key}`, kind),
-          h("div", {class: "field-error"}))),
-        h("td", {}, this.readOnly || this.spec.segments.length < 2 ? null : h("button", {
-          type: "button", title: "Remove", onclick: () => this.removeSegment(i)}, "✕")))));
+    return h("div", {class: "segments", id: "segments"},
+      this.spec.segments.map((_, i) => h("div", {class: "card segment", "data-path": `segments.${i}`},
+        h("div", {class: "row"}, h("strong", {}, `Segment ${i + 1}`), h("span", {class: "spacer"}),
+          this.readOnly || this.spec.segments.length < 2 ? null : h("button", {
+            type: "button", "aria-label": `Remove segment ${i + 1}`,
+            onclick: () => this.removeSegment(i)}, "Remove")),
+        this.fields(SEGMENT, `segments.${i}.`),
+        h("div", {class: "field-error"}))));
   }
 
   disturbanceCard(disturbance, i) {
@@ -239,6 +255,7 @@ class Editor {
 
   changed(path, value) {
     setPath(this.spec, path, value);
+    for (const show of this.hints) show();
     this.scheduleCheck();
   }
 
@@ -328,15 +345,20 @@ class Editor {
     }
     for (const el of this.form.querySelectorAll(".field-error")) el.textContent = "";
     const general = [];
-    for (const error of errors) {
+    const placed = errors.map((error) => {
       const loc = [...(error.loc || [])];
       if (loc[0] === "body") loc.shift();
       if (loc[0] === "spec") loc.shift();
-      const target = this.targetFor(loc.map(String));
+      return {error, loc, target: this.targetFor(loc.map(String))};
+    });
+    const fields = placed.map((p) => p.target).filter((t) => t?.matches("input, select"));
+    for (const {error, loc, target} of placed) {
       if (!target) {
         general.push(`${loc.join(".") || "profile"}: ${error.msg}`);
         continue;
       }
+      // a section's echo of its field's error ("Tuple should have at least 1 item") goes
+      if (!target.matches("input, select") && fields.some((f) => target.contains(f))) continue;
       target.classList.add("invalid");
       target.setAttribute("aria-invalid", "true");
       const box = errorBox(target);
@@ -373,11 +395,12 @@ class Editor {
       const el = h("div", {class: "chart", "data-chart": `preview-${series[0][0]}`}, h("h3", {}, title));
       this.chartsEl.append(el);
       const chart = new uPlot({
-        width: Math.max(300, el.clientWidth - 10), height: 150,
+        width: Math.max(200, el.clientWidth - 10), height: 150,
         scales: {x: {time: false}, y: {range: paddedRange}}, cursor: {sync: {key: "preview"}},
         axes: [{label: "t (s)", size: 36}, {size: 56}],
         series: [{label: "t (s)"}, ...series.map(([label, , stroke]) =>
           ({label, stroke, width: 1, points: {show: false}}))],
+        hooks: markerHooks(() => disturbanceMarkers(this.spec)), // as edited, redrawn with it
       }, [preview.time, ...series.map(([, values]) => values)], el);
       return {chart, el};
     });
