@@ -14,6 +14,9 @@ vehicle speed, curvature at one instant) and the steady-turn model of ``core.roa
 ``View3D`` runs the viser server: a run that is running is followed live through the live hub;
 a finished run gets a time slider (scrub) and a play button. The console selects the run
 (``POST /api/console/view3d``); everyone looking at the view sees the same run.
+
+One piece, though long: the scene, its geometry and the viser server's callbacks share the
+scene handles; apart, each half would be unreadable without the other.
 """
 
 from __future__ import annotations

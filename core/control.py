@@ -18,6 +18,9 @@ than the upper-layer step (10 ms), so it smooths that staircase itself.
 Sign convention (core/bench_interface.py): a positive command brakes the vehicle. The per-step
 arithmetic is compiled with numba (``cache=True``), so that a whole lower-layer step of both
 sides costs well under a microsecond besides the call.
+
+One piece, though long: the trackers, the coupler and their compiled kernels share one state
+layout (the arrays numba steps), so they change together.
 """
 
 from __future__ import annotations

@@ -14,6 +14,10 @@ ahead of the centre of mass, each track's instantaneous centre A_i outboard of i
 The balance is compiled with numba (``cache=True``) and is the only implementation of Eq. 30:
 a warm start (the control loop's case) runs its whole Broyden iteration in one compiled call,
 and a cold start hands the same compiled residual and Jacobian to scipy's hybrid method.
+
+One piece, though long: the residual, its Jacobian and the solver that drives them are one
+numerical method (Eqs. 13-31); splitting them would put the equations on one side and the
+quantities they solve for on the other.
 """
 
 from __future__ import annotations

@@ -13,6 +13,9 @@ nothing until an operator resumes it (``resume``); ``pause`` pauses it by hand. 
 stored in the bench's row, so a restarted server stays paused. Every e-stop and abort sent to a
 worker is watched by the supervisor (supervisor.py: confirmed by the worker, or the worker is
 killed and the bench put in its safe state by the server).
+
+One piece, though long: the queue, the latch and the pause are one state machine per bench
+under one lock, and splitting its methods across files would hide which of them hold it.
 """
 
 from __future__ import annotations

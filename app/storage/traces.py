@@ -34,6 +34,9 @@ by less than one bucket). The buckets are built from the coarsest pyramid level 
 not larger than the output bucket, so a query reads between ``points/2`` and ``2 * points``
 stored buckets whatever the window length; the partial buckets at the window's edges come
 exactly from finer levels, down to the raw samples.
+
+One piece, though long: the writer and the reader share the chunk and pyramid layout, and
+keeping both beside it is what keeps them in step.
 """
 
 from __future__ import annotations

@@ -10,6 +10,10 @@ percent (``_pct``). Code reads the converted SI accessors (``Segment.slope`` in 
 Validation collects every error it can with its field path (``segments.1.start``): cross-field
 checks run as field validators against the fields validated before them, and a list whose items
 fail still has its valid items cross-checked, so independent mistakes are all reported at once.
+
+One piece, though long: the models' cross-field checks refer to each other's fields (a
+curvature against the vehicle's gauge, a pulse against the motor's torque), so they stay in
+one module where those references can be read together.
 """
 
 from __future__ import annotations

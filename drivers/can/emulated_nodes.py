@@ -30,6 +30,9 @@ options make a drive differ from its EDS (``rated_torque``, ``supported_modes``,
 
 Sign conventions: the plant takes load torque (positive brakes forward rotation); a drive's
 torque is positive forward (see the EDS header), so plant command = -drive torque.
+
+One piece, though long: the drive nodes and the sensor node share one SYNC-clocked plant and
+its timing; apart they would race on it.
 """
 
 from __future__ import annotations
