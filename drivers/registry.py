@@ -26,7 +26,7 @@ from core.bench_interface import Bench, Clock
 from core.profiles import TestProfile
 from drivers.can.bench import CanBench, can_metrics
 from drivers.can.config import CanBenchConfig, config_from_dict, loop_config
-from drivers.can.file_check import require_files
+from drivers.can.file_check import FileCheckError, require_files
 from drivers.can.rehearsal import can_bench_for
 from drivers.can.safe_state import disable_drives
 from drivers.chamber.session import ChamberConfig, chamber_config
@@ -168,6 +168,8 @@ class BenchSpec:
         for check in (self.settings, self._chamber):  # fail now, not when a run starts
             try:
                 check()
+            except FileCheckError:  # the EDS/DBC's own list, each problem at its file
+                raise
             except ValueError as exc:
                 problems.append(str(exc))
         if problems:

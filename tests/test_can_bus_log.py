@@ -16,7 +16,7 @@ from drivers.can import CanBenchConfig
 from drivers.can import protocol as p
 from drivers.can.bus_log import BusLog
 from drivers.can.rehearsal import can_bench_for
-from tests.test_api import Api, api  # noqa: F401 - the API fixture
+from tests.test_api import Api, api, api_database  # noqa: F401 - the API fixture
 from tests.test_registry import PROFILE
 
 pytestmark = pytest.mark.integration

@@ -18,7 +18,7 @@ from drivers.can.file_check import (
 )
 from drivers.registry import BenchSpec
 from tests.can_files import dbc_text, eds_text, with_frame_id, with_value, without_object, write
-from tests.test_api import Api, api  # noqa: F401 - the API fixture
+from tests.test_api import Api, api, api_database  # noqa: F401 - the API fixture
 
 pytestmark = pytest.mark.integration
 

@@ -307,7 +307,8 @@ def test_worker_reports_a_can_bench_that_does_not_answer() -> None:
                              "bringup_timeout": 0.2})
     status, metrics = run_test(steering_profile(1.0), True, send, bench=spec)
     assert (status, metrics) == ("failed", None)
-    assert [m[1:] for m in messages if m[0] == "event"] == [(
+    faults = [m[1:] for m in messages if m[0] == "event" and m[2] != "start"]  # start: notes
+    assert faults == [(
         0.0, "fault", "bench setup failed: CanBenchError: drive left (node 1): no boot-up "
         "message within 0.2 s after NMT reset communication; is the drive powered, on this bus "
         f"({spec.config['channel']}, 1000 kbit/s) and at node id 1?")]
@@ -353,7 +354,7 @@ def test_worker_refuses_a_bus_load_above_the_limit() -> None:
     status, _ = run_test(steering_profile(1.0), True, send,
                          bench=BenchSpec("emulated-can", {"bitrate": 125_000}))
     assert status == "failed"
-    (event,) = [m for m in messages if m[0] == "event"]
+    (event,) = [m for m in messages if m[0] == "event" and m[2] != "start"]  # start: notes
     assert event[2] == "fault" and event[3].startswith(
         "bench setup failed: ValueError: CAN bus load 278.8 % at 500 Hz and 125 kbit/s exceeds "
         "the 80 % limit")

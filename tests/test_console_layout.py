@@ -9,7 +9,6 @@ out/screenshots/<page>-<size>.png.
 
 from __future__ import annotations
 
-import json
 import re
 from collections.abc import Iterator
 from pathlib import Path
@@ -264,14 +263,6 @@ def test_gaps_in_the_live_data_stay_gaps(browser: Any, server: Server) -> None:
     page.context.close()
 
 
-def with_pause(route: Any, paused: bool, next_run: dict[str, Any] | None) -> None:
-    """The server's bench list, with the reset policy's fields: the queue paused or not."""
-    benches = route.fetch().json()
-    for bench in benches:
-        bench["status"].update(paused=paused, next_run=next_run)
-    route.fulfill(status=200, content_type="application/json", body=json.dumps(benches))
-
-
 def test_an_estop_shows_a_red_banner_until_reset_then_resume_names_the_next_run(
         browser: Any, server: Server, http: httpx.Client) -> None:
     page = new_page(browser, "phone")
@@ -291,24 +282,29 @@ def test_an_estop_shows_a_red_banner_until_reset_then_resume_names_the_next_run(
     page.wait_for_selector("#estop-status[data-result]", state="detached")  # feedback cleared
     assert bench_status(http)["state"] == "idle"
 
-    page.route(re.compile(r".*/api/benches/emulated/(pause|resume)$"),
-               lambda route: route.fulfill(status=200, content_type="application/json", body="{}"))
-    bench_list = re.compile(r".*/api/benches$")
-    page.route(bench_list, lambda route: with_pause(route, False, None))
-    page.wait_for_selector("[data-bench=emulated] button[data-pause=emulated]")
-    with page.expect_request(re.compile(r".*/api/benches/emulated/pause$")) as pause:
-        page.click("[data-bench=emulated] button[data-pause=emulated]")  # no confirmation
-    assert pause.value.method == "POST"
-    page.unroute(bench_list)
-    page.route(bench_list, lambda route: with_pause(
-        route, True, {"id": 41, "profile": "load-steering-test"}))
+    # The reset paused the queue (a reset never starts motion): a run queued now waits, and
+    # the console's Resume names it before anything starts.
     page.wait_for_selector("#latch [data-paused=emulated]")
-    assert "run 41" in page.inner_text("#latch [data-paused=emulated]")
+    waiting = long_run(http)
+    assert http.get(f"/api/runs/{waiting}").json()["waiting"] == "bench paused"
+    page.wait_for_selector(f"#latch [data-paused=emulated]:has-text('run {waiting}')")
+    assert wait_run(http, waiting, ("queued",))["state"] == "queued"  # still waiting
     page.click("#latch [data-resume=emulated]")
-    assert "run 41 (load-steering-test)" in page.inner_text("#confirm-text").lower()
+    assert f"run {waiting}" in page.inner_text("#confirm-text").lower()
     with page.expect_request(re.compile(r".*/api/benches/emulated/resume$")) as resume:
         page.click("#confirm-ok")
     assert resume.value.method == "POST"
+    wait_run(http, waiting, ("running",))
+    page.wait_for_selector("#latch [data-paused]", state="detached")
+    # Pause by hand: no confirmation, and the bench says so.
+    with page.expect_request(re.compile(r".*/api/benches/emulated/pause$")) as pause:
+        page.goto(f"{server.url}/console/#/benches")
+        page.click("[data-bench=emulated] button[data-pause=emulated]")
+    assert pause.value.method == "POST"
+    page.wait_for_selector("#latch [data-paused=emulated]")
+    assert bench_status(http)["paused"] is True
+    http.post(f"/api/runs/{waiting}/abort")
+    make_bench_idle(http)
     assert not page.errors, page.errors
     page.context.close()
 
