@@ -414,9 +414,10 @@ def build_parser(settings: Settings | None = None) -> argparse.ArgumentParser:
                                      "frame and signal the bench uses; lists every problem")
     q.add_argument("--eds", required=True, metavar="FILE", help="the drives' EDS")
     q.add_argument("--dbc", metavar="FILE", help="the sensor node's DBC (default: not checked)")
-    q.add_argument("--mode", choices=("cst", "pt", "csv"), default="cst",
+    q.add_argument("--mode", choices=("cst", "pt", "csv", "pv"), default="cst",
                    help="the drive mode (default cst, what a run uses; pt: profile torque, "
-                        "for a drive without cst)")
+                        "for a drive without cst; csv, pv: the velocity bench, pv profile "
+                        "velocity for a drive without csv)")
     q.set_defaults(handler=cmd_can_check)
 
     return parser

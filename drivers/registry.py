@@ -68,7 +68,7 @@ def _torque_config(config: Mapping[str, Any]) -> CanBenchConfig:
     if parsed.mode not in CanBench.MODES:
         raise ValueError(f"CanBenchConfig.mode: a run's loop commands torque, so must be "
                          f"{' or '.join(map(repr, CanBench.MODES))}, got {parsed.mode!r} "
-                         f"(CanVelocityBench drives CSV outside runs)")
+                         f"(CanVelocityBench drives CSV or PV outside runs)")
     require_files(parsed.eds, parsed.dbc, parsed.mode, parsed.node_ids)
     return parsed
 

@@ -92,7 +92,7 @@ def test_unknown_interface() -> None:
 
 
 @pytest.mark.parametrize(("field", "value", "message"), [
-    ("mode", "CSP", "CanBenchConfig.mode: must be one of 'CST', 'CSV', 'PT', got 'CSP'"),
+    ("mode", "CSP", "CanBenchConfig.mode: must be one of 'CST', 'CSV', 'PT', 'PV', got 'CSP'"),
     ("right_node_id", 1, "CanBenchConfig.right_node_id: must differ from left_node_id"),
     ("left_node_id", 128, "CanBenchConfig.left_node_id: must be <= 127, got 128"),
     ("bitrate", 0, "CanBenchConfig.bitrate: must be >= 1, got 0"),

@@ -162,3 +162,27 @@ def test_the_docs_list_every_object_the_bench_needs() -> None:
         assert f"0x{index:04X}" in docs, f"0x{index:04X}"
     for frame, (_, signals) in SENSOR_FRAMES.items():
         assert f"`{frame}`" in docs and all(f"`{signal}`" in docs for signal in signals)
+
+
+def test_an_eds_offering_only_profile_velocity(tmp_path: Path, run_cli: Callable) -> None:
+    """PV is the velocity bench's fallback: a drive with 0x6502 = PV only passes the PV check,
+    also with a target velocity that cannot be mapped (it then goes by SDO), and fails CSV
+    naming what it offers; PV still needs 0x6072 mappable (the stop ramps it)."""
+    pv_only = with_value(eds_text(), "6502", "DefaultValue", "0x00000004")
+    eds = write(tmp_path, "pv.eds", pv_only)
+    assert check_eds(eds, "PV") == []
+    assert check_eds(write(tmp_path, "pv_sdo.eds",
+                           with_value(pv_only, "60FF", "PDOMapping", "0")), "PV") == []
+    problems = texts(check_eds(eds, "CSV"))
+    assert len(problems) == 1
+    assert "lacks cyclic synchronous velocity (CSV, bit 8); offered: PV" in problems[0]
+    fixed_max = write(tmp_path, "pv_max.eds", with_value(pv_only, "6072", "PDOMapping", "0"))
+    assert texts(check_eds(fixed_max, "PV")) == [
+        f"eds {fixed_max}: 0x6072 max torque: not mappable into RPDO1 (PDOMapping=0) (needed: "
+        f"set from max_torque at bring-up; in RPDO1, the stop ramps it to zero (PV))"]
+    ok = run_cli("can", "check", "--eds", str(eds), "--mode", "pv")
+    assert ok.code == 0 and "ok:" in ok.out and "in PV" in ok.out
+    refused = run_cli("can", "check", "--eds", str(eds), "--mode", "csv")
+    assert refused.code == 1 and "offered: PV" in refused.out
+    no_pv = run_cli("can", "check", "--eds", str(p.DEFAULT_EDS), "--mode", "pv")
+    assert no_pv.code == 1 and "lacks profile velocity (PV, bit 2)" in no_pv.out

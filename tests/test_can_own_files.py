@@ -14,7 +14,7 @@ import pytest
 from core.loop import run_loop
 from core.pair import Pair
 from core.realtime_clock import RealTimeClock
-from drivers.can import CanBenchConfig, CanBenchError
+from drivers.can import CanBenchConfig, CanBenchError, CanVelocityBench
 from drivers.can import protocol as p
 from drivers.can.bench import can_metrics
 from drivers.can.emulated_nodes import emulated_can_bench
@@ -171,3 +171,69 @@ def test_profile_torque_by_sdo_refuses_a_loop_the_drive_cannot_follow(tmp_path: 
     assert "the profile's lower loop runs at 1000 Hz, which the drive cannot follow" in text
     held = float(text.split("so the bench holds ")[1].split(" updates")[0])
     assert held <= 1000 / 8  # 2 x 2 ms answers a cycle, half the period for them: <= 125 Hz
+
+
+def pv_eds(directory: Path, *, mappable: bool = True) -> Path:
+    """Profile velocity only (0x6502 bit 2); a target velocity mappable into a PDO or not."""
+    text = with_value(eds_text(), "6502", "DefaultValue", "0x00000004")
+    if not mappable:
+        text = with_value(text, "60FF", "PDOMapping", "0")
+    return write(directory, "pv.eds" if mappable else "pv_sdo.eds", text)
+
+
+@pytest.mark.parametrize(("mappable", "rate"), [(True, 500.0), (False, 100.0)])
+def test_a_profile_velocity_drive_runs_end_to_end(tmp_path: Path, mappable: bool,
+                                                   rate: float) -> None:
+    """A drive without CSV (0x6502 offers profile velocity only) runs the velocity bench in PV:
+    the target velocity in RPDO1 on SYNC, or by SDO before each SYNC where 0x60FF cannot be
+    mapped; the drives' speed loops reach the commanded speeds, the stop disables them."""
+    config = replace(CONFIG, eds=pv_eds(tmp_path, mappable=mappable), mode="PV",
+                     loop_rate=rate)
+    clock = RealTimeClock(config.period, realtime=False)
+    with emulated_can_bench(EmulatedBench(clock), clock, config,
+                            sync_timeout=None) as (bench, nodes):
+        assert isinstance(bench, CanVelocityBench)
+        assert [d.value(p.MODES_OF_OPERATION) for d in nodes.drives] == [3, 3]
+        left = nodes.drives[0]
+        mapped = [left.value(0x1600, s) for s in range(1, left.value(0x1600, 0) + 1)]
+        assert (0x60FF0020 in mapped) == mappable
+        assert 0x60720010 in mapped  # the max torque rides along: the stop ramps it
+        deadline = clock.now()
+        for _ in range(round(1.5 * rate)):
+            deadline = max(deadline + config.period, clock.now())
+            clock.wait_until(deadline)
+            sample = bench.read()
+            bench.write_velocity(Pair(5.0, 3.0))
+        metrics = can_metrics(bench)
+        bench.stop()
+        states = [nodes.drive_state(s) for s in p.SIDES]
+    assert sample.faults == ()
+    assert sample.sprocket_speed == pytest.approx((5.0, 3.0), abs=0.1)
+    assert bench.stop_report is not None and all(bench.stop_report.disabled)
+    assert states == ["READY TO SWITCH ON"] * 2
+    if mappable:
+        assert "can_set_point_rate" not in metrics
+    else:
+        assert metrics["can_set_point_rate"] >= rate  # measured at bring-up, held by the loop
+
+
+def test_profile_velocity_by_sdo_refuses_a_loop_the_drive_cannot_follow(tmp_path: Path) -> None:
+    config = replace(CONFIG, eds=pv_eds(tmp_path, mappable=False), mode="PV", loop_rate=1000.0)
+    clock = RealTimeClock(config.period, realtime=False)
+    nodes_seen = []
+    with pytest.raises(CanBenchError) as info:
+        with emulated_can_bench(EmulatedBench(clock), clock, config, activate=False,
+                                sdo_delay=0.002) as (bench, nodes):
+            nodes_seen.append(nodes)
+            bench.activate()
+    text = str(info.value)
+    assert text.startswith("drive left (node 1), drive right (node 2): profile velocity with "
+                           "the target velocity by SDO (0x60FF cannot be mapped into RPDO1): a "
+                           "cycle's set-points take ")
+    assert "the profile's lower loop runs at 1000 Hz, which the drive cannot follow" in text
+    assert text.endswith("or use a drive that maps 0x60FF")
+    held = float(text.split("so the bench holds ")[1].split(" updates")[0])
+    assert held <= 1000 / 8  # 2 x 2 ms answers a cycle, half the period for them: <= 125 Hz
+    nodes = nodes_seen[0]
+    assert nodes.sync_count == 0  # refused before any motion: no SYNC, no drive enabled
+    assert [d.state for d in nodes.drives] == ["SWITCH ON DISABLED"] * 2

@@ -19,6 +19,7 @@ from drivers import registry
 from drivers.can import CanBench, CanBenchConfig, CanBenchError, CanVelocityBench
 from drivers.can import protocol as p
 from drivers.can.bench import RoundTrips
+from drivers.can.config import config_from_dict
 from drivers.can.emulated_nodes import EmulatedCanNodes
 from drivers.emulated import EmulatedBench
 from drivers.registry import KINDS, BenchKind, BenchSpec, bench_kind, runs_local_worker
@@ -74,6 +75,8 @@ def test_unknown_kind_is_refused_with_the_kinds() -> None:
     ("can", {"bitrate": -5}, r"CanBenchConfig\.bitrate: must be >= 1"),
     ("can", {"speed_limit": math.inf}, r"CanBenchConfig\.speed_limit: must be a finite number"),
     ("can", {"mode": "CSV"}, r"CanBenchConfig\.mode: a run's loop commands torque"),
+    ("can", {"mode": "PV"}, r"CanBenchConfig\.mode: a run's loop commands torque, so must be "
+                            r"'CST' or 'PT', got 'PV' \(CanVelocityBench drives CSV or PV"),
     ("emulated-can", {"left_node_id": 200}, r"CanBenchConfig\.left_node_id: must be <= 127"),
     ("emulated-can", {"chanel": "x"}, r"unknown field 'chanel'"),
 ])  # fmt: skip
@@ -158,8 +161,11 @@ def test_can_bench_context_closes_and_velocity_bench_is_its_own_class() -> None:
     with pytest.raises(ValueError, match=r"CanBenchConfig\.mode: CanBench runs in CST, got "
                                          r"'CSV' \(use CanVelocityBench\)"):
         CanBench(replace(CAN_CONFIG, mode="CSV"), clock)
+    with pytest.raises(ValueError, match=r"CanBench runs in CST, got 'PV' \(use CanVelocityBench"):
+        CanBench(replace(CAN_CONFIG, mode="PV"), clock)
     with pytest.raises(ValueError, match=r"CanVelocityBench runs in CSV"):
         CanVelocityBench(CAN_CONFIG, clock)
+    assert config_from_dict({"mode": "PV"}).mode == "PV"  # the velocity bench's fallback
     assert not issubclass(CanVelocityBench, CanBench)  # a speed-commanded bench is no Bench
 
 

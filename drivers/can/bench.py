@@ -140,7 +140,7 @@ class CanDrives(BringUp, Watchdog):
 
     def __init__(self, config: CanBenchConfig, clock: Clock) -> None:
         if config.mode not in self.MODES:
-            other = "CanVelocityBench" if config.mode == "CSV" else "CanBench"
+            other = "CanVelocityBench" if config.mode in p.VELOCITY_MODES else "CanBench"
             raise ValueError(f"CanBenchConfig.mode: {type(self).__name__} runs in {self.MODE}, "
                              f"got {config.mode!r} (use {other})")
         self.config = config
@@ -164,7 +164,7 @@ class CanDrives(BringUp, Watchdog):
         self._sync_count = 0  # SYNCs of write() cycles (the watchdog counts in these)
         self.syncs_sent = 0  # every SYNC this bench has sent, the hold's included
         self.first_command_sync: int | None = None  # the SYNC of the first command
-        self.set_point_rate: float | None = None  # Hz, PT by SDO: measured at bring-up
+        self.set_point_rate: float | None = None  # Hz, PT or PV by SDO: measured at bring-up
         self._sync_at_start = 0
         self._speed = [0.0, 0.0]
         self._torque = [0.0, 0.0]
@@ -393,11 +393,10 @@ class CanDrives(BringUp, Watchdog):
         except Exception as exc:  # noqa: BLE001 - any send failure must trip, not crash the loop
             self._latch(("bus", "send"), f"CAN bus: send failed ({type(exc).__name__}: {exc})")
 
-    @staticmethod
-    def _set_rpdo(drive: DriveView, controlword: int, target: int, max_torque: int | None = None
-                  ) -> None:
+    def _set_rpdo(self, drive: DriveView, controlword: int, target: int,
+                  max_torque: int | None = None) -> None:
         values = [controlword] if drive.sdo_target else [controlword, target]
-        if len(drive.vars) == 3:  # CSV: max torque rides along
+        if self.config.mode in p.VELOCITY_MODES:  # max torque rides along
             values.append(drive.max_raw if max_torque is None else max_torque)
         for var, value in zip(drive.vars, values, strict=True):
             var.raw = value
@@ -411,12 +410,14 @@ class CanDrives(BringUp, Watchdog):
                              max_torque=round(limit * fraction))
 
     def _send_target_by_sdo(self, drive: DriveView, target: int) -> None:
-        """PT on a drive that cannot map 0x6071: the set-point by SDO, before the cycle's SYNC."""
+        """PT or PV on a drive that cannot map its target (0x6071, 0x60FF): the set-point by
+        SDO, before the cycle's SYNC."""
+        index, name = p.SET_POINT[self.config.mode]
         try:
-            drive.node.sdo[p.TARGET_TORQUE].raw = target
+            drive.node.sdo[index].raw = target
             drive.sdo_last = target
         except (SdoAbortedError, SdoCommunicationError) as exc:
-            self._latch((drive.side, "sdo"), f"{drive.label}: SDO write 0x6071 target torque "
+            self._latch((drive.side, "sdo"), f"{drive.label}: SDO write 0x{index:04X} {name} "
                         f"failed ({exc})")
 
     def _confirmed_disabled(self, drive: DriveView, since_sync: int) -> bool:
@@ -491,14 +492,15 @@ class CanBench(CanDrives):
 
 
 class CanVelocityBench(CanDrives):
-    """The CAN exchange in CSV: the drives' own speed loops follow ``write_velocity``.
+    """The CAN exchange in CSV (or, on a drive without it, profile velocity PV): the drives'
+    own speed loops follow ``write_velocity``.
 
     Not a core.bench_interface.Bench: it has no ``write`` (the loop commands torque), so it
     cannot stand in for one.
     """
 
     MODE = "CSV"
-    MODES = ("CSV",)
+    MODES = p.VELOCITY_MODES
 
     def write_velocity(self, speed: Pair) -> None:
         """Target sprocket speed per side (rad/s), sent as RPDO1 + SYNC; ignored after stop()."""
@@ -513,9 +515,9 @@ class CanVelocityBench(CanDrives):
 
 
 def open_can_bench(config: CanBenchConfig, clock: Clock) -> CanDrives:
-    """The bench class of ``config.mode`` (CST, PT: CanBench; CSV: CanVelocityBench),
+    """The bench class of ``config.mode`` (CST, PT: CanBench; CSV, PV: CanVelocityBench),
     configured."""
-    cls = CanVelocityBench if config.mode == CanVelocityBench.MODE else CanBench
+    cls = CanVelocityBench if config.mode in CanVelocityBench.MODES else CanBench
     return cls(config, clock)
 
 

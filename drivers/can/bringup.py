@@ -6,8 +6,8 @@
 2. over SDO: device type (CiA 402) and identity (0x1000, 0x1018 vendor and product as in the
    EDS), supported drive modes, rated torque 0x6076, max torque
    0x6072, communication cycle 0x1006 and interpolation period 0x60C2, modes of operation
-   (CST or CSV, read back from 0x6061), the PDO mapping (RPDO1 and TPDO1 synchronous, the other
-   PDOs disabled) and the heartbeat producer time 0x1017;
+   (CST, PT, CSV or PV, read back from 0x6061), the PDO mapping (RPDO1 and TPDO1
+   synchronous, the other PDOs disabled) and the heartbeat producer time 0x1017;
 3. NMT start, then the CiA 402 state machine to OPERATION ENABLED through ``canopen``'s
    BaseNode402 (with SYNC and RPDO1 sent in the background meanwhile; a drive found in FAULT
    is reset when ``reset_faults``);
@@ -43,7 +43,7 @@ from drivers.can.watchdog import NMT_NAMES, NMT_OPERATIONAL, DriveView, FrameVie
 logger = logging.getLogger("drivers.can.bench")
 
 
-SDO_RATE_SAMPLES = 20  # set-point cycles timed at bring-up (PT by SDO)
+SDO_RATE_SAMPLES = 20  # set-point cycles timed at bring-up (PT or PV by SDO)
 SDO_SHARE = 0.5  # of a period the set-point SDOs may take
 
 
@@ -217,10 +217,13 @@ class BringUp:
             self._sdo_write(drive, 0x1800 + n, 1, 0x80000000 | (0x180 + 0x100 * n + node_id),
                             f"write 0x{0x1800 + n:04X}:01 (disable TPDO{n + 1})")
         rpdo, tpdo = drive.node.rpdo[1], drive.node.tpdo[1]
-        mapping = p.RPDO_MAPPING[self.config.mode]
-        target = drive.node.object_dictionary.get(p.TARGET_TORQUE)
-        if self.config.mode == "PT" and target is not None and not target.pdo_mappable:
-            mapping, drive.sdo_target = mapping[:1], True  # the controlword; the target by SDO
+        mode = self.config.mode
+        mapping = p.RPDO_MAPPING[mode]
+        index = p.SET_POINT[mode][0]
+        target = drive.node.object_dictionary.get(index)
+        if mode in p.PROFILE_MODES and target is not None and not target.pdo_mappable:
+            mapping = tuple(entry for entry in mapping if entry[0] != index)  # it goes by SDO
+            drive.sdo_target = True
         drive.vars = self._map(drive, rpdo, "RPDO1", 0x200 + node_id, mapping)
         drive.status_var = self._map(drive, tpdo, "TPDO1", 0x180 + node_id, p.TPDO_MAPPING)[0]
         tpdo.add_callback(self._bind(self._on_tpdo, drive))
@@ -243,30 +246,32 @@ class BringUp:
         return variables
 
     def _check_set_point_rate(self) -> None:
-        """PT by SDO: time the set-point writes of a cycle; refuse a loop they cannot follow
-        (they may take SDO_SHARE of a period, the rest is the cycle's)."""
+        """PT or PV by SDO: time the set-point writes of a cycle; refuse a loop they cannot
+        follow (they may take SDO_SHARE of a period, the rest is the cycle's)."""
         by_sdo = [d for d in self._drives if d.sdo_target]
         if not by_sdo:
             return
+        mode = self.config.mode
+        index, name = p.SET_POINT[mode]
         start = time.perf_counter()
         for _ in range(SDO_RATE_SAMPLES):
             for drive in by_sdo:
-                self._sdo_write(drive, p.TARGET_TORQUE, None, 0,
-                                "write 0x6071 target torque (timing the set-point rate)")
+                self._sdo_write(drive, index, None, 0,
+                                f"write 0x{index:04X} {name} (timing the set-point rate)")
         cycle = (time.perf_counter() - start) / SDO_RATE_SAMPLES
         self.set_point_rate = SDO_SHARE / cycle
-        logger.info("CAN bench: PT set-points by SDO take %.2f ms a cycle: up to %.0f Hz",
-                    1000 * cycle, self.set_point_rate)
+        logger.info("CAN bench: %s set-points by SDO take %.2f ms a cycle: up to %.0f Hz",
+                    mode, 1000 * cycle, self.set_point_rate)
         if self.set_point_rate < self.config.loop_rate:
             labels = ", ".join(d.label for d in by_sdo)
             raise CanBenchError(
-                f"{labels}: profile torque with the target torque by SDO (0x6071 cannot be "
-                f"mapped into RPDO1): a cycle's set-points take {1000 * cycle:.2f} ms, so the "
+                f"{labels}: {p.MODE_NAMES[mode]} with the {name} by SDO (0x{index:04X} cannot "
+                f"be mapped into RPDO1): a cycle's set-points take {1000 * cycle:.2f} ms, so the "
                 f"bench holds {self.set_point_rate:.0f} updates a second ({SDO_SHARE:.0%} of a "
                 f"period for them); the profile's lower loop runs at "
                 f"{self.config.loop_rate:g} Hz, which the drive cannot follow: lower "
                 f"control.lower_rate_hz to {self.set_point_rate:.0f} Hz or less, or use a "
-                f"drive that maps 0x6071")
+                f"drive that maps 0x{index:04X}")
 
     def _check_fault(self, drive: DriveView) -> None:
         statusword = self._sdo_read(drive, p.STATUSWORD, None, "read 0x6041 statusword")

@@ -43,7 +43,7 @@ class CanBenchConfig:
     right_node_id: int = 2
     loop_rate: float = 1000.0  # Hz: one SYNC per write()
     mode: str = "CST"  # "CST" cyclic synchronous torque, "PT" profile torque (a drive without
-    # CST), "CSV" cyclic synchronous velocity
+    # CST), "CSV" cyclic synchronous velocity, "PV" profile velocity (a drive without CSV)
     eds: str | Path = p.DEFAULT_EDS
     dbc: str | Path = p.DEFAULT_DBC
     max_torque: float = 30_000.0  # N·m at the sprocket: commands are clamped, 0x6072 is set

@@ -26,7 +26,8 @@ but sends nothing), ``inject_fault`` (a drive enters FAULT and sends EMCY), ``fr
 out of range or Valid = 0), ``bus_error`` (error frames, or a bus-off error frame). Construction
 options make a drive differ from its EDS (``rated_torque``, ``supported_modes``, ``identity``
 (vendor-ID, product code), ``device_type``) or make PDO configuration fail (``not_mappable``);
-``sdo_delay`` (s) slows the drives' answers to SDO writes of the target torque 0x6071.
+``sdo_delay`` (s) slows the drives' answers to SDO writes of the target torque 0x6071 and
+the target velocity 0x60FF.
 
 Sign conventions: the plant takes load torque (positive brakes forward rotation); a drive's
 torque is positive forward (see the EDS header), so plant command = -drive torque.
@@ -200,8 +201,8 @@ class EmulatedDrive:
         return None
 
     def _on_write(self, index: int, subindex: int, od: object, data: bytes) -> None:
-        if index == p.TARGET_TORQUE and self._sdo_delay:
-            time.sleep(self._sdo_delay)  # a slow SDO server (only PT by SDO writes it so)
+        if index in (p.TARGET_TORQUE, p.TARGET_VELOCITY) and self._sdo_delay:
+            time.sleep(self._sdo_delay)  # a slow SDO server (only PT or PV by SDO write them)
         with self._lock:
             value = od.decode_raw(data)
             if index == p.CONTROLWORD:
@@ -367,7 +368,7 @@ class EmulatedDrive:
         mode = self.value(p.MODES_OF_OPERATION)
         if mode in (p.MODES["CST"], p.MODES["PT"]):  # PT: applied as it comes, on SYNC
             wanted = p.permille_to_torque(self.value(p.TARGET_TORQUE), self.rated_torque)
-        elif mode == p.MODES["CSV"]:
+        elif mode in (p.MODES["CSV"], p.MODES["PV"]):  # PV: followed as it comes, on SYNC
             error = self.value(p.TARGET_VELOCITY) * p.VELOCITY_UNIT - feedback.speed[self.index]
             wanted = self._kp * error + self._ki * self._velocity_integral
             if abs(wanted) < limit:  # anti-windup: integrate only while not saturated
@@ -679,7 +680,8 @@ def emulated_can_bench(
 
     ``config`` defaults to CanBenchConfig on the virtual interface; its channel is replaced by
     a fresh one unless it is given explicitly (a virtual channel is shared by every bus of the
-    process that names it). Its mode picks the class (CST: CanBench, CSV: CanVelocityBench).
+    process that names it). Its mode picks the class (CST, PT: CanBench; CSV, PV:
+    CanVelocityBench).
     The bench is activated (brought up) unless ``activate`` is False, when that is the
     caller's to do. ``node_options`` go to EmulatedCanNodes (node_ids defaults to the
     config's). Both are closed on exit.

@@ -99,7 +99,7 @@ def _pdo_needs() -> list[Need]:
 
 
 def drive_needs(mode: str) -> list[Need]:
-    """Every object of the drive the bench uses in ``mode`` ("CST", "PT" or "CSV")."""
+    """Every object of the drive the bench uses in ``mode`` ("CST", "PT", "CSV" or "PV")."""
     set_point = {
         "CST": Need(p.TARGET_TORQUE, None, "target torque", INTEGER16, "rpdo",
                     "the torque command, in RPDO1 every cycle (CST)"),
@@ -107,11 +107,15 @@ def drive_needs(mode: str) -> list[Need]:
                    "the torque command every cycle (PT): in RPDO1 where mappable, else by SDO"),
         "CSV": Need(p.TARGET_VELOCITY, None, "target velocity", INTEGER32, "rpdo",
                     "the velocity command, in RPDO1 every cycle (CSV)"),
+        "PV": Need(p.TARGET_VELOCITY, None, "target velocity", INTEGER32, "w",
+                   "the velocity command every cycle (PV): in RPDO1 where mappable, else by "
+                   "SDO"),
     }[mode]
     max_torque = Need(p.MAX_TORQUE, None, "max torque", UNSIGNED16,
-                      "rpdo" if mode == "CSV" else "w",
+                      "rpdo" if mode in p.VELOCITY_MODES else "w",
                       "set from max_torque at bring-up" + (
-                          "; in RPDO1, the stop ramps it to zero (CSV)" if mode == "CSV" else ""))
+                          f"; in RPDO1, the stop ramps it to zero ({mode})"
+                          if mode in p.VELOCITY_MODES else ""))
     return [
         Need(p.DEVICE_TYPE, None, "device type", UNSIGNED32, "r",
              "checked at bring-up: a CiA 402 drive, the EDS's device type"),

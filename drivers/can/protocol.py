@@ -15,13 +15,17 @@ DEFAULT_EDS = HERE / "trackbench_drive.eds"
 DEFAULT_DBC = HERE / "trackbench_sensors.dbc"
 
 SIDES = ("left", "right")
-# modes of operation 0x6060. PT (profile torque) is the fallback for a drive without CST: the
-# same target torque in the same synchronous RPDO1, applied as it arrives on each SYNC
-MODES = {"CST": 10, "CSV": 9, "PT": 4}
+# modes of operation 0x6060. PT (profile torque) is the fallback for a drive without CST, PV
+# (profile velocity) for one without CSV: the same target in the same synchronous RPDO1,
+# applied as it arrives on each SYNC (by SDO where the target cannot be mapped)
+MODES = {"CST": 10, "CSV": 9, "PT": 4, "PV": 3}
 MODE_NAMES = {"CST": "cyclic synchronous torque", "CSV": "cyclic synchronous velocity",
-              "PT": "profile torque"}
-MODE_SUPPORT_BIT = {"CST": 1 << 9, "CSV": 1 << 8, "PT": 1 << 3}  # supported drive modes 0x6502
+              "PT": "profile torque", "PV": "profile velocity"}
+# supported drive modes 0x6502
+MODE_SUPPORT_BIT = {"CST": 1 << 9, "CSV": 1 << 8, "PT": 1 << 3, "PV": 1 << 2}
 TORQUE_MODES = ("CST", "PT")  # the modes in which the loop commands torque (CanBench)
+VELOCITY_MODES = ("CSV", "PV")  # the modes CanVelocityBench commands by speed
+PROFILE_MODES = ("PT", "PV")  # the target by SDO where it cannot be mapped into RPDO1
 CIA402_DEVICE_TYPE = 0x0192  # low 16 bits of 0x1000
 
 # Object indices (CiA 301 / CiA 402)
@@ -43,12 +47,19 @@ INTERPOLATION_PERIOD = 0x60C2
 TARGET_VELOCITY = 0x60FF
 SUPPORTED_MODES = 0x6502
 
+# the set-point object of each mode, and its name
+SET_POINT = {"CST": (TARGET_TORQUE, "target torque"), "PT": (TARGET_TORQUE, "target torque"),
+             "CSV": (TARGET_VELOCITY, "target velocity"),
+             "PV": (TARGET_VELOCITY, "target velocity")}
+
 # Cyclic PDOs, transmission type 1 (RPDO applied on, TPDO sent on, every SYNC)
-# In CSV the max torque rides along, so that stop() can ramp the torque to zero in either mode.
+# In CSV and PV the max torque rides along, so that stop() can ramp the torque to zero in any
+# mode.
 RPDO_MAPPING = {
     "CST": ((CONTROLWORD, 16), (TARGET_TORQUE, 16)),
     "CSV": ((CONTROLWORD, 16), (TARGET_VELOCITY, 32), (MAX_TORQUE, 16)),
     "PT": ((CONTROLWORD, 16), (TARGET_TORQUE, 16)),
+    "PV": ((CONTROLWORD, 16), (TARGET_VELOCITY, 32), (MAX_TORQUE, 16)),
 }
 TPDO_MAPPING = ((STATUSWORD, 16), (TORQUE_ACTUAL, 16))
 SYNC_COB_ID = 0x080

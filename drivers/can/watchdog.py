@@ -55,7 +55,7 @@ class DriveView:
         self.booted = False
         self.error_code: int | None = None
         self.vars: list[Any] = []  # RPDO1 variables in mapping order
-        self.sdo_target = False  # PT on a drive that cannot map 0x6071: the target by SDO
+        self.sdo_target = False  # PT/PV on a drive that cannot map its target: the target by SDO
         self.sdo_last: int | None = None  # the target last written by SDO
         self.status_var: Any = None
 
