@@ -284,17 +284,26 @@ def create_run_note(run_id: Id, body: NoteCreate, user: Operator, session: Sessi
 # --- bench control -----------------------------------------------------------------------------
 
 
+def control_bench(session: Session, scheduler: Any, name: str, command: Any,
+                  user: Any) -> BenchOut:
+    """``command(name, user)`` of the scheduler on a stored bench: 404 for a bench no worker
+    has registered, 409 for a command its state refuses; the bench as the scheduler left it."""
+    bench = find_bench(session, name)
+    try:
+        command(name, actor(user))
+    except KeyError:
+        not_found(f"bench {name!r} (no worker has registered it)")
+    except ValueError as exc:
+        conflict(str(exc))
+    return bench_out(scheduler, refreshed(session, bench))
+
+
 @router.post("/benches/{name}/estop", response_model=BenchOut, tags=["benches"],
              summary="Emergency stop: stop the bench now and latch it until reset",
              responses=AUTHED | NOT_FOUND)
 def estop_bench(name: Name, user: Operator, session: SessionDep,
                 scheduler: SchedulerDep) -> BenchOut:
-    bench = find_bench(session, name)
-    try:
-        scheduler.estop(name, actor(user))
-    except KeyError:
-        not_found(f"bench {name!r} (no worker has registered it)")
-    return bench_out(scheduler, bench)
+    return control_bench(session, scheduler, name, scheduler.estop, user)
 
 
 @router.post("/benches/{name}/reset", response_model=BenchOut, tags=["benches"],
@@ -302,14 +311,7 @@ def estop_bench(name: Name, user: Operator, session: SessionDep,
              responses=AUTHED | NOT_FOUND | CONFLICT)
 def reset_bench(name: Name, user: Operator, session: SessionDep,
                 scheduler: SchedulerDep) -> BenchOut:
-    bench = find_bench(session, name)
-    try:
-        scheduler.reset(name, actor(user))
-    except KeyError:
-        not_found(f"bench {name!r} (no worker has registered it)")
-    except ValueError as exc:
-        conflict(str(exc))
-    return bench_out(scheduler, bench)
+    return control_bench(session, scheduler, name, scheduler.reset, user)
 
 
 @router.post("/benches/{name}/pause", response_model=BenchOut, tags=["benches"],
@@ -318,12 +320,7 @@ def reset_bench(name: Name, user: Operator, session: SessionDep,
 def pause_bench(name: Name, user: Operator, session: SessionDep,
                 scheduler: SchedulerDep) -> BenchOut:
     """The queue starts no run until resumed; a running run goes on (e-stop or abort it)."""
-    bench = find_bench(session, name)
-    try:
-        scheduler.pause(name, actor(user))
-    except KeyError:
-        not_found(f"bench {name!r} (no worker has registered it)")
-    return bench_out(scheduler, refreshed(session, bench))
+    return control_bench(session, scheduler, name, scheduler.pause, user)
 
 
 @router.post("/benches/{name}/resume", response_model=BenchOut, tags=["benches"],
@@ -335,14 +332,7 @@ def resume_bench(name: Name, user: Operator, session: SessionDep,
     """After a reset the queue stays paused (a reset never starts motion): this starts it
     again, and ``status.next_run`` of the bench (before the call) names the run that starts.
     409 while the bench is e-stopped (reset it first)."""
-    bench = find_bench(session, name)
-    try:
-        scheduler.resume(name, actor(user))
-    except KeyError:
-        not_found(f"bench {name!r} (no worker has registered it)")
-    except ValueError as exc:
-        conflict(str(exc))
-    return bench_out(scheduler, refreshed(session, bench))
+    return control_bench(session, scheduler, name, scheduler.resume, user)
 
 
 @router.get("/benches/{name}/events", response_model=list[EventOut], tags=["benches"],
