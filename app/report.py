@@ -2,7 +2,8 @@
 
 A run report, in this order: the verdict (the word, in a box: readable in black and white), the
 measurement table with limits and outcomes, Table 1, the plots (speeds, torques, sync error,
-road load and J_equ), the events, the run record, operator notes and a sign-off block.
+road load, J_equ and, when the run had a chamber, its temperature
+and humidity), the events, the run record, operator notes and a sign-off block.
 
 HTML is one self-contained page (plots inline as base64 PNG, no outside requests); the PDF is
 made by reportlab (no browser). Plots use line styles as well as colours, so they survive a
@@ -39,6 +40,13 @@ PLOTS = (
     ("Road load", "N·m", (("road_load_l", "left T_l"), ("road_load_r", "right T_l"))),
     ("Equivalent inertia J_equ", "kg·m²", (("inertia_l", "left"), ("inertia_r", "right"))),
 )
+# only when the run had a chamber (its channels are NaN without one)
+CHAMBER_PLOT = ("Chamber temperature and humidity", "°C, % RH",
+                (("chamber_temperature_setpoint", "temperature set-point"),
+                 ("chamber_temperature", "air temperature (°C)"),
+                 ("chamber_humidity_setpoint", "humidity set-point"),
+                 ("chamber_humidity", "relative humidity (%)")))
+CHAMBER_CHANNELS = ("chamber_temperature", "chamber_humidity")
 
 
 @dataclass
@@ -110,7 +118,42 @@ def plot_png(trace: dict[str, np.ndarray], title: str, ylabel: str,
 def plots(trace: dict[str, np.ndarray] | None) -> list[tuple[str, bytes]]:
     if trace is None or not trace["time"].size:
         return []
-    return [(title, plot_png(trace, title, ylabel, curves)) for title, ylabel, curves in PLOTS]
+    chosen = PLOTS + ((CHAMBER_PLOT,) if has_chamber(trace) else ())
+    return [(title, plot_png(trace, title, ylabel, curves)) for title, ylabel, curves in chosen]
+
+
+def has_chamber(trace: dict[str, np.ndarray] | None) -> bool:
+    """Whether the trace holds chamber readings (all NaN: the bench had no chamber)."""
+    return trace is not None and any(
+        channel in trace and bool(np.isfinite(trace[channel]).any())
+        for channel in CHAMBER_CHANNELS)
+
+
+def _span(values: np.ndarray, unit: str) -> str:
+    finite = values[np.isfinite(values)]
+    if not finite.size:
+        return "-"
+    low, high = float(finite.min()), float(finite.max())
+    return f"{low:.1f} {unit}" if round(low, 1) == round(high, 1) else \
+        f"{low:.1f} to {high:.1f} {unit}"
+
+
+def chamber_line(trace: dict[str, np.ndarray] | None, record: dict[str, Any] | None) -> str:
+    """One sentence on the run's chamber: the ranges of temperature, humidity and set-points,
+    and which chamber (empty: the run had none)."""
+    if not has_chamber(trace):
+        return ""
+    assert trace is not None
+    parts = [f"air {_span(trace['chamber_temperature'], '°C')} (set-point "
+             f"{_span(trace['chamber_temperature_setpoint'], '°C')})",
+             f"humidity {_span(trace['chamber_humidity'], '% RH')} (set-point "
+             f"{_span(trace['chamber_humidity_setpoint'], '% RH')})"]
+    chamber = (record or {}).get("chamber") or {}
+    if chamber:
+        where = "emulated" if chamber.get("emulated") else \
+            f"{chamber.get('host')}:{chamber.get('port')} unit {chamber.get('unit')}"
+        parts.append(f"{where}, map {chamber.get('map')}")
+    return "Chamber: " + "; ".join(parts) + "."
 
 
 def record_rows(record: dict[str, Any] | None) -> list[list[str]]:
@@ -185,6 +228,9 @@ def run_html(report: RunReport) -> str:
     parts.append(_table(["time", "kind", "message"],
                         [[str(e["time"]), e["kind"], e["message"]] for e in report.events]))
     parts.append("<h2>Run record</h2>")
+    line = chamber_line(report.trace, report.record)
+    if line:
+        parts.append(f"<p>{html.escape(line)}</p>")
     parts.append(_table(["field", "value"], record_rows(report.record)))
     parts.append("<h2>Operator notes</h2>")
     parts.append(_table(["who", "when", "note"],
@@ -271,6 +317,9 @@ def run_pdf(report: RunReport) -> bytes:
                              *[[str(e["time"]), e["kind"], e["message"][:90]]
                                for e in report.events]]))
     story.append(Paragraph("Run record", h2))
+    line = chamber_line(report.trace, report.record)
+    if line:
+        story.append(Paragraph(_pdf_text(html.escape(line)), styles["Normal"]))
     story.append(_pdf_table([["field", "value"],
                              *[[k, v[:80]] for k, v in record_rows(report.record)]]))
     story.append(Paragraph("Operator notes", h2))

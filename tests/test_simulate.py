@@ -197,6 +197,15 @@ def test_simulate_cold_start_soaks_the_emulated_chamber_in_virtual_time(tmp_path
     assert np.all(np.abs(trace["chamber_temperature"] + 30.0) <= 2.0)
     assert np.all(trace["chamber_temperature_setpoint"] == -30.0)
     assert json.loads((tmp_path / "record.json").read_text())["chamber"]["emulated"] is True
+    from pypdf import PdfReader
+
+    page = (tmp_path / "report.html").read_text()
+    assert 'alt="Chamber temperature and humidity"' in page
+    assert page.count("data:image/png;base64,") == 6  # the five plots and the chamber's
+    assert re.search(r"Chamber: air -(29|30)\.\d( to -\d+\.\d)? °C \(set-point -30\.0 °C\)", page)
+    text = re.sub(r"\s+", " ", " ".join(
+        p.extract_text() for p in PdfReader(tmp_path / "report.pdf").pages))
+    assert "Chamber: air -" in text and "set-point -30.0" in text and "emulated, map" in text
 
 
 def test_simulate_writes_a_test_report_whose_pdf_reads_back(short_file, tmp_path, capsys) -> None:
@@ -212,6 +221,7 @@ def test_simulate_writes_a_test_report_whose_pdf_reads_back(short_file, tmp_path
     assert "Sign-off" in text and "spec_sha256" in text
     page = (tmp_path / "report.html").read_text()
     assert "Verdict: FAIL" in page and page.count("data:image/png;base64,") == 5
+    assert "Chamber" not in page and "Chamber:" not in text  # no chamber: NaN channels, no plot
     assert not re.search(r"(src|href)=\"(https?:)?//", page)  # self-contained
     record = json.loads((tmp_path / "record.json").read_text())
     assert record["clock"] == "virtual" and record["profile"]["name"] == "short-pulse"
