@@ -1,4 +1,5 @@
-"""The run report's chamber plot and line (app.report): only when the trace has chamber data."""
+"""The chamber in the run report (app.report: only when the trace has chamber data) and in the
+bench status (the last reading of a run's frames)."""
 
 from __future__ import annotations
 
@@ -66,3 +67,22 @@ def test_the_pdf_mentions_the_chamber_only_when_there_was_one() -> None:
 
     assert "Chamber: air -30.0 to -10.0 °C" in text(True)
     assert "Chamber" not in text(False)
+
+
+def test_the_bench_status_chamber_is_the_last_reading_of_a_runs_frames() -> None:
+    from app.scheduler.recorder import chamber_reading, event_alarms
+    from core.loop import TRACE_COLUMNS
+
+    rows = np.full((3, len(TRACE_COLUMNS)), np.nan)
+    rows[:, 0] = [1.0, 2.0, 3.0]
+    assert chamber_reading(7, rows, []) is None  # no chamber: NaN channels
+    rows[:, -5:] = [[-29.0, 40.0, -30.0, np.nan, 1.0]] * 2 + [[-29.5, 41.0, -30.0, np.nan, 2.0]]
+    assert chamber_reading(7, rows, ["door_open"]) == {
+        "run_id": 7, "time": 3.0, "temperature_c": -29.5, "humidity_pct": 41.0,
+        "state": "alarm", "alarms": ["door_open"],
+        "setpoints": {"temperature_c": -30.0, "humidity_pct": None}}
+    assert event_alarms("abort: chamber alarm: door_open, over_temperature (state alarm)") == {
+        "alarms": ["door_open", "over_temperature"], "state": "alarm"}
+    assert event_alarms("fault: chamber alarm: no alarm bit set (state fault)") == {
+        "alarms": [], "state": "fault"}
+    assert event_alarms("abort: operator") is None

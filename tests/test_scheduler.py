@@ -219,6 +219,11 @@ def test_a_run_waits_conditioning_then_runs_with_the_chamber_recorded(
     trace = read_full_trace(engine, done)
     assert np.all(np.abs(trace.channels["chamber_temperature"] + 10.0) <= 1.0)
     assert run.metrics["status"] == "completed"
+    chamber = ready.bench_status(BENCH)["chamber"]  # the run's last reading, kept after it
+    assert chamber["run_id"] == done and chamber["state"] == "running"
+    assert abs(chamber["temperature_c"] + 10.0) <= 1.0 and chamber["alarms"] == []
+    assert chamber["setpoints"]["temperature_c"] == -10.0
+    assert chamber["temperature_c"] == trace.channels["chamber_temperature"][-1]
 
     ready.queue(timed_out)
     assert ready.wait_for(timed_out, TIMEOUT) is RunState.FAILED

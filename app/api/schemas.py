@@ -184,6 +184,24 @@ class NextRunOut(BaseModel):
     profile: str
 
 
+class ChamberSetpointsOut(BaseModel):
+    temperature_c: float | None = None
+    humidity_pct: float | None = None
+
+
+class ChamberReadingOut(BaseModel):
+    """The last chamber reading in a run's frames (kept after the run ends)."""
+
+    run_id: int = Field(description="the run whose frames carried it")
+    time: float = Field(description="its run time, s")
+    temperature_c: float
+    humidity_pct: float | None = None
+    state: str | None = Field(None, description="stopped, running, alarm or fault")
+    alarms: list[str] = Field(default_factory=list,
+                              description="the alarms a chamber interlock of that run named")
+    setpoints: ChamberSetpointsOut = Field(default_factory=ChamberSetpointsOut)
+
+
 class BenchStatusOut(BaseModel):
     state: Literal["idle", "running", "estopped", "offline"]
     run_id: int | None = None
@@ -196,6 +214,8 @@ class BenchStatusOut(BaseModel):
                                                           "(held runs aside), or null")
     worker: shaped(WorkerInfo) | None = Field(  # type: ignore[valid-type]
         None, description="what its worker reported (pid, host)")
+    chamber: ChamberReadingOut | None = Field(
+        None, description="the last chamber reading of a run on this bench, or null")
 
 
 BENCH_CONFIG = "the CAN kinds' bus and bench settings (docs/can.md); {} for emulated"

@@ -10,7 +10,9 @@ at once (``publish_frames``, ``publish_event``). A run's state changes only thro
 from __future__ import annotations
 
 import logging
+import math
 import time
+from typing import Any
 
 import numpy as np
 from sqlalchemy import Engine, select
@@ -31,7 +33,7 @@ from app.storage import (
     trace_info,
     transition,
 )
-from core.loop import TRACE_COLUMNS
+from core.loop import CHAMBER_STATE_CODES, ENVIRONMENT_CHANNELS, TRACE_COLUMNS
 from core.metrics import json_safe, run_metrics
 from core.profiles import TestProfile
 
@@ -61,6 +63,36 @@ def publish_frames(hub: LiveHub, run_id: int, table: np.ndarray, t0: float | Non
         "channels": {name: table[:, i + 1] for i, name in enumerate(TRACE_CHANNELS)},
         "t0": t0,
     })  # fmt: skip
+
+
+def chamber_reading(run_id: int, table: np.ndarray, alarms: list[str]
+                    ) -> dict[str, Any] | None:
+    """The last chamber reading in a run's frames, for the bench status (None: the frames
+    carry none, the run has no chamber). ``alarms``: those the run's events named."""
+    time_s, (temperature, humidity, temperature_set, humidity_set, code) = (
+        float(table[-1, 0]), (float(v) for v in table[-1, -len(ENVIRONMENT_CHANNELS):]))
+    if not math.isfinite(temperature):
+        return None
+    state = next((name for name, value in CHAMBER_STATE_CODES.items() if value == code), None)
+    return {"run_id": run_id, "time": time_s, "temperature_c": temperature,
+            "humidity_pct": _finite(humidity), "state": state, "alarms": alarms,
+            "setpoints": {"temperature_c": _finite(temperature_set),
+                          "humidity_pct": _finite(humidity_set)}}
+
+
+def event_alarms(message: str) -> dict[str, Any] | None:
+    """``{"alarms", "state"}`` an event names ("abort: chamber alarm: door_open, over_temperature
+    (state alarm)", app/chamber_run.py), None if it names no chamber alarm."""
+    _, found, rest = message.partition("chamber alarm: ")
+    if not found:
+        return None
+    names, _, state = rest.rpartition(" (state ")
+    return {"alarms": [] if names == "no alarm bit set" else names.split(", "),
+            "state": state.rstrip(")") or None}
+
+
+def _finite(value: float) -> float | None:
+    return value if math.isfinite(value) else None
 
 
 def publish_event(hub: LiveHub, run_id: int, run_time: float, loop_kind: str,

@@ -51,6 +51,8 @@ from app.scheduler.link import WorkerLink, WorkerListener
 from app.scheduler.recorder import (
     FLUSH_PERIOD,
     Recorder,
+    chamber_reading,
+    event_alarms,
     frames_table,
     publish_event,
     publish_frames,
@@ -444,6 +446,7 @@ class Scheduler:
                 "paused": slot.paused,
                 "next_run": self._next_run(slot),
                 "worker": dict(link.info) if link is not None else None,
+                "chamber": slot.chamber,
             }
 
     def _next_run(self, slot: BenchSlot) -> dict[str, Any] | None:
@@ -612,10 +615,16 @@ class Scheduler:
         if isinstance(message, Frames):
             table = frames_table(message.rows)
             publish_frames(self.hub, message.run_id, table, link.t0.get(message.run_id))
+            alarms = slot.chamber["alarms"] if slot.chamber and slot.chamber["run_id"] == \
+                message.run_id else []
+            slot.chamber = chamber_reading(message.run_id, table, alarms) or slot.chamber
             slot.inbox.put(FromWorker(link, message, table))
         elif isinstance(message, RunEvent):
             publish_event(self.hub, message.run_id, message.time, message.kind,
                           message.message)
+            alarm = event_alarms(message.message)
+            if alarm is not None and slot.chamber is not None:
+                slot.chamber = {**slot.chamber, **alarm}
             slot.inbox.put(FromWorker(link, message))
         elif isinstance(message, CanLog | Done):
             slot.inbox.put(FromWorker(link, message))

@@ -134,6 +134,9 @@ class BenchSlot:
         self.spawn_after = 0.0  # monotonic time before which no respawn
         self.failures = 0  # spawns in a row that died before saying hello
         self.thread: threading.Thread | None = None
+        # the last chamber reading in a run's frames (recorder.chamber_reading), kept after
+        # the run; None until a run on this bench had a chamber
+        self.chamber: dict | None = None
 
     @classmethod
     def from_row(cls, row: Any) -> BenchSlot:
