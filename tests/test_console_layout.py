@@ -372,3 +372,23 @@ def test_a_queued_run_shows_nothing_green(browser: Any, server: Server,
     page.wait_for_selector("#run-state .badge[data-state=aborted]")
     assert not page.errors, page.errors
     page.context.close()
+
+
+def test_the_bench_card_shows_the_last_chamber_reading_of_a_run(
+        browser: Any, server: Server, http: httpx.Client) -> None:
+    make_bench_idle(http)
+    spec = short_spec("cold card", 1.0, 2.0)
+    spec["environment"] = {"conditioning": {"temperature_c": -10.0, "hold_time": 300.0}}
+    profile = http.post("/api/profiles", json={"spec": spec}).json()
+    run = http.post("/api/runs", json={"profile_id": profile["id"], "realtime": False}).json()
+    assert wait_run(http, run["id"], ("completed",))["state"] == "completed"
+    reading = bench_status(http)["chamber"]
+    assert reading["run_id"] == run["id"] and abs(reading["temperature_c"] + 10.0) <= 1.0
+    page = new_page(browser, "phone")
+    sign_in(page, server)
+    card = page.wait_for_selector("[data-bench=emulated] [data-chamber=emulated]")
+    text = card.inner_text()
+    assert f"{reading['temperature_c']:.1f} °C" in text and "set-point -10.0 °C" in text
+    assert f"run {run['id']}" in text and "no alarm" in text
+    assert not layout_problems(page) and not page.errors, page.errors
+    page.context.close()

@@ -73,6 +73,7 @@ async function benchCard(bench) {
     status.estop_reason ? h("p", {class: "error"}, status.estop_reason) : null,
     currentRun(current),
     health(status, last.items[0], faults),
+    chamberPanel(bench),
     queueList(queue.items));
 }
 
@@ -115,6 +116,32 @@ function health(status, lastRun, faults) {
     indicator("Drives", lastFault ? "fault" : "no fault",
               lastFault ? "bad" : "ok",
               lastFault ? `${when(lastFault.time)}: ${lastFault.message}` : "no fault on record"));
+}
+
+/** The bench's chamber: the last reading in a run's frames (an idle chamber is not polled). */
+function chamberPanel(bench) {
+  const config = bench.config?.chamber;
+  const reading = bench.status.chamber;
+  if (!config && !reading) return null;
+  const where = config ? `${config.host}${config.port ? `:${config.port}` : ""}` : "emulated";
+  if (!reading) {
+    return h("div", {class: "chamber", "data-chamber": bench.name},
+      h("h3", {}, `Chamber (${where})`),
+      h("p", {class: "muted"}, "No reading yet: the chamber is read during a run."));
+  }
+  const alarmed = ["alarm", "fault"].includes(reading.state) || reading.alarms.length > 0;
+  const set = reading.setpoints || {};
+  return h("div", {class: "chamber", "data-chamber": bench.name},
+    h("h3", {}, `Chamber (${where})`),
+    h("div", {class: "status-strip"},
+      indicator("Chamber temperature", `${num(reading.temperature_c, 1)} °C`, "ok",
+                `set-point ${num(set.temperature_c, 1)} °C`),
+      indicator("Chamber humidity", `${num(reading.humidity_pct, 1)} %`, "ok",
+                `set-point ${num(set.humidity_pct, 1)} %`),
+      indicator("Chamber state", reading.state ?? "unknown", alarmed ? "bad" : "ok",
+                reading.alarms.length ? `alarms: ${reading.alarms.join(", ")}` : "no alarm")),
+    h("p", {class: "muted small"},
+      `Last reading: run ${reading.run_id} at ${num(reading.time, 1)} s.`));
 }
 
 function queueList(runs) {
