@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from app.report import RunReport, chamber_line, has_chamber, plots, run_html, run_pdf
+from core.loop import TRACE_COLUMNS
 
 pytestmark = pytest.mark.unit
 
@@ -16,7 +17,7 @@ pytestmark = pytest.mark.unit
 def trace(with_chamber: bool) -> dict[str, np.ndarray]:
     t = np.linspace(0.0, 10.0, 101)
     nan = np.full_like(t, np.nan)
-    channels = {"time": t, "speed_l": np.ones_like(t), "speed_r": np.ones_like(t)}
+    channels = {name: np.ones_like(t) for name in TRACE_COLUMNS} | {"time": t}
     if with_chamber:  # a ramp from -10 °C to -30 °C towards its set-point, humidity held at 40 %
         channels |= {"chamber_temperature": -10.0 - 2.0 * t,
                      "chamber_temperature_setpoint": np.full_like(t, -30.0),
@@ -71,7 +72,6 @@ def test_the_pdf_mentions_the_chamber_only_when_there_was_one() -> None:
 
 def test_the_bench_status_chamber_is_the_last_reading_of_a_runs_frames() -> None:
     from app.scheduler.recorder import chamber_reading, event_alarms
-    from core.loop import TRACE_COLUMNS
 
     rows = np.full((3, len(TRACE_COLUMNS)), np.nan)
     rows[:, 0] = [1.0, 2.0, 3.0]
