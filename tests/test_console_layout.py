@@ -293,16 +293,18 @@ def test_an_estop_shows_a_red_banner_until_reset_then_resume_names_the_next_run(
 
     page.route(re.compile(r".*/api/benches/emulated/(pause|resume)$"),
                lambda route: route.fulfill(status=200, content_type="application/json", body="{}"))
-    bench_list = re.compile(r".*/api/benches$")
-    page.route(bench_list, lambda route: with_pause(route, False, None))
+    # one route throughout, its answer changed in place: with an unroute and a new route, the
+    # bench list fetched right after the pause could reach the real server in between (paused
+    # by the reset, nothing queued)
+    shown: dict[str, Any] = {"paused": False, "next_run": None}
+    page.route(re.compile(r".*/api/benches$"), lambda route: with_pause(route, **shown))
     page.wait_for_selector("[data-bench=emulated] button[data-pause=emulated]")
     with page.expect_request(re.compile(r".*/api/benches/emulated/pause$")) as pause:
         page.click("[data-bench=emulated] button[data-pause=emulated]")  # no confirmation
     assert pause.value.method == "POST"
-    page.unroute(bench_list)
-    page.route(bench_list, lambda route: with_pause(
-        route, True, {"id": 41, "profile": "load-steering-test"}))
-    page.wait_for_selector("#latch [data-paused=emulated]")
+    shown.update(paused=True, next_run={"id": 41, "profile": "load-steering-test"})
+    # the notice of the real, reset bench (nothing queued) may still show until the latch polls
+    page.wait_for_selector("#latch [data-paused=emulated]:has-text('run 41')")
     assert "run 41" in page.inner_text("#latch [data-paused=emulated]")
     page.click("#latch [data-resume=emulated]")
     assert "run 41 (load-steering-test)" in page.inner_text("#confirm-text").lower()
