@@ -34,9 +34,11 @@ $(STAMP): pyproject.toml
 	touch $@
 
 # The main job: the server with one emulated bench on SQLite (var/trackbench.db) at
-# http://127.0.0.1:8000; the first start prints a one-time admin password.
+# http://127.0.0.1:8000, and its emulated chamber PLC (Modbus TCP on 127.0.0.1:5020, a process
+# of its own; TRACKBENCH_CHAMBER= or HOST:PORT overrides it); the first start prints a one-time
+# admin password.
 run: install
-	$(VENV)/bin/trackbench serve
+	TRACKBENCH_CHAMBER=$${TRACKBENCH_CHAMBER-emulate} $(VENV)/bin/trackbench serve
 
 # Lint, then the whole test suite. pytest exits 5 when it collects no tests; a suite with no
 # tests is broken, so that is turned into a failure with a clear message (make itself would only
