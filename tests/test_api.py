@@ -823,7 +823,8 @@ def test_run_report_html_and_pdf_with_notes_and_refusals(api: Api) -> None:
     page = api.call("GET", f"/api/runs/{run_id}/report", "viewer", params={"format": "html"})
     assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
     assert "Verdict: PASS" in page.text and "chamber at 23 °C" in page.text
-    assert page.text.count("data:image/png;base64,") == 5 and "http://" not in page.text
+    # 6 plots: the synthetic trace fills every channel, the chamber's too (a chamber plot)
+    assert page.text.count("data:image/png;base64,") == 6 and "http://" not in page.text
     pdf = api.call("GET", f"/api/runs/{run_id}/report", "viewer", params={"format": "pdf"})
     assert pdf.headers["content-type"] == "application/pdf"
     text = " ".join(p.extract_text() for p in PdfReader(io.BytesIO(pdf.content)).pages)

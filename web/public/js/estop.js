@@ -18,6 +18,7 @@ let knownBenches = [];
 let statusEl = null;
 let lastPointer = 0;
 let lastTargets = []; // the benches the last e-stop was for
+let seenLatched = false; // a bench list has shown the last e-stop's benches latched
 
 /** The bench the e-stop stops while this page is shown (null: every bench). */
 export function setEstopBench(name) {
@@ -56,7 +57,10 @@ export function benchesKnown(benches) {
   const targets = benches.filter((b) => lastTargets.includes(b.name));
   if (!targets.length) return;
   const latched = targets.filter((b) => b.status?.state === "estopped");
-  if (kind === "confirmed" && !latched.length) clearReport();
+  // A list fetched before the stop landed shows the bench unlatched: the confirmation goes only
+  // once a list has shown it latched and a later one shows it released.
+  if (kind === "confirmed" && latched.length) seenLatched = true;
+  if (kind === "confirmed" && !latched.length && seenLatched) clearReport();
   if (kind !== "unconfirmed") return;
   const stopped = (b) => b.status?.state === "estopped" && b.status.run_id === null;
   if (targets.every(stopped)) {
@@ -78,6 +82,7 @@ function clearReport() {
 
 function report(kind, text) {
   if (!statusEl) return;
+  seenLatched = false;
   statusEl.className = `estop-status ${kind}`;
   statusEl.dataset.result = kind;
   statusEl.textContent = `${new Date().toLocaleTimeString()} ${text}`;
