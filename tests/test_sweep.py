@@ -185,7 +185,10 @@ def test_ctrl_c_stops_cleanly_and_keeps_the_finished_points(tmp_path: Path) -> N
             os.killpg(child.pid, signal.SIGKILL)
     text = "".join(err)
     assert "interrupted: the points that finished are written" in text
-    assert "Traceback" not in text
+    # distributed's workers may log a heartbeat to a scheduler that has just closed (its own
+    # shutdown race); what must not appear is a traceback through trackbench or the Ctrl-C
+    assert "KeyboardInterrupt" not in text
+    assert not re.search(r'File ".*/(app|core|drivers)/', text), text
     rows = pq.read_table(tmp_path / "out" / "results.parquet").to_pylist()
     assert 1 <= len(rows) < 40 and all(row["error"] is None for row in rows)
     assert [row["segments.0.speed"] for row in rows] == [speeds[row["point"]] for row in rows]
