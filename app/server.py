@@ -28,6 +28,7 @@ from sqlalchemy import Engine, func, select
 
 from app import __version__
 from app.api import API_PREFIX, build_router
+from app.api.answer_cache import AnswerCache
 from app.api.errors import install_error_handlers, not_found
 from app.api.security import (
     DEFAULT_MAX_BODY_BYTES,
@@ -136,6 +137,7 @@ def create_app(
     )
     app.state.database_url = url
     app.state.login_throttle = LoginThrottle()
+    app.state.trace_answers = AnswerCache()
     app.add_middleware(RequestGuard, max_body_bytes=body_limit, csp=console_csp())
     app.include_router(build_router())
     install_error_handlers(app)

@@ -20,6 +20,9 @@ during the run), the CPU time per request of the server and of the clients (this
 threads parsing JSON under one interpreter lock) and the two runs' loop lateness and stored
 samples (the clients must not change them: same sample count, lateness p99 within the machine's
 noise). On a loaded machine latency is mostly waiting for a CPU: compare the CPU per request.
+The clients parse answers with orjson: they share this machine's two cores with the server, and
+``json`` spent ~8 ms per request of them (the trace answers are ~600 kB), which only measured
+the load generator.
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ from typing import Any
 
 import httpx
 import numpy as np
+import orjson
 from sqlalchemy import func, select
 
 from app.storage import (
@@ -89,7 +93,7 @@ def client(base: str, headers: dict[str, str], run_id: int, stop: threading.Even
             begin = time.perf_counter()
             answer = http.get(path, params=params)
             answer.raise_for_status()
-            answer.json()
+            orjson.loads(answer.content)  # the load generator's parse: see the docstring
             out[kind].append((time.perf_counter() - begin) * 1e3)
             i += 1
 

@@ -38,9 +38,11 @@ from app.storage import (
     create_user,
     make_engine,
     make_sessionmaker,
+    prune_trace,
     read_full_trace,
     session_scope,
     transition,
+    utcnow,
 )
 from core.loop import CHANNEL_UNITS
 from core.profiles import preset, preset_names
@@ -681,6 +683,38 @@ def test_trace_query(api: Api) -> None:
                                np.sin(np.array(raw["time"]) * (index + 1)), atol=1e-6)
     everything = api.ok("GET", f"/api/runs/{run_id}/trace", params={"points": 100})
     assert set(everything["channels"]) == set(TRACE_CHANNELS)
+
+
+def test_trace_answers_stay_current(api: Api) -> None:
+    """Answers of a complete trace are kept (app.api.answer_cache); a growing trace is read
+    afresh each time, and a kept answer never outlives the archiving of its run."""
+    body = {"preset": "straight", "hold": True}
+    run_id = api.ok("POST", "/api/runs", "operator", json=body)["id"]
+    sessions = make_sessionmaker(api.engine)
+    with session_scope(sessions) as session:
+        transition(session.get(Run, run_id), "running")
+    t = np.arange(2000) / 1000.0
+    path, query = f"/api/runs/{run_id}/trace", {"channels": "speed_l", "points": 100}
+    with TraceWriter(api.engine, run_id, TRACE_CHANNELS) as writer:
+        writer.append(t[:1000], {name: np.full(1000, 1.0) for name in TRACE_CHANNELS})
+        writer.flush()
+        first = api.ok("GET", path, params=query)
+        writer.append(t[1000:], {name: np.full(1000, 2.0) for name in TRACE_CHANNELS})
+        writer.flush()
+        second = api.ok("GET", path, params=query)
+    assert first["n_samples"] == 1000 and max(first["channels"]["speed_l"]) == 1.0
+    assert second["n_samples"] == 2000 and max(second["channels"]["speed_l"]) == 2.0
+    with session_scope(sessions) as session:
+        transition(session.get(Run, run_id), "completed")
+    kept = api.call("GET", path, "viewer", params=query)
+    again = api.call("GET", path, "viewer", params=query)
+    assert kept.status_code == again.status_code == 200 and kept.content == again.content
+    assert json.loads(kept.content)["n_samples"] == 2000
+    with session_scope(sessions) as session:  # what `trackbench runs archive` does
+        prune_trace(session, run_id)
+        run = session.get(Run, run_id)
+        run.archive_path, run.archived_at = "/archive/here", utcnow()
+    api.refused("GET", path, 410, "is archived", params=query)
 
 
 def test_trace_refusals(api: Api) -> None:

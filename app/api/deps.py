@@ -6,7 +6,7 @@ is closed (uncommitted work rolled back) when the request ends, so an error stor
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import AsyncIterator, Callable
 from typing import Annotated, Any
 
 from fastapi import Depends, Request
@@ -23,7 +23,10 @@ ROLE_RANK = {Role.VIEWER: 0, Role.OPERATOR: 1, Role.ADMIN: 2}
 oauth2_scheme = OAuth2PasswordBearer(tokenUrl=TOKEN_URL, auto_error=False)
 
 
-def get_session(request: Request) -> Iterator[Session]:
+async def get_session(request: Request) -> AsyncIterator[Session]:
+    # async: opening a Session touches no database (it connects at its first query, in the
+    # route's worker thread) and closing one returns its connection to the pool, so both run
+    # on the event loop; a sync generator here cost two thread hops per request (issue 18)
     with request.app.state.sessions() as session:
         yield session
 

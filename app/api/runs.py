@@ -7,7 +7,7 @@ from typing import Any
 
 from fastapi import APIRouter, Query, status
 from sqlalchemy import func, select
-from sqlalchemy.orm import Session, joinedload, selectinload
+from sqlalchemy.orm import Session, joinedload
 
 from app import run_record
 from app.api.deps import Operator, SchedulerDep, SessionDep, Viewer
@@ -58,14 +58,14 @@ def find_run(session: Session, run_id: int, *options: Any) -> Run:
     return run
 
 
-# what run_out reads of a run, loaded with the runs of a page in a few queries (instead of
-# five lazy loads per run, issue 18: 35 ms for a page of 50 runs); of the profile version only
-# what RunOut shows, once per version: its spec is a large JSON document decoded per row
+# what run_out reads of a run, joined into the one query of a page or a run (instead of five
+# lazy loads per run, issue 18: 35 ms for a page of 50 runs); of the profile version only what
+# RunOut shows: its spec is a large JSON document, decoded per row if loaded
 RUN_OUT_LOADS = (
-    joinedload(Run.bench), joinedload(Run.created_by), selectinload(Run.trace),
-    selectinload(Run.profile_version)
+    joinedload(Run.bench), joinedload(Run.created_by), joinedload(Run.trace),
+    joinedload(Run.profile_version)
     .load_only(ProfileVersion.profile_id, ProfileVersion.version)
-    .selectinload(ProfileVersion.profile),
+    .joinedload(ProfileVersion.profile),
 )  # fmt: skip
 
 

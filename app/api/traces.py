@@ -86,7 +86,7 @@ def _json_values(values: np.ndarray) -> np.ndarray:
             summary="Time window of some channels, min/max-downsampled to at most `points`",
             responses=AUTHED | NOT_FOUND | CONFLICT | GONE)
 def get_run_trace(
-    run_id: Id, user: Viewer, session: SessionDep,
+    run_id: Id, request: Request, user: Viewer, session: SessionDep,
     channels: str | None = Query(None, description="comma-separated names (default: all)"),
     start: Time = None, end: Time = None,
     points: int = Query(2000, ge=2, le=100_000, description="at most this many per channel"),
@@ -96,15 +96,28 @@ def get_run_trace(
     info = stored_trace(session, run_id)
     names = parse_channels(channels, info)
     check_window(info, start, end)
+    # the same query of a complete trace has the same answer (see app.api.answer_cache)
+    key = (info.trace_id, info.n_samples, tuple(names), start, end, points)
+    cache = request.app.state.trace_answers
+    answer = cache.get(key) if info.complete else None
+    if answer is None:
+        answer = _trace_answer(session, info, names, start, end, points)
+        if info.complete:
+            cache.put(key, answer)
+    return Response(answer, media_type="application/json")
+
+
+def _trace_answer(session: Session, info: TraceInfo, names: list[str], start: float | None,
+                  end: float | None, points: int) -> bytes:
     if info.n_samples == 0:  # any window of an empty trace is empty: 200, as export answers
         data = TraceData(np.empty(0), {name: np.empty(0) for name in names}, False)
     else:
         try:
-            data = read_trace(session, run_id, names, start, end, points)
+            data = read_trace(session, info.run_id, names, start, end, points)
         except ValueError as exc:  # anything the checks above did not foresee is bad input
             invalid(("query",), str(exc))
     body = {
-        "run_id": run_id,
+        "run_id": info.run_id,
         "time": _json_values(data.time),
         "channels": {name: _json_values(data.channels[name]) for name in names},
         "units": {name: unit(name) for name in ["time", *names]},
@@ -114,8 +127,7 @@ def get_run_trace(
     # Built by hand and written by orjson straight from the arrays: validating and encoding
     # ~10⁵ floats through the response model and json would cost several times the query
     # itself. The shape is TraceOut's (a test checks it against the schema).
-    return Response(orjson.dumps(body, option=orjson.OPT_SERIALIZE_NUMPY),
-                    media_type="application/json")
+    return orjson.dumps(body, option=orjson.OPT_SERIALIZE_NUMPY)
 
 
 @router.get(
