@@ -12,7 +12,9 @@ import json
 import math
 import shutil
 import subprocess
+from collections import Counter
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from datetime import datetime
 from typing import Any
@@ -298,6 +300,23 @@ def test_user_admin_refusals(api: Api) -> None:
 
 
 # --- health, OpenAPI ---------------------------------------------------------------------------
+
+
+def test_many_concurrent_clients_are_all_answered(api: Api) -> None:
+    """More requests at once than the database pool has connections (5 + 10 overflow): each
+    waits its turn. A request used to keep its connection from the role check to its route,
+    and with the worker threads all waiting for connections the server stalled until the
+    pool's timeout and answered 500."""
+    headers = {"Authorization": f"Bearer {api.tokens['viewer']}"}
+
+    def client(_: int) -> list[int]:
+        with httpx.Client(base_url=str(api.http.base_url), headers=headers, timeout=60) as http:
+            return [http.get(path).status_code for _ in range(3)
+                    for path in ("/api/auth/me", "/api/runs?limit=5")]
+
+    with ThreadPoolExecutor(60) as pool:
+        codes = [code for codes in pool.map(client, range(60)) for code in codes]
+    assert codes == [200] * 360, Counter(codes)
 
 
 def test_health_needs_no_token(api: Api) -> None:

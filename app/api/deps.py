@@ -60,6 +60,11 @@ def require(role: Role) -> Callable[..., User]:
         session: SessionDep, token: Annotated[str | None, Depends(oauth2_scheme)]
     ) -> User:
         user = user_from_token(session, token)
+        # end the read so the connection goes back to the pool (the user stays loaded): the
+        # route runs in another worker thread, and a request holding a connection while it
+        # waits for a thread, beside requests holding threads while they wait for a
+        # connection, stalled the server for the pool's 30 s timeout under 60 clients
+        session.commit()
         if not has_role(user, role):
             forbidden(f"forbidden: this needs the {role.value} role (user {user.name!r} is "
                       f"{user.role.value})")
