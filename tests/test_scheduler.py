@@ -1,6 +1,13 @@
 """The scheduler with a real worker subprocess: runs in queue order with traces, metrics and live
 frames; held runs; abort of a queued and a running run; the e-stop latch; a worker killed
-mid-run; a server killed mid-run and the next one marking the run interrupted."""
+mid-run; a server killed mid-run and the next one marking the run interrupted.
+
+On SQLite and on PostgreSQL: every test that stores through the scheduler (queue order, traces,
+metrics and verdicts, the chamber record, events of aborts and stops, the e-stop latch and the
+pause across restarts, the data an interrupted or failed run keeps, a CAN bus log). On SQLite
+only (``sqlite_only``): the tests of the worker link's handshake and message checks, which read
+and write nothing the backend could change.
+"""
 
 from __future__ import annotations
 
@@ -42,13 +49,13 @@ from app.storage import (
     read_full_trace,
     session_scope,
     trace_info,
-    upgrade,
 )
 from app.storage.engine import REPO_ROOT
 from app.worker import main as worker_main
 from core.loop import TRACE_COLUMNS
 from core.profiles import TestProfile, preset
 from drivers.can.protocol import DEFAULT_DBC
+from tests.conftest import BACKENDS, Databases
 from tests.helpers import eventually
 
 pytestmark = pytest.mark.integration
@@ -62,12 +69,6 @@ def short(duration: float) -> TestProfile:
         name=f"straight-{duration:g}s", duration=duration,
         segments=[{"start": 0.0, "end": duration, "speed": 5.0}], stable_phase=None,
     )  # fmt: skip
-
-
-def new_database(path: Path) -> Engine:
-    url = f"sqlite:///{path}"
-    upgrade(url)
-    return make_engine(url)
 
 
 def add_runs(engine: Engine, *specs: tuple[TestProfile, bool, dict]) -> list[int]:
@@ -106,9 +107,20 @@ def wait_samples(engine: Engine, run_id: int, n: int) -> None:
     eventually(stored, TIMEOUT, message=f"run {run_id}: {n} samples stored")
 
 
+@pytest.fixture(scope="module", params=BACKENDS)
+def scheduler_database(request: pytest.FixtureRequest, databases: Databases) -> Iterator[str]:
+    """One fresh migrated database per backend for this module's scheduler."""
+    with databases.new(request.param) as url:
+        yield url
+
+
+# the tests of the worker link alone: the module's scheduler on its SQLite database only
+sqlite_only = pytest.mark.parametrize("scheduler_database", ["sqlite"], indirect=True)
+
+
 @pytest.fixture(scope="module")
-def engine(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Engine]:
-    engine = new_database(tmp_path_factory.mktemp("scheduler") / "trackbench.db")
+def engine(scheduler_database: str) -> Iterator[Engine]:
+    engine = make_engine(scheduler_database)
     with session_scope(make_sessionmaker(engine)) as session:
         create_user(session, "alice", "operator", "alice-password")
     yield engine
@@ -349,9 +361,9 @@ def bench_paused(engine: Engine) -> bool:
 
 
 def test_the_estop_latch_and_the_pause_survive_a_server_restart(
-    tmp_path: Path, caplog: pytest.LogCaptureFixture
+    database_url: str, caplog: pytest.LogCaptureFixture
 ) -> None:
-    engine = new_database(tmp_path / "trackbench.db")
+    engine = make_engine(database_url)
     with session_scope(make_sessionmaker(engine)) as session:
         session.add(BenchRow(name=BENCH))
         create_user(session, "alice", "operator", "alice-password")
@@ -454,13 +466,13 @@ SERVER = textwrap.dedent("""
 
 
 def test_a_server_killed_mid_run_leaves_the_run_interrupted_with_its_data(
-    tmp_path: Path,
+    database_url: str,
 ) -> None:
-    engine = new_database(tmp_path / "trackbench.db")
+    engine = make_engine(database_url)
     with session_scope(make_sessionmaker(engine)) as session:
         session.add(BenchRow(name=BENCH))
     (run_id,) = add_runs(engine, (short(30.0), True, {}))
-    server = subprocess.Popen([sys.executable, "-c", SERVER, str(engine.url), str(run_id)],
+    server = subprocess.Popen([sys.executable, "-c", SERVER, database_url, str(run_id)],
                               cwd=REPO_ROOT, stdout=subprocess.PIPE, text=True)
     try:
         worker_pid = int(server.stdout.readline())
@@ -484,6 +496,7 @@ def test_a_server_killed_mid_run_leaves_the_run_interrupted_with_its_data(
         scheduler.stop()
     # the orphaned worker noticed the server was gone and exited
     eventually(lambda: not _alive(worker_pid), TIMEOUT, message=f"worker {worker_pid} exited")
+    engine.dispose()
 
 
 def _alive(pid: int) -> bool:
@@ -495,6 +508,7 @@ def _alive(pid: int) -> bool:
         return stat.read().split(") ")[-1][0] != "Z"
 
 
+@sqlite_only
 def test_workers_need_the_key_and_a_known_bench(ready: Scheduler) -> None:
     with pytest.raises(AuthenticationError):
         Client(ready.address, authkey=b"not the key")
@@ -503,6 +517,7 @@ def test_workers_need_the_key_and_a_known_bench(ready: Scheduler) -> None:
     assert ready.bench_status(BENCH)["state"] == "idle"
 
 
+@sqlite_only
 def test_a_worker_recording_other_channels_is_rejected(ready: Scheduler) -> None:
     conn = Client(ready.address, authkey=ready.authkey)
     protocol.send(conn, Hello(BENCH, ("time", "speed_r", "speed_l")))
@@ -511,6 +526,7 @@ def test_a_worker_recording_other_channels_is_rejected(ready: Scheduler) -> None
     assert isinstance(reply, Reject) and "other channels" in reply.reason
 
 
+@sqlite_only
 def test_a_malformed_hello_is_rejected_and_a_bad_message_does_not_end_the_reader(
     ready: Scheduler, engine: Engine, caplog: pytest.LogCaptureFixture
 ) -> None:
