@@ -1,8 +1,9 @@
 """End to end: `trackbench serve` in a subprocess on 127.0.0.1, one emulated bench (a real
-worker process), a temporary SQLite database, and real HTTP (httpx) and WebSocket (websockets)
-clients, as an operator's day looks: profiles, runs queued, watched live, aborted, read back
-and exported; the server killed mid-run and started again; every refusal leaves the database
-as it was.
+worker process), a fresh database, and real HTTP (httpx) and WebSocket (websockets) clients,
+as an operator's day looks: profiles, runs queued, watched live, aborted, read back and
+exported; the server killed mid-run and started again; every refusal leaves the database as it
+was. Every test on SQLite and on PostgreSQL (one server per backend): each one stores or reads
+back through the server, and the module is short.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from app.client import ApiError, Client
 from app.scheduler import TRACE_CHANNELS
 from app.storage import Base, make_engine
 from core.profiles import preset
+from tests.conftest import BACKENDS, Databases
 from tests.helpers import eventually
 from tests.server_process import Server
 
@@ -86,9 +88,16 @@ class Lab:
         return refused.value
 
 
+@pytest.fixture(scope="module", params=BACKENDS)
+def lab_database(request: pytest.FixtureRequest, databases: Databases) -> Iterator[str]:
+    """One fresh migrated database per backend for this module's server."""
+    with databases.new(request.param) as url:
+        yield url
+
+
 @pytest.fixture(scope="module")
-def lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Lab]:
-    database = f"sqlite:///{tmp_path_factory.mktemp('e2e')}/lab.db"
+def lab(lab_database: str) -> Iterator[Lab]:
+    database = lab_database
     server = Server(database).start()
     try:
         printed = re.search(r"created the user 'admin' with the password (\S+)",
@@ -99,6 +108,7 @@ def lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Lab]:
         admin.post("/users", {"name": "otto", "role": "operator",
                               "password": PASSWORDS["otto"]})
         engine = make_engine(database)
+        assert row_counts(engine)["users"] == 3  # the server's database is the one we read
         yield Lab(server, engine, admin)
         engine.dispose()
     finally:

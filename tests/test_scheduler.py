@@ -4,9 +4,11 @@ mid-run; a server killed mid-run and the next one marking the run interrupted.
 
 On SQLite and on PostgreSQL: every test that stores through the scheduler (queue order, traces,
 metrics and verdicts, the chamber record, events of aborts and stops, the e-stop latch and the
-pause across restarts, the data an interrupted or failed run keeps, a CAN bus log). On SQLite
-only (``sqlite_only``): the tests of the worker link's handshake and message checks, which read
-and write nothing the backend could change.
+pause across restarts, the data an interrupted or failed run keeps). On SQLite only
+(``sqlite_only``): the tests of the worker link's handshake and message checks, which read and
+write nothing the backend could change, and the emulated CAN bench's real-time run over the
+virtual bus, whose subject is the bus (its log's storage on PostgreSQL is test_can_bus_log's
+API test); each of those would only add time on PostgreSQL.
 """
 
 from __future__ import annotations
@@ -114,7 +116,7 @@ def scheduler_database(request: pytest.FixtureRequest, databases: Databases) -> 
         yield url
 
 
-# the tests of the worker link alone: the module's scheduler on its SQLite database only
+# tests of what no backend changes (see the docstring): on the SQLite scheduler only
 sqlite_only = pytest.mark.parametrize("scheduler_database", ["sqlite"], indirect=True)
 
 
@@ -562,6 +564,7 @@ def test_a_malformed_hello_is_rejected_and_a_bad_message_does_not_end_the_reader
         time.sleep(0.02)
 
 
+@sqlite_only
 def test_an_emulated_can_bench_runs_its_test_over_the_virtual_can_bus(
     ready: Scheduler, engine: Engine, tmp_path: Path
 ) -> None:
