@@ -15,7 +15,7 @@ from functools import cache
 from argon2 import PasswordHasher
 from argon2.exceptions import InvalidHashError, VerificationError
 from sqlalchemy import select
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, joinedload
 
 from app.storage.models import NAME_LENGTH, ApiToken, Role, User, utcnow
 
@@ -114,7 +114,8 @@ def issue_token(
 
 def user_for_token(session: Session, token: str, now: datetime | None = None) -> User | None:
     """The active user a valid (known, unexpired, unrevoked) token belongs to, or None."""
-    row = session.scalar(select(ApiToken).where(ApiToken.token_hash == hash_token(token)))
+    row = session.scalar(select(ApiToken).where(ApiToken.token_hash == hash_token(token))
+                         .options(joinedload(ApiToken.user)))  # one query per request, not two
     if row is None or row.revoked or row.expires_at <= (now or utcnow()):
         return None
     return row.user if row.user.active else None
