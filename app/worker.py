@@ -87,7 +87,7 @@ from core.profiles import TestProfile, preset, profile_from_dict
 from core.realtime_clock import RealTimeClock
 from drivers.can.bench import CanDrives
 from drivers.profile_bench import emulated_bench_for
-from drivers.registry import BenchSpec, kind_names
+from drivers.registry import BenchSpec, worker_kind_names
 
 logger = logging.getLogger(__name__)
 
@@ -97,7 +97,7 @@ CONNECT_TIMEOUT = 30.0  # s to keep retrying a refused connection (the server st
 HELLO_TIMEOUT = 10.0  # s to wait for the server's answer to the hello
 CAN_LOG_PIECE = 1 << 20  # bytes of the bus log per CanLog message
 RECONNECT_BACKOFF = (1.0, 30.0)  # s: first and longest wait before reconnecting after a loss
-BENCH_KINDS = kind_names()  # drivers/registry.py: BenchSpec, how each kind is opened
+BENCH_KINDS = worker_kind_names()  # drivers/registry.py: the kinds a worker can drive
 MEMORY_PERIOD = 0.25  # s between looks at the worker's resident size
 MEMORY_END_GRACE = 2.0  # s a loop has to end after the cap stopped it, before the process does
 PAGE_SIZE = os.sysconf("SC_PAGE_SIZE")

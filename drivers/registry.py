@@ -49,6 +49,8 @@ class BenchKind:
     metrics: Callable[[Bench], dict[str, Any]] = lambda bench: {}  # a run's bench metrics
     # the server's own way to the safe state once the worker is killed (None: the kill is it)
     safe_state: Callable[[Any], str] | None = None
+    # False: the bench runs nothing, it only holds runs executed elsewhere (``virtual``)
+    executes: bool = True
 
 
 # --- the kinds -------------------------------------------------------------------------------
@@ -97,6 +99,20 @@ def _open_emulated_can(config: CanBenchConfig, profile: TestProfile, clock: Cloc
         yield bench
 
 
+def _no_virtual_config(config: Mapping[str, Any]) -> None:
+    if config:
+        raise ValueError(f"bench config: a virtual bench takes none, got "
+                         f"{', '.join(map(repr, config))}")
+
+
+def _open_virtual(_: None, profile: TestProfile, clock: Clock) -> AbstractContextManager:
+    raise ValueError(VIRTUAL_RUNS_NOTHING)
+
+
+VIRTUAL_RUNS_NOTHING = ("a virtual bench runs nothing: it holds runs simulated elsewhere "
+                        "(trackbench sweep --server, POST /api/runs/import)")
+
+
 def _can_metrics(bench: Bench) -> dict[str, Any]:
     return can_metrics(bench)  # type: ignore[arg-type]
 
@@ -113,6 +129,10 @@ KINDS: dict[str, BenchKind] = {kind.name: kind for kind in (
               _emulated_can_config, _open_emulated_can, local_worker=True,
               realtime_only=True, real_plant=False, metrics=_can_metrics,
               safe_state=disable_drives),
+    BenchKind("virtual", "no bench: holds runs simulated elsewhere (trackbench sweep "
+              "--server), never a worker, never a queued run",
+              _no_virtual_config, _open_virtual, local_worker=False, realtime_only=False,
+              real_plant=False, executes=False),
 )}  # fmt: skip
 
 
@@ -136,6 +156,18 @@ def runs_local_worker(name: str) -> bool:
     """The server spawns this kind's worker itself (False for an unknown kind)."""
     kind = KINDS.get(name)
     return kind is not None and kind.local_worker
+
+
+def executes_runs(name: str) -> bool:
+    """A bench of this kind runs what is queued on it (False for ``virtual``; True for an
+    unknown kind, which the table refuses elsewhere)."""
+    kind = KINDS.get(name)
+    return kind is None or kind.executes
+
+
+def worker_kind_names() -> tuple[str, ...]:
+    """The kinds a worker can drive (every kind that executes runs)."""
+    return tuple(name for name, kind in KINDS.items() if kind.executes)
 
 
 def put_in_safe_state(name: str, config: Mapping[str, Any]) -> str:

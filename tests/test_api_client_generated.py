@@ -34,7 +34,8 @@ from tests.server_process import Server
 GENERATOR = Path(sys.executable).with_name("openapi-python-client")
 PACKAGE = "trackbench_client"
 VERBS = ("create", "get", "list", "update", "replace", "delete", "start", "abort", "estop",
-         "reset", "pause", "resume", "export", "preview", "show", "login", "logout")
+         "reset", "pause", "resume", "export", "preview", "show", "login", "logout",
+         "upload", "finish")
 RESOURCE_TAGS = {"runs", "benches", "profiles", "vehicles", "soils", "campaigns", "users",
                  "auth", "health", "console"}
 

@@ -3,9 +3,10 @@
 Modules: ``deps`` (session, user, roles), ``errors`` (error answers), ``schemas`` (bodies),
 ``auth`` (log-in, users), ``library`` (vehicles, soils, benches), ``profiles`` (presets,
 versioned profiles, preview), ``runs`` (runs, events, bench e-stop), ``campaigns`` (sweeps),
-``traces`` and ``exports`` (trace queries, file exports), ``reports`` (run and campaign test
-reports), ``live_ws`` (the live WebSocket), ``security`` (body limit, strict JSON, security
-headers, token redaction in logs) and ``throttle`` (log-in backoff).
+``run_import`` (runs simulated elsewhere, on a virtual bench), ``traces`` and ``exports``
+(trace queries, file exports), ``reports`` (run and campaign test reports), ``live_ws`` (the
+live WebSocket), ``security`` (body limit, strict JSON, security headers, token redaction in
+logs) and ``throttle`` (log-in backoff).
 
 A route's OpenAPI operation id is its function's name (``operation_id``), which generated
 clients call: name a route function verb first, one verb per action (``create_run``,
@@ -28,6 +29,7 @@ from app.api import (
     live_ws,
     profiles,
     reports,
+    run_import,
     runs,
     traces,
 )
@@ -66,7 +68,7 @@ def build_router() -> APIRouter:
     router = APIRouter(prefix=API_PREFIX, generate_unique_id_function=operation_id)
     router.add_api_route("/health", get_health, methods=["GET"], response_model=HealthOut,
                          tags=["health"], summary="Server health (no token needed)")
-    for module in (auth, profiles, library, runs, campaigns, traces, can_logs, reports,
-                   live_ws):
+    for module in (auth, profiles, library, runs, run_import, campaigns, traces, can_logs,
+                   reports, live_ws):
         router.include_router(module.router)
     return router

@@ -40,6 +40,7 @@ from app.storage import (
     User,
     utcnow,
 )
+from drivers.registry import VIRTUAL_RUNS_NOTHING, executes_runs, worker_kind_names
 
 router = APIRouter()
 DEFAULT_BENCH = "emulated"
@@ -105,16 +106,21 @@ def waiting_for(run: Run) -> str | None:
 
 
 def choose_bench(session: Session, name: str | None) -> BenchRow:
-    """The named bench, else ``emulated``, else the first enabled one; 409 if disabled."""
+    """The named bench, else ``emulated``, else the first enabled one that runs anything; 409
+    if disabled or virtual (it runs nothing: POST /api/runs/import stores runs on it)."""
     if name is not None:
         bench = find_bench(session, name)
     else:
         bench = session.scalar(select(BenchRow).where(BenchRow.name == DEFAULT_BENCH)) or \
-            session.scalar(select(BenchRow).where(BenchRow.enabled.is_(True)).order_by(BenchRow.id))
+            session.scalar(select(BenchRow).where(BenchRow.enabled.is_(True),
+                                                  BenchRow.kind.in_(worker_kind_names()))
+                           .order_by(BenchRow.id))
         if bench is None:
             conflict("no bench is configured: add one (POST /api/benches) or name one")
     if not bench.enabled:
         conflict(f"bench {bench.name!r} is disabled")
+    if not executes_runs(bench.kind):
+        conflict(f"bench {bench.name!r} is virtual: {VIRTUAL_RUNS_NOTHING}")
     return bench
 
 

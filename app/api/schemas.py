@@ -203,7 +203,8 @@ class ChamberReadingOut(BaseModel):
 
 
 class BenchStatusOut(BaseModel):
-    state: Literal["idle", "running", "estopped", "offline"]
+    state: Literal["idle", "running", "estopped", "offline", "virtual"] = Field(
+        description="virtual: a bench that runs nothing and holds runs simulated elsewhere")
     run_id: int | None = None
     worker_alive: bool = False
     estop_reason: str | None = None
@@ -542,3 +543,72 @@ class TraceOut(BaseModel):
 
 
 ExportFormat = Literal["csv", "parquet", "mat", "mf4"]
+
+
+# --- runs simulated elsewhere (app/api/run_import.py) --------------------------------------
+
+
+class SoftwareIn(_In):
+    """The software that simulated the run (app.run_record.software() of the client)."""
+
+    name: Annotated[str, Field(min_length=1, max_length=64)] = "trackbench"
+    version: Annotated[str, Field(min_length=1, max_length=64)]
+    git_commit: Annotated[str, Field(max_length=64)] | None = None
+
+
+class RunImportCreate(_In):
+    """A run simulated elsewhere (a headless run of ``trackbench sweep --server``), stored on a
+    virtual bench: its profile is a preset, a stored profile (version), or an inline ``spec``
+    (stored as a version of the profile of the spec's name: an existing version with the same
+    content, else a new one). Its clock is virtual; its seed is the profile's."""
+
+    bench: Name = Field("virtual", description="a bench of kind virtual")
+    preset: Annotated[str, Field(max_length=NAME_LENGTH)] | None = None
+    profile_id: Id | None = None
+    version: Annotated[int, Field(ge=1)] | None = None
+    spec: ProfileSpec | None = None
+    parameters: dict[str, str | int | float | bool | None] = Field(
+        default_factory=dict, description="e.g. the sweep point's parameters")
+    software: SoftwareIn | None = Field(None, description="default: the server's own")
+    host: Annotated[str, Field(max_length=255)] | None = Field(
+        None, description="the machine that simulated it (the record's worker.host)")
+    pid: Annotated[int, Field(ge=0)] | None = None
+
+    @model_validator(mode="after")
+    def _check_source(self) -> Any:
+        return _one_source(self, ("preset", "profile_id", "spec"))
+
+
+class TraceBlockOut(BaseModel):
+    """The imported run's trace as stored after the block."""
+
+    run_id: int
+    n_samples: int = Field(description="samples stored so far")
+    t_last: float | None = Field(description="time of the last stored sample, s")
+
+
+class ImportEventIn(_In):
+    """An event of the run as its loop emitted it (core.loop.LoopEvent)."""
+
+    time: Annotated[float, Field(allow_inf_nan=False)] | None = Field(
+        None, description="run time, s")
+    kind: Annotated[str, Field(min_length=1, max_length=32, pattern=r"^[a-z_]+$")] = Field(
+        description="the loop's kind: start, end, limit_trip, fault, abort, ...")
+    message: Annotated[str, Field(max_length=DESCRIPTION_LENGTH)]
+
+
+ImportEndState = Literal["completed", "aborted", "failed", "interrupted"]
+
+
+class RunImportFinish(_In):
+    """The imported run's end: its state and events; the server computes its metrics,
+    measurements and verdict from the stored trace, as for a run it executed."""
+
+    state: ImportEndState
+    message: Annotated[str, Field(max_length=DESCRIPTION_LENGTH)] = Field(
+        "", description="why it ended (default: the last event that says why)")
+    events: Annotated[list[ImportEventIn], Field(max_length=10_000)] = Field(
+        default_factory=list)
+    wall_time_s: Annotated[float, Field(ge=0, allow_inf_nan=False)] | None = Field(
+        None, description="the simulation's wall-clock time")
+    realtime_factor: Annotated[float, Field(ge=0, allow_inf_nan=False)] | None = None

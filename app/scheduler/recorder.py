@@ -183,7 +183,8 @@ class Recorder:
         return message, metrics
 
     def metrics(self, active: ActiveRun, status: str, lateness: dict | None) -> dict:
-        """run_metrics of the stored trace, the worker's lateness, wall time and samples."""
+        """run_metrics of the stored trace, the worker's lateness (an imported run's: its
+        simulation's wall time and real-time factor), wall time and samples."""
         wall_time = time.perf_counter() - active.started
         try:
             data = read_full_trace(self.engine, active.run_id)
@@ -194,7 +195,7 @@ class Recorder:
             logger.exception("run %d: metrics failed", active.run_id)
             metrics = {"status": status, "passed": False, "samples": 0}
         metrics.update(lateness or {})
-        metrics["wall_time_s"] = wall_time
+        metrics.setdefault("wall_time_s", wall_time)  # an imported run brings its own
         return json_safe(metrics)
 
     def conditioned(self, active: ActiveRun) -> bool:

@@ -91,6 +91,7 @@ from app.storage import (
 from app.worker import FRAME_INTERVAL
 from core.loop import TRACE_COLUMNS
 from core.profiles import profile_from_dict
+from drivers.registry import VIRTUAL_RUNS_NOTHING, executes_runs
 
 logger = logging.getLogger(__name__)
 
@@ -421,13 +422,15 @@ class Scheduler:
             slot.inbox.put(Wake())
 
     def bench_status(self, name: str) -> dict[str, Any]:
-        """``state`` (idle | running | estopped | offline), ``run_id``, ``worker_alive`` and
-        details. KeyError for an unknown bench."""
+        """``state`` (idle | running | estopped | offline | virtual), ``run_id``,
+        ``worker_alive`` and details. KeyError for an unknown bench."""
         slot = self._slot(name)
         with slot.lock:
             link, active = slot.link, slot.active
             if slot.estopped is not None:
                 state = "estopped"
+            elif not executes_runs(slot.kind):
+                state = "virtual"  # no worker by design, not a fault: it holds imported runs
             elif active is not None:
                 state = "running"
             elif link is None:
@@ -505,6 +508,8 @@ class Scheduler:
         return self._slot(row.name), row.state
 
     def _check_free(self, slot: BenchSlot) -> None:
+        if not executes_runs(slot.kind):
+            raise BenchBusy(f"bench {slot.name} is virtual: {VIRTUAL_RUNS_NOTHING}")
         if not slot.enabled:
             raise BenchBusy(f"bench {slot.name} is disabled")
         if slot.estopped is not None:
@@ -563,7 +568,7 @@ class Scheduler:
             return
         with slot.lock:
             busy = slot.active is not None or slot.estopped is not None or slot.paused
-            if busy or slot.link is None or not slot.enabled:
+            if busy or slot.link is None or not slot.enabled or not executes_runs(slot.kind):
                 return
             with self.sessions() as session:
                 rows = session.execute(
@@ -591,6 +596,8 @@ class Scheduler:
             slot = self._slot(hello.bench)
         except KeyError:
             return Reject(f"unknown bench {hello.bench!r}")
+        if not executes_runs(slot.kind):
+            return Reject(f"bench {hello.bench!r} is virtual: {VIRTUAL_RUNS_NOTHING}")
         if hello.channels != TRACE_COLUMNS:
             # rows carry no names: a worker of another version would store speed_l as torque_l
             return Reject("the worker records other channels than this server stores (another "

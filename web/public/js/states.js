@@ -6,7 +6,7 @@ export const RUN_STATES = ["queued", "conditioning", "running", "completed", "ab
 /** A run in one of these has ended: its state no longer changes. */
 export const FINAL_STATES = ["completed", "aborted", "failed", "interrupted"];
 
-export const BENCH_STATES = ["idle", "running", "estopped", "offline"];
+export const BENCH_STATES = ["idle", "running", "estopped", "offline", "virtual"];
 
 /** States that can change: shown as unknown while the server is unreachable. */
 export const CHANGING_STATES = [...new Set([
