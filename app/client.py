@@ -15,17 +15,21 @@ Every method returns the server's JSON (dicts and lists) except ``trace`` (numpy
 from __future__ import annotations
 
 import asyncio
+import io
 import json
 import time
-from collections.abc import AsyncIterator, Callable, Mapping
+from collections.abc import AsyncIterator, Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import httpx
 import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 import yaml
 
 FINAL_STATES = frozenset({"completed", "aborted", "failed", "interrupted"})
+TRACE_BLOCK_BYTES = 768 * 1024  # float64 values per trace block: under the 1 MiB body limit
 
 
 class ApiError(Exception):
@@ -260,6 +264,77 @@ class Client:
             if deadline is not None and time.monotonic() > deadline:
                 raise TimeoutError(f"campaign {campaign_id} not done after {timeout} s")
             time.sleep(poll)
+
+    # -- runs simulated elsewhere (app/api/run_import.py) ------------------------------------
+
+    def import_run(self, spec: Mapping[str, Any] | None = None, *, preset: str | None = None,
+                   profile_id: int | None = None, version: int | None = None,
+                   bench: str = "virtual", parameters: Mapping[str, Any] | None = None
+                   ) -> dict[str, Any]:
+        """Store a run simulated here on a virtual bench (``running`` until ``finish_import``);
+        the record carries this machine's software version and host."""
+        from app import run_record
+
+        worker = run_record.this_worker()
+        return self.post("/runs/import", {
+            "spec": dict(spec) if spec is not None else None, "preset": preset,
+            "profile_id": profile_id, "version": version, "bench": bench,
+            "parameters": dict(parameters or {}), "software": run_record.software(),
+            "host": worker["host"], "pid": worker["pid"]})
+
+    def upload_trace(self, run_id: int, trace: Mapping[str, np.ndarray],
+                     block_bytes: int = TRACE_BLOCK_BYTES) -> dict[str, Any] | None:
+        """Send an imported run's trace (``time`` and every channel) in Parquet blocks of at
+        most ``block_bytes`` of float64 values; the answer to the last block."""
+        names = list(trace)
+        n = len(trace[names[0]]) if names else 0
+        rows = max(1, block_bytes // (8 * max(1, len(names))))
+        answer = None
+        for start in range(0, n, rows):
+            block = pa.table({name: np.asarray(trace[name][start:start + rows], dtype=float)
+                              for name in names})
+            buffer = io.BytesIO()
+            pq.write_table(block, buffer, compression="zstd")
+            answer = self._json(self.http.post(
+                f"/api/runs/{run_id}/import/trace", content=buffer.getvalue(),
+                headers={**self._headers(), "Content-Type": "application/octet-stream"}))
+        return answer
+
+    def finish_import(self, run_id: int, state: str, *, events: Sequence[Mapping[str, Any]] = (),
+                      message: str = "", wall_time_s: float | None = None,
+                      realtime_factor: float | None = None) -> dict[str, Any]:
+        """End an imported run (``completed``, ``aborted``, ``failed`` or ``interrupted``)
+        with its loop events (``time``, ``kind``, ``message``); the server computes its
+        metrics and verdict from the uploaded trace. The run as stored."""
+        return self.post(f"/runs/{run_id}/import/finish", {
+            "state": state, "events": [dict(e) for e in events], "message": message,
+            "wall_time_s": wall_time_s, "realtime_factor": realtime_factor})
+
+    def store_simulated_run(self, spec: Mapping[str, Any], trace: Mapping[str, np.ndarray],
+                            state: str, events: Sequence[Mapping[str, Any]], *,
+                            bench: str = "virtual", parameters: Mapping[str, Any] | None = None,
+                            wall_time_s: float | None = None,
+                            realtime_factor: float | None = None) -> dict[str, Any]:
+        """``import_run``, ``upload_trace`` and ``finish_import`` of one headless run. If the
+        upload fails midway (or is interrupted), the run is finished ``interrupted`` with an
+        event saying why, keeping what was stored, and the error is raised."""
+        run = self.import_run(spec, bench=bench, parameters=parameters)
+        try:
+            self.upload_trace(run["id"], trace)
+        except BaseException as exc:
+            self._end_interrupted(run["id"], events, exc)
+            raise
+        return self.finish_import(run["id"], state, events=events, wall_time_s=wall_time_s,
+                                  realtime_factor=realtime_factor)
+
+    def _end_interrupted(self, run_id: int, events: Sequence[Mapping[str, Any]],
+                         exc: BaseException) -> None:
+        why = f"upload interrupted: {type(exc).__name__}: {exc}".rstrip(": ")
+        try:
+            self.finish_import(run_id, "interrupted", message=why,
+                               events=[*events, {"time": None, "kind": "fault", "message": why}])
+        except (ApiError, httpx.HTTPError):
+            pass  # the server is gone: it ends the import interrupted itself (run_import.py)
 
     # -- live ---------------------------------------------------------------------------
 
