@@ -242,16 +242,38 @@ def cmd_chamber_emulate(args: argparse.Namespace) -> int:
 def cmd_sweep(args: argparse.Namespace) -> int:
     """Run a campaign spec's simulations in parallel on Dask; write DIR/results.parquet.
 
-    Exit 0 when every point ran (whatever the verdicts), 1 if a point raised, 2 for bad input."""
+    Exit 0 when every point ran (whatever the verdicts), 1 if a point raised (or with
+    ``--server`` could not be stored), 2 for bad input or a server that cannot take the runs."""
     from app.sweep import INTERRUPTED, run_sweep
 
-    path, code = run_sweep(args.spec, Path(args.out), workers=args.workers,
-                           scheduler=args.scheduler, progress=not args.no_progress,
-                           report=Path(args.report) if args.report else None)
+    server = _sweep_server(args) if args.server else None
+    try:
+        path, code = run_sweep(args.spec, Path(args.out), workers=args.workers,
+                               scheduler=args.scheduler, progress=not args.no_progress,
+                               report=Path(args.report) if args.report else None,
+                               server=server, bench=args.bench)
+    finally:
+        if server is not None:
+            server.close()
     if code == INTERRUPTED:
         print("interrupted: the points that finished are written", file=sys.stderr)
     print(path)
     return code
+
+
+def _sweep_server(args: argparse.Namespace) -> Any:  # an app.client.Client
+    """The client of ``--server``, logged in as ``campaign run`` does; ValueError naming the
+    URL if it cannot be reached or refuses the log-in."""
+    import httpx
+
+    from app.client import ApiError
+
+    try:
+        return _client(args)
+    except httpx.HTTPError as exc:
+        raise ValueError(f"--server {args.server}: unreachable ({exc})") from None
+    except ApiError as exc:
+        raise ValueError(f"--server {args.server}: {exc}") from None
 
 
 def cmd_can_check(args: argparse.Namespace) -> int:
@@ -405,6 +427,16 @@ def build_parser(settings: Settings | None = None) -> argparse.ArgumentParser:
     p.add_argument("--report", metavar="FILE",
                    help="also write the campaign report of the results (PDF if FILE ends in "
                         ".pdf, else HTML)")
+    p.add_argument("--server", metavar="URL",
+                   help="also store each point as a run of a virtual bench on this server, "
+                        "e.g. http://127.0.0.1:8000 (see docs/sweeps.md)")
+    p.add_argument("--user", help="with --server: log in as this user (else the token in "
+                                  "$TRACKBENCH_TOKEN)")
+    p.add_argument("--password-stdin", action="store_true",
+                   help="with --server: read the password from standard input")
+    p.add_argument("--bench", default="virtual",
+                   help="with --server: the virtual bench the runs go on (default virtual; "
+                        "created if missing when the user is an admin)")
     p.add_argument("--no-progress", action="store_true", help="do not show a progress bar")
     p.set_defaults(handler=cmd_sweep)
 

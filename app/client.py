@@ -314,13 +314,14 @@ class Client:
                             state: str, events: Sequence[Mapping[str, Any]], *,
                             bench: str = "virtual", parameters: Mapping[str, Any] | None = None,
                             wall_time_s: float | None = None,
-                            realtime_factor: float | None = None) -> dict[str, Any]:
+                            realtime_factor: float | None = None,
+                            block_bytes: int = TRACE_BLOCK_BYTES) -> dict[str, Any]:
         """``import_run``, ``upload_trace`` and ``finish_import`` of one headless run. If the
         upload fails midway (or is interrupted), the run is finished ``interrupted`` with an
         event saying why, keeping what was stored, and the error is raised."""
         run = self.import_run(spec, bench=bench, parameters=parameters)
         try:
-            self.upload_trace(run["id"], trace)
+            self.upload_trace(run["id"], trace, block_bytes)
         except BaseException as exc:
             self._end_interrupted(run["id"], events, exc)
             raise

@@ -34,13 +34,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import httpx
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 from tqdm import tqdm
 
 from app.api.campaigns import SweepError, set_path, sweep_points
-from app.client import load_campaign_spec
+from app.client import ApiError, Client, load_campaign_spec
 from app.report import CampaignReport, campaign_html, campaign_pdf
 from app.simulate import resolve_profile, run_headless
 from core.metrics import json_safe
@@ -162,18 +163,45 @@ def simulate_point(profile: dict[str, Any]) -> dict[str, Any]:
     return json_safe(run_headless(profile_from_dict(profile)).metrics)
 
 
-def run_point(point: SweepPoint,
-              simulate: Callable[[dict[str, Any]], dict[str, Any]] = simulate_point,
-              ) -> dict[str, Any]:
+@dataclass
+class PointRun:
+    """A point's simulation as a server stores it (``--server``): the metrics, the trace, the
+    end state and the loop's events."""
+
+    metrics: dict[str, Any]
+    trace: dict[str, np.ndarray]
+    status: str
+    events: list[dict[str, Any]]
+
+
+def simulate_point_run(profile: dict[str, Any]) -> PointRun:
+    """``simulate_point`` keeping the trace and events (sent back from the Dask worker)."""
+    run = run_headless(profile_from_dict(profile))
+    events = [{"time": e.time, "kind": e.kind, "message": e.message} for e in run.result.events]
+    return PointRun(json_safe(run.metrics), dict(run.trace), run.result.status, events)
+
+
+Simulate = Callable[[dict[str, Any]], "dict[str, Any] | PointRun"]
+
+
+def run_point(point: SweepPoint, simulate: Simulate = simulate_point) -> dict[str, Any]:
     """The point's result row; an exception becomes the row's ``error``, never the sweep's."""
+    return simulated_point(point, simulate)[0]
+
+
+def simulated_point(point: SweepPoint, simulate: Simulate = simulate_point_run,
+                    ) -> tuple[dict[str, Any], PointRun | None]:
+    """The point's result row and, if ``simulate`` kept it, its run (None if it raised)."""
     started = time.perf_counter()
+    run = None
     try:
-        metrics = simulate(point.profile)
-        error = None
+        result = simulate(point.profile)
+        run = result if isinstance(result, PointRun) else None
+        metrics, error = (run.metrics if run is not None else result), None
     except Exception as exc:  # noqa: BLE001 - any failure of one point is that point's row
         metrics, error = {}, "".join(traceback.format_exception_only(exc)).strip()
     wall = time.perf_counter() - started
-    return result_row(point, metrics, error, wall)
+    return result_row(point, metrics, error, wall), run
 
 
 def result_row(point: SweepPoint, metrics: Mapping[str, Any], error: str | None,
@@ -268,15 +296,67 @@ def write_report(report: CampaignReport, path: Path) -> Path:
     return path
 
 
+# --- storing the points on a server (--server) --------------------------------------------------
+
+
+def check_server(server: Client, bench: str) -> None:
+    """Before anything runs: the server answers, the token is valid and ``bench`` is a virtual
+    bench (created if missing and the user is an admin). ValueError naming the URL or bench."""
+    try:
+        user = server.me()
+        try:
+            found = server.bench(bench)
+        except ApiError as exc:
+            if exc.status_code != 404 or user.get("role") != "admin":
+                raise ValueError(f"--bench: {exc}; an admin adds it: POST /api/benches "
+                                 f'{{"name": "{bench}", "kind": "virtual"}}') from None
+            found = server.post("/benches", {"name": bench, "kind": "virtual",
+                                             "description": "runs simulated by sweeps"})
+    except httpx.HTTPError as exc:
+        raise ValueError(f"--server {server.base_url}: unreachable ({exc})") from None
+    except ApiError as exc:
+        raise ValueError(f"--server {server.base_url}: {exc}") from None
+    if found["kind"] != "virtual":
+        raise ValueError(f"--bench: bench {bench!r} is of kind {found['kind']!r}; a sweep "
+                         "stores its runs on a bench of kind 'virtual'")
+
+
+def _parameter(value: Any) -> Any:
+    """A point's parameter as a run's parameters hold it: a scalar, else its JSON text."""
+    return value if value is None or isinstance(value, (str, int, float, bool)) else \
+        json.dumps(value)
+
+
+def upload_point(server: Client, bench: str, sweep: str, point: SweepPoint,
+                 run: PointRun | None) -> dict[str, Any]:
+    """Store the point's run on the server: ``run_id`` and ``upload_error`` for its row. A
+    point that raised has no run to store (``run_id`` None)."""
+    if run is None:
+        return {"run_id": None, "upload_error": None}
+    parameters = {"sweep": sweep, "point": point.index,
+                  **{path: _parameter(v) for path, v in point.parameters.items()}}
+    try:
+        stored = server.store_simulated_run(
+            point.profile, run.trace, run.status, run.events, bench=bench,
+            parameters=parameters, wall_time_s=run.metrics.get("wall_time_s"),
+            realtime_factor=run.metrics.get("realtime_factor"))
+    except (ApiError, httpx.HTTPError) as exc:
+        return {"run_id": None, "upload_error": f"{type(exc).__name__}: {exc}"}
+    return {"run_id": stored["id"], "upload_error": None}
+
+
 def run_sweep(spec_path: str | Path, out_dir: Path, *, workers: int = 2,
               scheduler: str | None = None, progress: bool = True,
-              simulate: Callable[[dict[str, Any]], dict[str, Any]] = simulate_point,
-              report: Path | None = None) -> tuple[Path, int]:
+              simulate: Simulate | None = None, report: Path | None = None,
+              server: Client | None = None, bench: str = "virtual") -> tuple[Path, int]:
     """Plan (ValueError for invalid points), run every point on Dask, write the results (and
     with ``report`` the campaign report of the points that ran: HTML, or PDF for ``.pdf``).
+    With ``server``, each point is stored as a run of the virtual ``bench`` as it finishes
+    (checked first: ValueError if the server cannot take them, before anything runs).
 
     Returns the results file and the exit code: 0 when every point ran (whatever its verdict),
-    1 if a point raised, 130 if interrupted (the rows finished so far are written).
+    1 if a point raised or could not be stored, 130 if interrupted (the rows finished so far
+    are written).
     """
     if workers < 1:
         raise ValueError(f"--workers: must be >= 1, got {workers}")
@@ -284,6 +364,9 @@ def run_sweep(spec_path: str | Path, out_dir: Path, *, workers: int = 2,
         raise ValueError(f"{spec_path}: no such file (the sweep's campaign spec)")
     spec = load_campaign_spec(spec_path)
     points = plan_sweep(spec)
+    if server is not None:
+        check_server(server, bench)
+    simulate = simulate or (simulate_point_run if server is not None else simulate_point)
     rows: list[dict[str, Any]] = []
     code = 0
     with dask_client(workers, scheduler) as client, tqdm(
@@ -291,13 +374,17 @@ def run_sweep(spec_path: str | Path, out_dir: Path, *, workers: int = 2,
             desc=str(spec["name"])) as bar:
         from distributed import as_completed
 
-        futures = [client.submit(run_point, point, simulate, pure=False) for point in points]
+        futures = [client.submit(simulated_point, point, simulate, pure=False)
+                   for point in points]
         try:
             for future in as_completed(futures):
-                row = future.result()
+                row, run = future.result()
                 rows.append(row)
+                if server is not None:  # from here, not the workers: one client, one token
+                    row.update(upload_point(server, bench, str(spec["name"]),
+                                            points[row["point"]], run))
                 bar.update(1)
-                if row["error"]:
+                if row["error"] or row.get("upload_error"):
                     code = 1
         except KeyboardInterrupt:
             client.cancel(futures)

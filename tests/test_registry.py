@@ -22,7 +22,15 @@ from drivers.can.bench import RoundTrips
 from drivers.can.config import config_from_dict
 from drivers.can.emulated_nodes import EmulatedCanNodes
 from drivers.emulated import EmulatedBench
-from drivers.registry import KINDS, BenchKind, BenchSpec, bench_kind, runs_local_worker
+from drivers.registry import (
+    KINDS,
+    BenchKind,
+    BenchSpec,
+    bench_kind,
+    executes_runs,
+    runs_local_worker,
+    worker_kind_names,
+)
 
 pytestmark = pytest.mark.integration
 
@@ -37,15 +45,24 @@ CAN_CONFIG = CanBenchConfig(interface="virtual", channel="", loop_rate=500.0,
 
 def test_every_kind_comes_from_the_one_table() -> None:
     names = tuple(KINDS)
-    assert names == ("emulated", "can", "emulated-can")
-    assert BENCH_KINDS == names  # the worker's --kind choices
+    assert names == ("emulated", "can", "emulated-can", "virtual")
+    assert BENCH_KINDS == names[:-1]  # the worker's --kind choices: the kinds that run
     assert tuple(BenchIn.model_json_schema()["properties"]["kind"]["enum"]) == names  # the API
     # the scheduler's rule: a local worker for what needs no hardware
     assert [n for n in names if runs_local_worker(n)] == ["emulated", "emulated-can"]
     assert not runs_local_worker("no-such-kind")
+    assert [n for n in names if not executes_runs(n)] == ["virtual"]
 
 
-@pytest.mark.parametrize("kind", list(KINDS))
+def test_a_virtual_bench_takes_no_config_and_opens_nothing() -> None:
+    with pytest.raises(ValueError, match="a virtual bench takes none, got 'bitrate'"):
+        BenchSpec("virtual", {"bitrate": 1})
+    clock = RealTimeClock(PROFILE.control.lower_period, realtime=False)
+    with pytest.raises(ValueError, match="a virtual bench runs nothing"):
+        BenchSpec("virtual").open(PROFILE, clock)
+
+
+@pytest.mark.parametrize("kind", worker_kind_names())
 def test_each_kind_opens_a_configured_bench_that_closes(kind: str) -> None:
     """Opening touches no hardware: a "can" bench on a bus that does not exist opens, and only
     activating it would fail."""
@@ -64,7 +81,7 @@ def test_each_kind_opens_a_configured_bench_that_closes(kind: str) -> None:
 
 def test_unknown_kind_is_refused_with_the_kinds() -> None:
     with pytest.raises(ValueError, match=r"bench kind: must be one of emulated, can, "
-                                         r"emulated-can, got 'plc'"):
+                                         r"emulated-can, virtual, got 'plc'"):
         BenchSpec("plc")
     with pytest.raises(ValueError, match="bench kind"):
         bench_kind(None)
