@@ -430,8 +430,12 @@ def test_benches(api: Api) -> None:
     assert made["status"]["state"] in ("offline", "idle")
     api.refused("POST", "/api/benches", 409, "a bench named 'spare' already exists",
                 json={"name": "spare"})
-    api.refused("POST", "/api/benches", 422, "Input should be 'emulated', 'can' or 'emulated-can'",
+    api.refused("POST", "/api/benches", 422,
+                "Input should be 'emulated', 'can', 'emulated-can' or 'virtual'",
                 loc=("body", "kind"), json={"name": "x", "kind": "steam"})
+    api.refused("POST", "/api/benches", 422, "a virtual bench takes none, got 'bitrate'",
+                loc=("body", "config"), json={"name": "x", "kind": "virtual",
+                                              "config": {"bitrate": 1}})
     api.refused("POST", "/api/benches", 422, "interface of an emulated-can bench must be",
                 loc=("body", "config"),
                 json={"name": "x", "kind": "emulated-can", "config": {"interface": "socketcan"}})
