@@ -16,7 +16,10 @@ runs; all invalid points are listed at once. Each point runs ``run_headless`` in
 process; its row in ``DIR/results.parquet`` holds the point's parameters, the metrics exactly as
 ``trackbench simulate --json`` gives them (nested mappings flattened to dotted columns, lists as
 JSON text), ``verdict`` and ``wall_time_s``. A point that raises is a row with its ``error``.
-``--report FILE`` also writes app/report.py's campaign report of the rows. See docs/sweeps.md.
+``--report FILE`` also writes app/report.py's campaign report of the rows. ``--server URL``
+also stores each point, as it finishes, as a run of a virtual bench on that server (the
+import API, app/api/run_import.py): its row then has the ``run_id`` (or ``upload_error``). See
+docs/sweeps.md.
 """
 
 from __future__ import annotations

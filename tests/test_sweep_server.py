@@ -21,6 +21,7 @@ import pytest
 import yaml
 
 from app import protocol, run_record
+from app.api.run_import import IDLE_TIMEOUT
 from app.client import ApiError, Client
 from app.protocol import Hello, Reject, Welcome
 from app.scheduler import BenchBusy
@@ -260,6 +261,20 @@ def test_an_upload_that_fails_midway_leaves_an_interrupted_run_with_its_data(
     assert interrupted["trace"]["n_samples"] == 1000  # the first block
     faults = client.events(interrupted["id"], kind="fault")
     assert faults and faults[-1]["message"] == interrupted["message"]
+
+
+def test_an_abandoned_import_ends_interrupted_with_its_data(server: ServerThread,
+                                                            client: Client) -> None:
+    run = short_run()
+    run_id = client.import_run(profile_spec())["id"]
+    assert post_block(client, run_id, block(run.trace, 0, 700)).status_code == 200
+    imports = server.server.config.app.state.run_imports
+    imports.open[run_id].last_call -= IDLE_TIMEOUT + 1  # its client went away that long ago
+    imports.expire()  # what the server's expiry thread does every EXPIRY_PERIOD s
+    abandoned = client.run(run_id)
+    assert abandoned["state"] == "interrupted" and abandoned["trace"]["n_samples"] == 700
+    assert abandoned["message"] == "import abandoned: no upload for 600 s; 700 samples kept"
+    refused(post_block(client, run_id, block(run.trace, 700, 800)), 409, "is interrupted")
 
 
 # --- a virtual bench runs nothing -----------------------------------------------------------------

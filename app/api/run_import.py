@@ -16,12 +16,14 @@ An import is three calls, all by an operator:
 
 The trace is stored as float64 (a worker's as float32), so the server's metrics are the
 simulation's own. The trace writer of an import in progress lives in this process; an import
-with no call for ``IDLE_TIMEOUT`` s ends ``interrupted`` (its data kept), as does one open when
-the server restarts (the recorder's start-up recovery).
+with no call for ``IDLE_TIMEOUT`` s ends ``interrupted`` (its data kept; a daemon thread looks
+every ``EXPIRY_PERIOD`` s), as does one open when the server restarts (the recorder's start-up
+recovery).
 """
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from dataclasses import dataclass, field
@@ -58,10 +60,12 @@ from core.profiles import profile_from_dict
 from drivers.registry import executes_runs
 
 router = APIRouter(tags=["runs"])
+logger = logging.getLogger(__name__)
 
 # a block is a Parquet file, sent as plain bytes (what generated clients can send)
 BLOCK_BODY = {"requestBody": {"required": True, "content": {OCTET_STREAM: BINARY}}}
 IDLE_TIMEOUT = 600.0  # s without a call before an import in progress ends interrupted
+EXPIRY_PERIOD = 30.0  # s between looks for such imports
 _REGISTRY_LOCK = threading.Lock()
 
 
@@ -109,12 +113,26 @@ class Imports:
         return item
 
 
+    def watch(self) -> None:
+        """Expire abandoned imports every EXPIRY_PERIOD s, in a daemon thread of the server."""
+        def loop() -> None:
+            while True:
+                time.sleep(EXPIRY_PERIOD)
+                try:
+                    self.expire()
+                except Exception:  # a database hiccup: the next look tries again
+                    logger.exception("expiring abandoned run imports failed")
+
+        threading.Thread(target=loop, name="run-import-expiry", daemon=True).start()
+
+
 def get_imports(request: Request) -> Imports:
+    """The server's imports in progress (made, and watched, at the first import call)."""
     state = request.app.state
     with _REGISTRY_LOCK:
         if not hasattr(state, "run_imports"):
             state.run_imports = Imports(Recorder(state.engine, state.sessions))
-    state.run_imports.expire()
+            state.run_imports.watch()
     return state.run_imports
 
 
