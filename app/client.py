@@ -285,19 +285,27 @@ class Client:
     def upload_trace(self, run_id: int, trace: Mapping[str, np.ndarray],
                      block_bytes: int = TRACE_BLOCK_BYTES) -> dict[str, Any] | None:
         """Send an imported run's trace (``time`` and every channel) in Parquet blocks of at
-        most ``block_bytes`` of float64 values; the answer to the last block."""
+        most ``block_bytes`` of float64 values (halved while the server answers 413: its body
+        limit is lower); the answer to the last block."""
         names = list(trace)
         n = len(trace[names[0]]) if names else 0
         rows = max(1, block_bytes // (8 * max(1, len(names))))
-        answer = None
-        for start in range(0, n, rows):
+        answer, start = None, 0
+        while start < n:
             block = pa.table({name: np.asarray(trace[name][start:start + rows], dtype=float)
                               for name in names})
             buffer = io.BytesIO()
             pq.write_table(block, buffer, compression="zstd")
-            answer = self._json(self.http.post(
-                f"/api/runs/{run_id}/import/trace", content=buffer.getvalue(),
-                headers={**self._headers(), "Content-Type": "application/octet-stream"}))
+            try:
+                answer = self._json(self.http.post(
+                    f"/api/runs/{run_id}/import/trace", content=buffer.getvalue(),
+                    headers={**self._headers(), "Content-Type": "application/octet-stream"}))
+            except ApiError as exc:
+                if exc.status_code != 413 or rows == 1:
+                    raise
+                rows //= 2  # the server's body limit is lower than the default: halve
+                continue
+            start += rows
         return answer
 
     def finish_import(self, run_id: int, state: str, *, events: Sequence[Mapping[str, Any]] = (),

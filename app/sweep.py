@@ -379,9 +379,12 @@ def run_sweep(spec_path: str | Path, out_dir: Path, *, workers: int = 2,
 
         futures = [client.submit(simulated_point, point, simulate, pure=False)
                    for point in points]
+        pending = set(futures)
         try:
             for future in as_completed(futures):
                 row, run = future.result()
+                pending.discard(future)
+                future.release()  # a kept trace leaves the cluster's memory once here
                 rows.append(row)
                 if server is not None:  # from here, not the workers: one client, one token
                     row.update(upload_point(server, bench, str(spec["name"]),
@@ -390,7 +393,7 @@ def run_sweep(spec_path: str | Path, out_dir: Path, *, workers: int = 2,
                 if row["error"] or row.get("upload_error"):
                     code = 1
         except KeyboardInterrupt:
-            client.cancel(futures)
+            client.cancel(list(pending))
             code = INTERRUPTED
     results = write_results(rows, out_dir)
     if report is not None:

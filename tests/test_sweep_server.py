@@ -277,6 +277,23 @@ def test_an_abandoned_import_ends_interrupted_with_its_data(server: ServerThread
     refused(post_block(client, run_id, block(run.trace, 700, 800)), 409, "is interrupted")
 
 
+def test_blocks_shrink_to_a_lower_body_limit(tmp_path: Path) -> None:
+    database = f"sqlite:///{tmp_path}/small.db"
+    upgrade(database)
+    engine = make_engine(database)
+    printed: list[str] = []
+    bootstrap_admin(engine, out=printed.append)
+    engine.dispose()
+    app = create_app(database, spawn_local_workers=False, max_body_bytes=100_000)
+    with ServerThread(app) as thread, Client.login(
+            thread.url, "admin", re.search(r"password (\S+)", printed[0]).group(1)) as admin:
+        admin.post("/benches", {"name": "virtual", "kind": "virtual"})
+        run = short_run()  # 2000 rows: one default block of ~720 kB, over this limit
+        stored = admin.store_simulated_run(profile_spec(), run.trace, run.status, run.events)
+    assert stored["trace"]["n_samples"] == 2000 and stored["trace"]["complete"]
+    assert stored["measurements"] == run.metrics["measurements"]
+
+
 # --- a virtual bench runs nothing -----------------------------------------------------------------
 
 
