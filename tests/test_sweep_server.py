@@ -263,7 +263,7 @@ def test_an_upload_that_fails_midway_leaves_an_interrupted_run_with_its_data(
     assert faults and faults[-1]["message"] == interrupted["message"]
 
 
-def test_an_abandoned_import_ends_interrupted_with_its_data(server: ServerThread,
+def test_an_abandoned_or_aborted_import_ends_with_its_data(server: ServerThread,
                                                             client: Client) -> None:
     run = short_run()
     run_id = client.import_run(profile_spec())["id"]
@@ -275,6 +275,14 @@ def test_an_abandoned_import_ends_interrupted_with_its_data(server: ServerThread
     assert abandoned["state"] == "interrupted" and abandoned["trace"]["n_samples"] == 700
     assert abandoned["message"] == "import abandoned: no upload for 600 s; 700 samples kept"
     refused(post_block(client, run_id, block(run.trace, 700, 800)), 409, "is interrupted")
+    # an operator may abort an import in progress: it ends aborted, its data kept
+    run_id = client.import_run(profile_spec())["id"]
+    assert post_block(client, run_id, block(run.trace, 0, 300)).status_code == 200
+    assert client.abort_run(run_id)["state"] == "aborted"
+    refused(post_block(client, run_id, block(run.trace, 300, 400)), 409, "it is aborted")
+    refused(client.http.post(f"/api/runs/{run_id}/import/finish", json={"state": "completed"},
+                             headers=client._headers()), 409, "it is aborted")
+    assert client.run(run_id)["trace"]["n_samples"] == 300
 
 
 def test_blocks_shrink_to_a_lower_body_limit(tmp_path: Path) -> None:

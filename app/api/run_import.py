@@ -106,11 +106,20 @@ class Imports:
         run = find_run(session, run_id)
         with self.lock:
             item = self.open.get(run_id)
+            if item is not None and run.state is not RunState.RUNNING:
+                del self.open[run_id]  # ended from outside (an operator's abort): let go
+                item = None  # (every block was flushed when it came)
         if item is None:
             conflict(f"run {run_id} is not an import in progress (it is {run.state.value}; "
                      f"an import takes blocks until it is finished, once)")
         item.last_call = time.monotonic()
         return item
+
+    def still_open(self, run_id: int, item: OpenImport) -> None:
+        """409 unless ``item`` is still the run's import in progress (under its lock)."""
+        with self.lock:
+            if self.open.get(run_id) is not item:  # finished or expired meanwhile
+                conflict(f"run {run_id} is not an import in progress")
 
 
     def watch(self) -> None:
@@ -186,9 +195,13 @@ def create_imported_run(body: RunImportCreate, user: Operator, session: SessionD
         return run
 
     run = with_retry(session, store)
-    profile = profile_from_dict(dict(run.profile_version.spec))
-    # float64: the server's metrics of the stored trace are the simulation's own
-    writer = TraceWriter(imports.recorder.engine, run.id, TRACE_CHANNELS, dtype="float64")
+    try:
+        profile = profile_from_dict(dict(run.profile_version.spec))
+        # float64: the server's metrics of the stored trace are the simulation's own
+        writer = TraceWriter(imports.recorder.engine, run.id, TRACE_CHANNELS, dtype="float64")
+    except Exception as exc:  # never a run left running with no import to end it
+        imports.recorder.fail(run.id, f"import failed: {type(exc).__name__}: {exc}")
+        raise
     with imports.lock:
         imports.open[run.id] = OpenImport(ActiveRun(run.id, profile, writer))
     return run_out(session, refreshed(session, run))
@@ -224,6 +237,7 @@ def upload_imported_trace(run_id: Id, user: Operator, session: SessionDep, impor
     item = imports.take(session, run_id)
     columns = block_columns(data)
     with item.lock:
+        imports.still_open(run_id, item)
         writer, times = item.active.writer, columns.pop("time")
         try:
             writer.append(times, columns)
