@@ -95,10 +95,14 @@ class Imports:
             for item in stale:
                 del self.open[item.active.run_id]
         for item in stale:
+            kept = item.active.writer.n_samples
             with item.lock:
-                self.recorder.interrupt(item.active, f"import abandoned: no upload for "
-                                                     f"{IDLE_TIMEOUT:.0f} s; "
-                                                     f"{item.active.writer.n_samples} samples kept")
+                try:
+                    self.recorder.interrupt(item.active, f"import abandoned: no upload for "
+                                                         f"{IDLE_TIMEOUT:.0f} s; {kept} "
+                                                         f"samples kept")
+                except ValueError:  # it ended from outside meanwhile (an operator's abort)
+                    pass
 
     def take(self, session: Session, run_id: int) -> OpenImport:
         """The import in progress of run ``run_id``: 404 for no run, 409 for a run that is
@@ -120,7 +124,6 @@ class Imports:
         with self.lock:
             if self.open.get(run_id) is not item:  # finished or expired meanwhile
                 conflict(f"run {run_id} is not an import in progress")
-
 
     def watch(self) -> None:
         """Expire abandoned imports every EXPIRY_PERIOD s, in a daemon thread of the server."""
