@@ -303,8 +303,9 @@ def write_report(report: CampaignReport, path: Path) -> Path:
 
 
 def check_server(server: Client, bench: str) -> None:
-    """Before anything runs: the server answers, the token is valid and ``bench`` is a virtual
-    bench (created if missing and the user is an admin). ValueError naming the URL or bench."""
+    """Before anything runs: the server answers, the token is valid, its user may store runs
+    (operator) and ``bench`` is a virtual bench (created if missing and the user is an admin).
+    ValueError naming the URL, the user or the bench."""
     try:
         user = server.me()
         try:
@@ -319,6 +320,9 @@ def check_server(server: Client, bench: str) -> None:
         raise ValueError(f"--server {server.base_url}: unreachable ({exc})") from None
     except ApiError as exc:
         raise ValueError(f"--server {server.base_url}: {exc}") from None
+    if user.get("role") not in ("operator", "admin"):
+        raise ValueError(f"--user: {user.get('name')!r} is a {user.get('role')}: storing runs "
+                         "needs the operator role")
     if found["kind"] != "virtual":
         raise ValueError(f"--bench: bench {bench!r} is of kind {found['kind']!r}; a sweep "
                          "stores its runs on a bench of kind 'virtual'")

@@ -34,7 +34,7 @@ from app.storage import (
     session_scope,
     upgrade,
 )
-from app.sweep import plan_sweep, simulate_point_run
+from app.sweep import check_server, plan_sweep, simulate_point_run
 from core.loop import TRACE_COLUMNS
 from tests.test_sweep import SHORT
 
@@ -45,7 +45,8 @@ PASSWORD = "sweep password"
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerThread]:
-    """A server without workers, the operator cleo and the virtual bench ``virtual``."""
+    """A server without workers, the operator cleo, the viewer vera and the virtual bench
+    ``virtual``."""
     database = f"sqlite:///{tmp_path_factory.mktemp('sweep-server')}/lab.db"
     upgrade(database)
     engine = make_engine(database)
@@ -56,6 +57,7 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerThread]:
     with ServerThread(create_app(database, spawn_local_workers=False)) as thread:
         with Client.login(thread.url, "admin", password) as admin:
             admin.post("/users", {"name": "cleo", "role": "operator", "password": PASSWORD})
+            admin.post("/users", {"name": "vera", "role": "viewer", "password": PASSWORD})
             admin.post("/benches", {"name": "virtual", "kind": "virtual"})
         yield thread
 
@@ -167,6 +169,14 @@ def test_an_unreachable_server_is_named_and_nothing_runs(tmp_path: Path, run_cli
     emulated = run_cli(*sweep_args(tmp_path, server.url, {"segments.0.speed": [1.0]},
                                    "--bench", "emulated"))
     assert emulated.code == 2 and "of kind 'emulated'" in emulated.err
+    with Client.login(server.url, "cleo", PASSWORD) as cleo:
+        cleo.post("/auth/revoke")  # a token that is no longer valid
+        with pytest.raises(ValueError, match=f"--server {server.url}: 401: invalid token"):
+            check_server(cleo, "virtual")
+    with Client.login(server.url, "vera", PASSWORD) as vera:
+        with pytest.raises(ValueError, match="'vera' is a viewer: storing runs needs the "
+                                             "operator role"):
+            check_server(vera, "virtual")
     assert not (tmp_path / "out").exists()
 
 
