@@ -211,6 +211,9 @@ ROUTES: dict[tuple[str, str], str | None] = {
     ("GET", "/api/runs/{run_id}/canlog"): "viewer",
     ("GET", "/api/runs/{run_id}/report"): "viewer",
     ("POST", "/api/runs/{run_id}/notes"): "operator",
+    ("POST", "/api/runs/import"): "operator",
+    ("POST", "/api/runs/{run_id}/import/trace"): "operator",
+    ("POST", "/api/runs/{run_id}/import/finish"): "operator",
     ("GET", "/api/campaigns/{campaign_id}/report"): "viewer",
     ("POST", "/api/campaigns"): "operator",
     ("GET", "/api/campaigns"): "viewer",
@@ -448,8 +451,12 @@ def test_benches(api: Api) -> None:
     assert made["status"]["state"] in ("offline", "idle")
     api.refused("POST", "/api/benches", 409, "a bench named 'spare' already exists",
                 json={"name": "spare"})
-    api.refused("POST", "/api/benches", 422, "Input should be 'emulated', 'can' or 'emulated-can'",
+    api.refused("POST", "/api/benches", 422,
+                "Input should be 'emulated', 'can', 'emulated-can' or 'virtual'",
                 loc=("body", "kind"), json={"name": "x", "kind": "steam"})
+    api.refused("POST", "/api/benches", 422, "a virtual bench takes none, got 'bitrate'",
+                loc=("body", "config"), json={"name": "x", "kind": "virtual",
+                                              "config": {"bitrate": 1}})
     api.refused("POST", "/api/benches", 422, "interface of an emulated-can bench must be",
                 loc=("body", "config"),
                 json={"name": "x", "kind": "emulated-can", "config": {"interface": "socketcan"}})
