@@ -34,6 +34,7 @@ from core.control import (
     LowerLayerConfig,
     SpeedTrackingGains,
 )
+from core.lower_periods import _ROW0, ROW_VALUES, LowerPeriods, PeriodRunner, lower_period
 from core.pair import Pair, tuple_new
 from core.profiles import MAX_DELAY_SAMPLES, CommandDelay, ProfileState, TestProfile
 from core.safety import SafetyLimits, check_sample
@@ -203,6 +204,7 @@ def run_loop(
     on_start: Callable[[], None] | None = None,
     environment: Environment | None = None,
     compiled_upper: bool = True,
+    compiled_periods: bool = True,
 ) -> LoopResult:
     """Run ``profile`` on ``bench`` from clock time 0 to the profile's duration.
 
@@ -214,6 +216,10 @@ def run_loop(
     there, so the loop's own set-up is not counted as lateness). ``environment`` gives the
     chamber channels at each upper step (None: NaN, no chamber). ``compiled_upper=False`` runs
     the upper layer's Python path only (the reference its compiled step is tested against).
+    A bench that offers a compiled run of lower-layer periods on this clock (``period_runner``,
+    core.lower_periods: the emulated bench in virtual time) runs the periods between two upper
+    steps in one call; ``compiled_periods=False`` runs every period through read() and write()
+    instead, as on any other bench (the reference the compiled periods are tested against).
     Any safety trip, bench fault or stop request stops the bench (torque ramps to zero) and
     ends the run with an event; the data up to that moment is kept. An exception inside the
     loop also stops the bench first.
@@ -223,10 +229,16 @@ def run_loop(
                compiled_upper)
     rows: list[tuple] = []
     block: list[tuple] = []
+    runner = _period_runner(bench, clock, lower) if compiled_periods else None
+    table = None
     try:
-        status = run.execute(stop_request, progress, _recorder(rows, block, on_block,
-                                                                block_steps, keep_trace),
-                             on_start)
+        if runner is None:
+            status = run.execute(stop_request, progress, _recorder(rows, block, on_block,
+                                                                    block_steps, keep_trace),
+                                 on_start)
+        else:
+            table = _Table(profile, keep_trace, block, on_block, block_steps)
+            status = run.execute_compiled(runner, table, stop_request, progress, on_start)
     except Exception as exc:
         bench.stop()
         run.emit("fault", f"loop error: {type(exc).__name__}: {exc}")
@@ -236,8 +248,51 @@ def run_loop(
             on_block(list(block))
     result = LoopResult(status, run.last_time, run.events)
     if keep_trace:
-        result.trace = rows_to_trace(rows)
+        result.trace = rows_to_trace(rows) if table is None else table.trace()
     return result
+
+
+def _period_runner(bench: Bench, clock: Clock, lower: LowerLayerConfig) -> PeriodRunner | None:
+    """The bench's compiled run of lower-layer periods on this clock, if it has one and the
+    lower layer is the speed-tracking one it runs."""
+    offer = getattr(bench, "period_runner", None)
+    if offer is None or lower.mode != "speed":
+        return None
+    return offer(clock)
+
+
+class _Table:
+    """The trace as one preallocated float table (the compiled periods write into it): every
+    period's row when the trace is kept, else the current upper step's only; rows reach
+    ``on_block`` as tuples in blocks of exactly ``block_steps``, as ``_recorder`` hands them."""
+
+    def __init__(self, profile: TestProfile, keep_trace: bool, block: list[tuple],
+                 on_block: Callable[[list[tuple]], None] | None, block_steps: int) -> None:
+        control = profile.control
+        steps = round(profile.duration / control.lower_period)
+        size = steps if keep_trace else control.lower_steps_per_upper
+        self.rows = np.full((size, len(TRACE_COLUMNS)), math.nan)
+        self.keep = keep_trace
+        self.recorded = 0  # periods with a complete row
+        self._block, self._on_block, self._block_steps = block, on_block, block_steps
+
+    def first_row(self, k: int) -> int:
+        """The period that row 0 holds from upper step k on."""
+        return 0 if self.keep else k
+
+    def recorded_to(self, k: int, row0: int) -> None:
+        """Periods up to k − 1 are complete: hand the new rows out."""
+        if self._on_block is not None:
+            new = self.rows[self.recorded - row0:k - row0].tolist()
+            self._block.extend(map(tuple, new))
+            while len(self._block) >= self._block_steps:
+                self._on_block(self._block[:self._block_steps])
+                del self._block[:self._block_steps]
+        self.recorded = k
+
+    def trace(self) -> TraceArrays:
+        table = self.rows[:self.recorded]
+        return {name: table[:, i].copy() for i, name in enumerate(TRACE_COLUMNS)}
 
 
 def _recorder(rows, block, on_block, block_steps, keep_trace) -> Callable[[tuple], None]:
@@ -338,6 +393,72 @@ class _Run:
             record((t, speed[0], speed[1], torque[0], torque[1], sample.steering_angle, *out,
                     *held))  # fmt: skip
         return self._end("completed", "end", f"completed at {self.last_time:.3f} s")
+
+    def execute_compiled(self, runner: PeriodRunner, table: _Table, stop_request, progress,
+                         on_start=None) -> str:
+        """``execute`` with the bench's compiled periods: each upper step's period in Python
+        (read, safety, upper step, then core.lower_periods' period and write), the periods up
+        to the next upper step through ``runner``, and in Python again any it hands back."""
+        profile, control = self.profile, self.profile.control
+        dt, per_upper = control.lower_period, control.lower_steps_per_upper
+        steps = round(profile.duration / dt)
+        ccc = "on" if self.lower.config.cross_coupling.enabled else "off"
+        self.emit("start", f"{profile.name}: {profile.duration:g} s, cross-coupling {ccc}")
+        delayed = any(isinstance(d, CommandDelay) for d in profile.disturbances)
+        periods = LowerPeriods.create(dt, self.lower._state, self.lower._gains, self.safety,
+                                      delayed, table.rows)
+        if on_start is not None:
+            on_start()
+        for k0 in range(0, steps, per_upper):
+            end = min(k0 + per_upper, steps)
+            row0 = table.first_row(k0)
+            periods.start_rows(row0)
+            k = k0
+            try:
+                while k < end:
+                    status = self._python_period(periods, table, k, k == k0, stop_request,
+                                                 progress)
+                    if status is not None:
+                        return status
+                    k += 1
+                    if k < end:
+                        done = runner(periods, k, end - k)
+                        if done:
+                            k += done
+                            self.last_time = (k - 1) * dt
+            finally:  # also on the way out: the rows so far, as the per-period path has them
+                table.recorded_to(k, row0)
+        return self._end("completed", "end", f"completed at {self.last_time:.3f} s")
+
+    def _python_period(self, periods: LowerPeriods, table: _Table, k: int, upper: bool,
+                       stop_request, progress) -> str | None:
+        """One period of ``execute_compiled`` in Python; the run's status if it ends here."""
+        t = k * periods.dt
+        self.clock.wait_until(t)
+        sample = self.bench.read()
+        self.last_time = t
+        trip = check_sample(sample, self.safety, periods.sync_error, t)
+        if trip:
+            return self._end("failed", *trip)
+        speed, torque = sample.sprocket_speed, sample.sprocket_torque
+        if upper:
+            if stop_request is not None and (reason := stop_request()):
+                return self._end(*_stop_kind(reason))
+            target, held, delay_steps = self._upper_step(sample, t)
+            if not math.isfinite(target[0] + target[1]):
+                self.lower.cycle(target, speed, torque)  # raises the lower layer's ValueError
+            periods.hold(target, delay_steps)
+            row0 = int(periods.variables[_ROW0])
+            table.rows[k - row0:k - row0 + self.profile.control.lower_steps_per_upper,
+                       ROW_VALUES:] = held
+            if progress is not None:
+                progress(t)
+        if not lower_period(periods.control_state, periods.control_gains, periods.variables,
+                            periods.delay_lines, periods.rows, k, t, *speed, *torque,
+                            sample.steering_angle):
+            raise RuntimeError("the compiled safety check disagrees with check_sample")
+        self.bench.write(tuple_new(Pair, periods.commands))
+        return None
 
     def _upper_step(self, sample: BenchSample, t: float) -> tuple[Pair, tuple, tuple]:
         """One upper-layer step: (targets, the channels it holds, delay in periods per side)."""

@@ -46,7 +46,8 @@ import numpy as np
 from numba import njit
 from scipy.linalg import expm
 
-from core.bench_interface import BenchSample, Clock
+from core.bench_interface import BenchSample, Clock, VirtualClock
+from core.lower_periods import LowerPeriods, PeriodRunner, lower_period
 from core.pair import Pair, tuple_new
 from core.profiles import CommandDelay, SensorBias, TorquePulse
 from core.validation import check_fields, finite, in_range, one_of
@@ -328,6 +329,37 @@ def _measure(sides, noise, j):
     torque = (_reading(left[_TE], left[_TORQUE_SENSOR:], noise[j + 2]),
               _reading(right[_TE], right[_TORQUE_SENSOR:], noise[j + 3]))
     return speed, torque
+
+
+@njit(cache=True)
+def _run_periods(sides, noise, j, k, cmd_l, cmd_r, delay_l, delay_r, ramp_steps, inv_h, k_limit,
+                 angle, motor_l, motor_r, first, count, dt, state, gains, variables, delay_lines,
+                 rows):
+    """Lower-layer periods first .. first + count − 1 in one call, each as the loop would run
+    it through read() and write() (drivers/emulated.py's plant, core.lower_periods' period), as
+    long as no period's integration reaches substep k_limit (the driver's next update or the
+    next event, Python's). Stops before a period whose sample breaks a safety limit, its noise
+    not drawn. Returns (periods done, substeps integrated, commands, the noise index)."""
+    done = 0
+    while done < count:
+        p = first + done
+        t = p * dt
+        k_end = math.floor(t * inv_h + 1e-6)
+        if k_end > k_limit or j + 4 > noise.size:
+            break
+        if k_end > k:
+            _substeps(k, k_end, cmd_l, cmd_r, delay_l, delay_r, -1, ramp_steps, sides)
+            k = k_end
+        (speed_l, speed_r), (torque_l, torque_r) = _measure(sides, noise, j)
+        if not lower_period(state, gains, variables, delay_lines, rows, p, t, speed_l, speed_r,
+                            torque_l, torque_r, angle):
+            break  # the loop reads this period again (same state, same noise) and trips
+        j += 4
+        left, right = state[0, 2], state[0, 3]  # write(): the commands, clamped
+        cmd_l = motor_l if left > motor_l else -motor_l if left < -motor_l else left
+        cmd_r = motor_r if right > motor_r else -motor_r if right < -motor_r else right
+        done += 1
+    return done, k, cmd_l, cmd_r, j
 
 
 def _side_row(side: SideParams, drive_time_constant: float, h: float, speed: float,
@@ -640,6 +672,40 @@ class EmulatedBench:
         the next write() obeys by stopping (the ramp to zero); thread-safe, idempotent."""
         self._halted = True
         return "emulated bench: torque commands blocked, ramp to zero from the next cycle"
+
+    # the loop's fast path (issue 18)
+
+    def period_runner(self, clock: Clock) -> PeriodRunner | None:
+        """Several lower-layer periods per compiled call (core.lower_periods), offered to a loop
+        on this bench's own virtual clock (time is then the loop's to set); None otherwise."""
+        if clock is not self._clock or type(clock) is not VirtualClock:
+            return None
+        return self._run_periods
+
+    def _run_periods(self, periods: LowerPeriods, first: int, count: int) -> int:
+        """PeriodRunner: the periods as read(), the loop's lower_period and write() would run
+        them, compiled up to the next event or driver update that falls inside a period's
+        integration (the driver's update due at the start is made here, as _advance_to would
+        make it first). A fault, a stop or a halt leaves every period to the loop's Python."""
+        if self._faults or self._halted or self._stop_k >= 0 or self._next_event_k <= self._k:
+            return 0
+        if self._k == self._next_driver_k:
+            self._update_driver(self._k)
+        j = self._noise_i
+        if j + 4 * count > len(self._noise):  # the same normals in the same order as read()
+            self._noise = np.concatenate((self._noise[j:], self._rng.standard_normal(_NOISE_BLOCK)))
+            j = 0
+        k_limit = min(self._next_driver_k, self._next_event_k - 1, 2**62)
+        done, self._k, self._cmd_l, self._cmd_r, self._noise_i = _run_periods(
+            self._sides, self._noise, j, self._k, self._cmd_l, self._cmd_r, self._delay_l,
+            self._delay_r, self._ramp_steps, self._inv_h, int(k_limit), self._steering_angle,
+            *self._motor_limits, first, count, periods.dt, periods.control_state,
+            periods.control_gains, periods.variables, periods.delay_lines, periods.rows)
+        if done:
+            t = (first + done - 1) * periods.dt
+            self._advanced_to = t
+            self._clock.wait_until(t)
+        return done
 
     # the lifecycle
 

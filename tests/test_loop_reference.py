@@ -54,7 +54,8 @@ def test_the_compiled_loop_reproduces_the_recorded_reference_trace(name):
     table = _table(name, compiled=True, columns=columns)
     _assert_close(table[::STRIDE], reference[f"{name}/rows"], columns)
     sums, expected = table.sum(axis=0), reference[f"{name}/sums"]
-    assert np.allclose(sums, expected, rtol=RELATIVE, atol=RELATIVE * len(table))
+    # equal_nan: the chamber channels, NaN without a chamber, stay NaN
+    assert np.allclose(sums, expected, rtol=RELATIVE, atol=RELATIVE * len(table), equal_nan=True)
 
 
 def test_the_compiled_and_the_python_upper_path_give_the_same_trace():
