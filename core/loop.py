@@ -34,7 +34,7 @@ from core.control import (
     LowerLayerConfig,
     SpeedTrackingGains,
 )
-from core.lower_periods import _ROW0, ROW_VALUES, LowerPeriods, PeriodRunner, lower_period
+from core.lower_periods import ROW_VALUES, LowerPeriods, PeriodRunner, lower_period
 from core.pair import Pair, tuple_new
 from core.profiles import MAX_DELAY_SAMPLES, CommandDelay, ProfileState, TestProfile
 from core.safety import SafetyLimits, check_sample
@@ -339,6 +339,7 @@ class _Run:
         self.heading = _HeadingTracker()
         self.yaw_angle = 0.0
         self.flags_seen: set[str] = set()
+        self.per_upper = profile.control.lower_steps_per_upper
 
     def emit(self, kind: str, message: str) -> None:
         event = LoopEvent(self.last_time, kind, message)
@@ -416,8 +417,8 @@ class _Run:
             k = k0
             try:
                 while k < end:
-                    status = self._python_period(periods, table, k, k == k0, stop_request,
-                                                 progress)
+                    status = self._python_period(periods, table, k, row0, k == k0,
+                                                 stop_request, progress)
                     if status is not None:
                         return status
                     k += 1
@@ -430,8 +431,8 @@ class _Run:
                 table.recorded_to(k, row0)
         return self._end("completed", "end", f"completed at {self.last_time:.3f} s")
 
-    def _python_period(self, periods: LowerPeriods, table: _Table, k: int, upper: bool,
-                       stop_request, progress) -> str | None:
+    def _python_period(self, periods: LowerPeriods, table: _Table, k: int, row0: int,
+                       upper: bool, stop_request, progress) -> str | None:
         """One period of ``execute_compiled`` in Python; the run's status if it ends here."""
         t = k * periods.dt
         self.clock.wait_until(t)
@@ -448,9 +449,8 @@ class _Run:
             if not math.isfinite(target[0] + target[1]):
                 self.lower.cycle(target, speed, torque)  # raises the lower layer's ValueError
             periods.hold(target, delay_steps)
-            row0 = int(periods.variables[_ROW0])
-            table.rows[k - row0:k - row0 + self.profile.control.lower_steps_per_upper,
-                       ROW_VALUES:] = held
+            row = k - row0
+            table.rows[row:row + self.per_upper, ROW_VALUES:] = held
             if progress is not None:
                 progress(t)
         if not lower_period(periods.control_state, periods.control_gains, periods.variables,

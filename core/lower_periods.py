@@ -58,7 +58,9 @@ class LowerPeriods:
 
     def hold(self, target: tuple[float, float], delay_steps: tuple[int, int]) -> None:
         """The upper step's targets and delays for the periods until the next one."""
-        self.variables[[_TARGET_L, _TARGET_R, _DELAY_L, _DELAY_R]] = (*target, *delay_steps)
+        variables = self.variables  # element by element: a fancy index costs more than all four
+        variables[_TARGET_L], variables[_TARGET_R] = target
+        variables[_DELAY_L], variables[_DELAY_R] = delay_steps
 
     def start_rows(self, first_period: int) -> None:
         """Period ``first_period`` writes row 0 of ``rows`` from now on."""
