@@ -30,8 +30,13 @@ linearly implicit, so the step is stable for any smoothing speed. The state live
 grid: a read between grid points reports the state at the last grid point (at most one substep
 old). Delays and event times are rounded to the substep. The substeps and the sensor model are
 compiled with numba (``cache=True``: compiled once per machine, then loaded from ``__pycache__``);
-the driver and the events stay in Python. One file: the kernels and the class share the column
-layout of the plant's state array (``_sides``), which must not drift apart.
+the driver and the events stay in Python. In virtual time the loop can run whole stretches of
+lower-layer periods in one compiled call (``period_runner``: the plant's substeps and sensors
+with core.lower_periods' period and the write in between), bit-identical to read() and write().
+One file: the kernels and the class share the column layout of the plant's state array
+(``_sides``), which must not drift apart. numba's cache does not notice a change in a kernel
+from another module (``_run_periods`` inlines core.lower_periods and core.control): after
+editing one, delete the ``*.nbi``/``*.nbc`` files in drivers/__pycache__.
 """
 
 from __future__ import annotations
@@ -686,7 +691,9 @@ class EmulatedBench:
         """PeriodRunner: the periods as read(), the loop's lower_period and write() would run
         them, compiled up to the next event or driver update that falls inside a period's
         integration (the driver's update due at the start is made here, as _advance_to would
-        make it first). A fault, a stop or a halt leaves every period to the loop's Python."""
+        make it first). A fault, a stop or a halt leaves every period to the loop's Python; a
+        halt() that lands during a call acts at the loop's next Python period (at most one upper
+        step later in virtual time, microseconds of wall time) instead of at the next write."""
         if self._faults or self._halted or self._stop_k >= 0 or self._next_event_k <= self._k:
             return 0
         if self._k == self._next_driver_k:
