@@ -271,7 +271,8 @@ class _Table:
         control = profile.control
         steps = round(profile.duration / control.lower_period)
         size = steps if keep_trace else control.lower_steps_per_upper
-        self.rows = np.full((size, len(TRACE_COLUMNS)), math.nan)
+        # column-major: the trace's channels are its columns, each copied out in one piece
+        self.rows = np.full((size, len(TRACE_COLUMNS)), math.nan, order="F")
         self.keep = keep_trace
         self.recorded = 0  # periods with a complete row
         self._block, self._on_block, self._block_steps = block, on_block, block_steps

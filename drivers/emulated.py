@@ -601,8 +601,9 @@ class EmulatedBench:
 
     def _update_driver(self, k: int) -> None:
         """The driver's update at substep k: drive-torque commands from the speeds now."""
-        w_l, w_r = self._sides[:, _W].tolist()
-        self._sides[:, _TEC] = self._drive(k * self._h, w_l, w_r)
+        sides = self._sides
+        w_l, w_r = sides[0, _W], sides[1, _W]
+        sides[0, _TEC], sides[1, _TEC] = self._drive(k * self._h, float(w_l), float(w_r))
         self._next_driver_k += self._driver_steps
 
     # integration
