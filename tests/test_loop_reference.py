@@ -1,11 +1,18 @@
-"""The compiled upper step (issue 18) keeps the loop's traces: against the traces recorded with
-the Python path before it (tests/data/loop_reference.npz, see tests/trace_reference.py) and
-against the Python path run now, step for step in the upper layer's own terms too.
+"""The compiled upper step and the compiled lower-layer periods (issue 18) keep the loop's
+traces: against the recorded traces (tests/data/loop_reference.npz, see tests/trace_reference.py)
+and against the upper layer's Python path run now, step for step in the upper layer's own terms
+too. (tests/test_lower_periods.py holds the compiled periods to the per-period path.)
 
 Tolerance: relative 1e-9 of each channel's largest magnitude (absolute 1e-9 for channels that are
 all zero). The compiled step does the same IEEE operations in the same order, so today the
 traces are bit-identical; the tolerance leaves room for a libm or LLVM that rounds a sin/exp
 differently in the last bit, which a closed loop may amplify, but not for any change of model.
+That happened once: in the venv as reinstalled on 16 Dec 2026 at 21:57 (numpy 2.4.6, scipy
+1.17.1, numba 0.68.1; the first recording was made at 19:46, most likely with other builds) the
+unchanged code of that day no longer matched the first recording of ramp-steering (the driver's
+steering angle differed in its last bit from 0.388 s on, grown by the closed loop to 1.3e-4 of
+range in 60 s; delay-disturbance still matched bit for bit), so the reference was recorded
+again with the code just before the compiled periods (commit 5e3fa09) in this venv.
 """
 
 import math

@@ -1,6 +1,8 @@
 """The reference traces of tests/test_loop_reference.py: headless preset runs recorded with the
-loop as it was before the compiled upper step (issue 18), kept small (every STRIDE-th row plus
-each channel's sum over the whole run). Regenerate only on a deliberate change of behaviour:
+loop as it was before the compiled upper step (issue 18), recorded again with the code just
+before the compiled lower-layer periods after a venv reinstall moved a last bit (see
+tests/test_loop_reference.py), kept small (every STRIDE-th row plus each channel's sum over the
+whole run). Regenerate only on a deliberate change of behaviour, with the code before it:
 ``.venv/bin/python -m tests.trace_reference``.
 """
 
