@@ -35,7 +35,7 @@ lower-layer periods in one compiled call (``period_runner``: the plant's substep
 with core.lower_periods' period and the write in between), bit-identical to read() and write().
 One file: the kernels and the class share the column layout of the plant's state array
 (``_sides``), which must not drift apart. numba's cache does not notice a change in a kernel
-from another module (``_run_periods`` inlines core.lower_periods and core.control): after
+from another module (``_periods_kernel`` inlines core.lower_periods and core.control): after
 editing one, delete the ``*.nbi``/``*.nbc`` files in drivers/__pycache__.
 """
 
@@ -337,7 +337,7 @@ def _measure(sides, noise, j):
 
 
 @njit(cache=True)
-def _run_periods(sides, noise, j, k, cmd_l, cmd_r, delay_l, delay_r, ramp_steps, inv_h, k_limit,
+def _periods_kernel(sides, noise, j, k, cmd_l, cmd_r, delay_l, delay_r, ramp_steps, inv_h, k_limit,
                  angle, motor_l, motor_r, first, count, dt, state, gains, variables, delay_lines,
                  rows):
     """Lower-layer periods first .. first + count − 1 in one call, each as the loop would run
@@ -683,7 +683,8 @@ class EmulatedBench:
 
     def period_runner(self, clock: Clock) -> PeriodRunner | None:
         """Several lower-layer periods per compiled call (core.lower_periods), offered to a loop
-        on this bench's own virtual clock (time is then the loop's to set); None otherwise."""
+        on this bench's own virtual clock (the runner moves that clock on to its last period);
+        None otherwise."""
         if clock is not self._clock or type(clock) is not VirtualClock:
             return None
         return self._run_periods
@@ -704,7 +705,7 @@ class EmulatedBench:
             self._noise = np.concatenate((self._noise[j:], self._rng.standard_normal(_NOISE_BLOCK)))
             j = 0
         k_limit = min(self._next_driver_k, self._next_event_k - 1, 2**62)
-        done, self._k, self._cmd_l, self._cmd_r, self._noise_i = _run_periods(
+        done, self._k, self._cmd_l, self._cmd_r, self._noise_i = _periods_kernel(
             self._sides, self._noise, j, self._k, self._cmd_l, self._cmd_r, self._delay_l,
             self._delay_r, self._ramp_steps, self._inv_h, int(k_limit), self._steering_angle,
             *self._motor_limits, first, count, periods.dt, periods.control_state,
