@@ -11,6 +11,8 @@ handed to ``on_block`` must be the same.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -18,7 +20,7 @@ from core.bench_interface import VirtualClock
 from core.loop import TRACE_COLUMNS, LoopResult, run_loop
 from core.profiles import SensorBias, TestProfile, preset
 from core.safety import SafetyLimits
-from drivers.emulated import DriveFault, EmulatedBench
+from drivers.emulated import DriveFault, EmulatedBench, EmulatorParams
 from drivers.profile_bench import emulated_bench_for
 from tests.test_loop_reference import _assert_close
 
@@ -31,9 +33,10 @@ SHORT_RAMP = preset("ramp-steering").replace(duration=4.0, segments=[
      "duration": 0.5}])  # fmt: skip
 
 
-def _run(profile: TestProfile, compiled: bool, inject=(), **options) -> tuple[LoopResult, list]:
+def _run(profile: TestProfile, compiled: bool, inject=(), params=None,
+         **options) -> tuple[LoopResult, list]:
     clock = VirtualClock()
-    bench = emulated_bench_for(profile, clock)
+    bench = emulated_bench_for(profile, clock, params)
     for disturbance in inject:
         bench.inject(disturbance)
     blocks: list = []
@@ -46,9 +49,9 @@ def _table(result: LoopResult) -> np.ndarray:
     return np.column_stack([result.trace[column] for column in TRACE_COLUMNS])
 
 
-def _assert_same_runs(profile: TestProfile, inject=(), **options) -> LoopResult:
+def _assert_same_runs(profile: TestProfile, inject=(), params=None, **options) -> LoopResult:
     (compiled, compiled_blocks), (python, python_blocks) = (
-        _run(profile, flag, inject, block_steps=7, **options) for flag in (True, False))
+        _run(profile, flag, inject, params, block_steps=7, **options) for flag in (True, False))
     assert compiled.status == python.status
     assert compiled.end_time == python.end_time
     assert compiled.events == python.events
@@ -68,6 +71,15 @@ def test_a_turn_with_a_pulse_edge_inside_a_block_and_sensor_bias_runs_the_same()
     # on the substep grid where a period ends (read at 2.005 s sees it) and off it (the pulse)
     bias = SensorBias(channel="torque", side="right", value=300.0, start=2.005)
     _assert_same_runs(SHORT_RAMP, inject=[bias])
+
+
+def test_a_driver_off_the_upper_step_grid_and_a_500_hz_lower_layer_run_the_same():
+    # the driver's updates fall inside blocks (the runner hands those periods back), and each
+    # period integrates four substeps
+    profile = SHORT_RAMP.replace(control=SHORT_RAMP.control.replace(lower_rate_hz=500.0))
+    base = EmulatorParams()
+    params = replace(base, vehicle=replace(base.vehicle, driver_period=0.0035))
+    assert _assert_same_runs(profile, params=params).status == "completed"
 
 
 def test_a_safety_trip_inside_a_block_ends_the_run_at_the_same_period():
