@@ -30,8 +30,13 @@ linearly implicit, so the step is stable for any smoothing speed. The state live
 grid: a read between grid points reports the state at the last grid point (at most one substep
 old). Delays and event times are rounded to the substep. The substeps and the sensor model are
 compiled with numba (``cache=True``: compiled once per machine, then loaded from ``__pycache__``);
-the driver and the events stay in Python. One file: the kernels and the class share the column
-layout of the plant's state array (``_sides``), which must not drift apart.
+the driver and the events stay in Python. In virtual time the loop can run whole stretches of
+lower-layer periods in one compiled call (``period_runner``: the plant's substeps and sensors
+with core.lower_periods' period and the write in between), bit-identical to read() and write().
+One file: the kernels and the class share the column layout of the plant's state array
+(``_sides``), which must not drift apart. numba's cache does not notice a change in a kernel
+from another module (``_periods_kernel`` inlines core.lower_periods and core.control): after
+editing one, delete the ``*.nbi``/``*.nbc`` files in drivers/__pycache__.
 """
 
 from __future__ import annotations
@@ -46,7 +51,8 @@ import numpy as np
 from numba import njit
 from scipy.linalg import expm
 
-from core.bench_interface import BenchSample, Clock
+from core.bench_interface import BenchSample, Clock, VirtualClock
+from core.lower_periods import LowerPeriods, PeriodRunner, lower_period
 from core.pair import Pair, tuple_new
 from core.profiles import CommandDelay, SensorBias, TorquePulse
 from core.validation import check_fields, finite, in_range, one_of
@@ -330,6 +336,37 @@ def _measure(sides, noise, j):
     return speed, torque
 
 
+@njit(cache=True)
+def _periods_kernel(sides, noise, j, k, cmd_l, cmd_r, delay_l, delay_r, ramp_steps, inv_h, k_limit,
+                 angle, motor_l, motor_r, first, count, dt, state, gains, variables, delay_lines,
+                 rows):
+    """Lower-layer periods first .. first + count − 1 in one call, each as the loop would run
+    it through read() and write() (drivers/emulated.py's plant, core.lower_periods' period), as
+    long as no period's integration reaches substep k_limit (the driver's next update or the
+    next event, Python's). Stops before a period whose sample breaks a safety limit, its noise
+    not drawn. Returns (periods done, substeps integrated, commands, the noise index)."""
+    done = 0
+    while done < count:
+        p = first + done
+        t = p * dt
+        k_end = math.floor(t * inv_h + 1e-6)
+        if k_end > k_limit or j + 4 > noise.size:
+            break
+        if k_end > k:
+            _substeps(k, k_end, cmd_l, cmd_r, delay_l, delay_r, -1, ramp_steps, sides)
+            k = k_end
+        (speed_l, speed_r), (torque_l, torque_r) = _measure(sides, noise, j)
+        if not lower_period(state, gains, variables, delay_lines, rows, p, t, speed_l, speed_r,
+                            torque_l, torque_r, angle):
+            break  # the loop reads this period again (same state, same noise) and trips
+        j += 4
+        left, right = state[0, 2], state[0, 3]  # write(): the commands, clamped
+        cmd_l = motor_l if left > motor_l else -motor_l if left < -motor_l else left
+        cmd_r = motor_r if right > motor_r else -motor_r if right < -motor_r else right
+        done += 1
+    return done, k, cmd_l, cmd_r, j
+
+
 def _side_row(side: SideParams, drive_time_constant: float, h: float, speed: float,
               drive_torque: float, command: float, nbuf: int) -> np.ndarray:
     """A side's row of EmulatedBench._sides: at ``speed`` with the drive torque settled, the motor
@@ -564,8 +601,9 @@ class EmulatedBench:
 
     def _update_driver(self, k: int) -> None:
         """The driver's update at substep k: drive-torque commands from the speeds now."""
-        w_l, w_r = self._sides[:, _W].tolist()
-        self._sides[:, _TEC] = self._drive(k * self._h, w_l, w_r)
+        sides = self._sides
+        w_l, w_r = sides[0, _W], sides[1, _W]
+        sides[0, _TEC], sides[1, _TEC] = self._drive(k * self._h, float(w_l), float(w_r))
         self._next_driver_k += self._driver_steps
 
     # integration
@@ -640,6 +678,43 @@ class EmulatedBench:
         the next write() obeys by stopping (the ramp to zero); thread-safe, idempotent."""
         self._halted = True
         return "emulated bench: torque commands blocked, ramp to zero from the next cycle"
+
+    # the loop's fast path (issue 18)
+
+    def period_runner(self, clock: Clock) -> PeriodRunner | None:
+        """Several lower-layer periods per compiled call (core.lower_periods), offered to a loop
+        on this bench's own virtual clock (the runner moves that clock on to its last period);
+        None otherwise."""
+        if clock is not self._clock or type(clock) is not VirtualClock:
+            return None
+        return self._run_periods
+
+    def _run_periods(self, periods: LowerPeriods, first: int, count: int) -> int:
+        """PeriodRunner: the periods as read(), the loop's lower_period and write() would run
+        them, compiled up to the next event or driver update that falls inside a period's
+        integration (the driver's update due at the start is made here, as _advance_to would
+        make it first). A fault, a stop or a halt leaves every period to the loop's Python; a
+        halt() that lands during a call acts at the loop's next Python period (at most one upper
+        step later in virtual time, microseconds of wall time) instead of at the next write."""
+        if self._faults or self._halted or self._stop_k >= 0 or self._next_event_k <= self._k:
+            return 0
+        if self._k == self._next_driver_k:
+            self._update_driver(self._k)
+        j = self._noise_i
+        if j + 4 * count > len(self._noise):  # the same normals in the same order as read()
+            self._noise = np.concatenate((self._noise[j:], self._rng.standard_normal(_NOISE_BLOCK)))
+            j = 0
+        k_limit = min(self._next_driver_k, self._next_event_k - 1, 2**62)
+        done, self._k, self._cmd_l, self._cmd_r, self._noise_i = _periods_kernel(
+            self._sides, self._noise, j, self._k, self._cmd_l, self._cmd_r, self._delay_l,
+            self._delay_r, self._ramp_steps, self._inv_h, int(k_limit), self._steering_angle,
+            *self._motor_limits, first, count, periods.dt, periods.control_state,
+            periods.control_gains, periods.variables, periods.delay_lines, periods.rows)
+        if done:
+            t = (first + done - 1) * periods.dt
+            self._advanced_to = t
+            self._clock.wait_until(t)
+        return done
 
     # the lifecycle
 
