@@ -3,16 +3,19 @@ traces: against the recorded traces (tests/data/loop_reference.npz, see tests/tr
 and against the upper layer's Python path run now, step for step in the upper layer's own terms
 too. (tests/test_lower_periods.py holds the compiled periods to the per-period path.)
 
-Tolerance: relative 1e-9 of each channel's largest magnitude (absolute 1e-9 for channels that are
-all zero). The compiled step does the same IEEE operations in the same order, so today the
-traces are bit-identical; the tolerance leaves room for a libm or LLVM that rounds a sin/exp
-differently in the last bit, which a closed loop may amplify, but not for any change of model.
-That happened once: in the venv as reinstalled on 16 Dec 2026 at 21:57 (numpy 2.4.6, scipy
-1.17.1, numba 0.68.1; the first recording was made at 19:46, most likely with other builds) the
-unchanged code of that day no longer matched the first recording of ramp-steering (the driver's
-steering angle differed in its last bit from 0.388 s on, grown by the closed loop to 1.3e-4 of
-range in 60 s; delay-disturbance still matched bit for bit), so the reference was recorded
-again with the code just before the compiled periods (commit 5e3fa09) in this venv.
+Tolerances, relative to each channel's largest magnitude (absolute for channels that are all
+zero). Within one process, compiled against Python: 1e-9. The compiled step does the same IEEE
+operations in the same order, so the traces are bit-identical today; 1e-9 leaves room for a
+rounding in the last bit, not for any change of model. Against the recording: 1e-2. A recording
+is made on one machine with one set of builds, and a last-bit difference elsewhere (numba
+compiles for the host's CPU; libm's sin/exp) grows in a closed loop: on 16 Dec 2026 the first
+recording (made at 19:46) and the unchanged code of that day on a newly installed venv on an AMD
+EPYC host differed in the driver's steering angle in its last bit from 0.388 s on, grown to
+1.3e-4 of range in the speeds and torques in 60 s of ramp-steering, 1.0e-3 in the sync error,
+2.3e-3 in the small cross-coupling correction (delay-disturbance still matched bit for bit).
+The reference was recorded again on that host with the code just before the compiled periods
+(commit 5e3fa09). Against a recording the test catches a change of model, not of rounding; that
+the compiled paths change nothing is the in-process comparison's job.
 """
 
 import math
@@ -31,7 +34,8 @@ from tests.trace_reference import REFERENCE_FILE, REFERENCE_PRESETS, STRIDE
 
 pytestmark = pytest.mark.unit
 
-RELATIVE = 1e-9
+RELATIVE = 1e-9  # compiled against Python, in this process
+RECORDED = 1e-2  # against the recording, made on another host (see above)
 
 
 def _table(name: str, compiled: bool, columns=TRACE_COLUMNS) -> np.ndarray:
@@ -42,11 +46,12 @@ def _table(name: str, compiled: bool, columns=TRACE_COLUMNS) -> np.ndarray:
     return np.column_stack([result.trace[column] for column in columns])
 
 
-def _assert_close(actual: np.ndarray, expected: np.ndarray, columns=TRACE_COLUMNS) -> None:
+def _assert_close(actual: np.ndarray, expected: np.ndarray, columns=TRACE_COLUMNS,
+                  relative: float = RELATIVE) -> None:
     scale = np.maximum(np.nan_to_num(np.abs(expected)).max(axis=0), 1.0)
     worst = np.nan_to_num(np.abs(actual - expected) / scale).max(axis=0)
     same_nan = np.isnan(actual) == np.isnan(expected)
-    bad = [f"{columns[i]}: {worst[i]:.2e}" for i in np.flatnonzero(worst > RELATIVE)]
+    bad = [f"{columns[i]}: {worst[i]:.2e}" for i in np.flatnonzero(worst > relative)]
     bad += [f"{columns[i]}: NaN where the other is a number"
             for i in np.flatnonzero(~same_nan.all(axis=0))]
     assert not bad, bad
@@ -59,10 +64,10 @@ def test_the_compiled_loop_reproduces_the_recorded_reference_trace(name):
     columns = [str(c) for c in reference["columns"]]
     assert set(columns) <= set(TRACE_COLUMNS)
     table = _table(name, compiled=True, columns=columns)
-    _assert_close(table[::STRIDE], reference[f"{name}/rows"], columns)
+    _assert_close(table[::STRIDE], reference[f"{name}/rows"], columns, RECORDED)
     sums, expected = table.sum(axis=0), reference[f"{name}/sums"]
     # equal_nan: the chamber channels, NaN without a chamber, stay NaN
-    assert np.allclose(sums, expected, rtol=RELATIVE, atol=RELATIVE * len(table), equal_nan=True)
+    assert np.allclose(sums, expected, rtol=RECORDED, atol=RECORDED * len(table), equal_nan=True)
 
 
 def test_the_compiled_and_the_python_upper_path_give_the_same_trace():
