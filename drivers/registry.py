@@ -82,12 +82,28 @@ def _open_can(config: CanBenchConfig, profile: TestProfile, clock: Clock
     return closing(CanBench(loop_config(profile, config), clock))  # no bus touched yet
 
 
+EMULATED_CAN_INTERFACES = ("unix", "virtual")  # nodes in a process of their own / the worker's
+
+
 def _emulated_can_config(config: Mapping[str, Any]) -> CanBenchConfig:
-    if config.get("interface", "virtual") != "virtual":
-        raise ValueError(f"bench config: interface of an emulated-can bench must be "
-                         f"'virtual', got {config['interface']!r}")
-    # the virtual bus, a fresh channel unless the config names one
-    return _torque_config({"interface": "virtual", "channel": "", **config})
+    """The emulated nodes in a process of their own on a ``unix`` bus (the default: the loop
+    keeps its GIL, as with real drives), or in the worker's process on python-can's
+    ``virtual`` bus; a fresh channel unless the config names one."""
+    interface = config.get("interface", "unix")
+    if interface not in EMULATED_CAN_INTERFACES:
+        raise ValueError(f"bench config: interface of an emulated-can bench must be 'unix' "
+                         f"(nodes in a process of their own) or 'virtual' (in the worker's), "
+                         f"got {interface!r}")
+    return _torque_config({"interface": "unix", "channel": "", **config})
+
+
+def _emulated_can_safe_state(config: CanBenchConfig) -> str:
+    """The server's own bus reaches the nodes of a named channel; a fresh channel's nodes are
+    the worker's (in its process, or in a child that ends with it)."""
+    if not config.channel:
+        return ("emulated-can bench: its nodes ended with the worker (their channel is the "
+                "worker's own)")
+    return disable_drives(config)
 
 
 @contextmanager
@@ -108,11 +124,11 @@ KINDS: dict[str, BenchKind] = {kind.name: kind for kind in (
     BenchKind("can", "CiA 402 drives and DBC sensors on a real bus (drivers/can/)",
               _torque_config, _open_can, local_worker=False, realtime_only=True,
               real_plant=True, metrics=_can_metrics, safe_state=disable_drives),
-    BenchKind("emulated-can", "the CAN bench against emulated nodes on python-can's virtual "
-              "bus (drivers/can/rehearsal.py), for demos and CI",
+    BenchKind("emulated-can", "the CAN bench against emulated nodes in a process of their own "
+              "(drivers/can/rehearsal.py), for demos and CI",
               _emulated_can_config, _open_emulated_can, local_worker=True,
               realtime_only=True, real_plant=False, metrics=_can_metrics,
-              safe_state=disable_drives),
+              safe_state=_emulated_can_safe_state),
 )}  # fmt: skip
 
 

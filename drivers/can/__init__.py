@@ -12,6 +12,7 @@ from drivers.can.bench import (
 )
 from drivers.can.bus_load import FrameLoad, bus_load, check_bus_load, frame_bits
 from drivers.can.emulated_nodes import EmulatedCanNodes, emulated_can_bench
+from drivers.can.unix_bus import UnixBus, open_bus
 
 __all__ = [
     "CanBench",
@@ -23,9 +24,11 @@ __all__ = [
     "EmulatedCanNodes",
     "FrameLoad",
     "StopReport",
+    "UnixBus",
     "bus_load",
     "check_bus_load",
     "emulated_can_bench",
     "frame_bits",
+    "open_bus",
     "open_can_bench",
 ]

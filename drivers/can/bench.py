@@ -48,6 +48,7 @@ import math
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -164,6 +165,9 @@ class CanDrives(BringUp, Watchdog):
         self._sync_count = 0  # SYNCs of write() cycles (the watchdog counts in these)
         self.syncs_sent = 0  # every SYNC this bench has sent, the hold's included
         self.first_command_sync: int | None = None  # the SYNC of the first command
+        # told that number just before that SYNC goes out (a plant in another process starts
+        # there, see drivers/can/rehearsal.py)
+        self.on_first_command: Callable[[int], None] | None = None
         self.set_point_rate: float | None = None  # Hz, PT or PV by SDO: measured at bring-up
         self._sync_at_start = 0
         self._speed = [0.0, 0.0]
@@ -334,6 +338,11 @@ class CanDrives(BringUp, Watchdog):
         with self._lock:
             return tuple(self._faults.values())
 
+    def report_fault(self, source: str, text: str) -> None:
+        """A fault found outside the bench's own checks (the emulated nodes' process ended):
+        read() reports it from now on, so the loop stops as for any fault."""
+        self._latch(("external", source), text)
+
     def read_error_code(self, side: str) -> int:
         """The drive's error code 0x603F, over SDO (not for use inside the cycle)."""
         drive = self._drives[p.SIDES.index(side)]
@@ -359,6 +368,8 @@ class CanDrives(BringUp, Watchdog):
             self._release_hold()
         if self.first_command_sync is None:
             self.first_command_sync = self.syncs_sent + 1
+            if self.on_first_command is not None:
+                self.on_first_command(self.first_command_sync)
         self._targets = raw
         self._send_cycle(p.CW_ENABLE_OPERATION, raw)
 

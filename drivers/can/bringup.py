@@ -38,6 +38,7 @@ from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from drivers.can import protocol as p
 from drivers.can.config import interpolation_period
+from drivers.can.unix_bus import connect
 from drivers.can.watchdog import NMT_NAMES, NMT_OPERATIONAL, DriveView, FrameView
 
 logger = logging.getLogger("drivers.can.bench")
@@ -113,8 +114,7 @@ class BringUp:
             self._network.subscribe(frame_id, self._on_frame)
         cfg = self.config
         try:
-            self._network.connect(interface=cfg.interface, channel=cfg.channel,
-                                  bitrate=cfg.bitrate)
+            connect(self._network, cfg.interface, cfg.channel, cfg.bitrate)
         except Exception as exc:  # noqa: BLE001 - python-can raises many kinds here
             raise CanBenchError(f"CAN bus: cannot open interface {cfg.interface!r} channel "
                                 f"{cfg.channel!r} at {cfg.bitrate} bit/s: {exc}") from exc

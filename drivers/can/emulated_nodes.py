@@ -59,6 +59,7 @@ from core.bench_interface import BenchSample, Clock
 from core.pair import Pair
 from drivers.can import protocol as p
 from drivers.can.bench import CanBenchConfig, CanDrives, open_can_bench
+from drivers.can.unix_bus import connect
 from drivers.emulated import EmulatedBench, TrueState
 
 logger = logging.getLogger(__name__)
@@ -527,7 +528,7 @@ class EmulatedCanNodes:
         self._closing = threading.Event()
         self._watchdog: threading.Thread | None = None
         self.network = _RigNetwork()
-        self.network.connect(interface=interface, channel=channel, bitrate=bitrate)
+        connect(self.network, interface, channel, bitrate)
         try:
             self.drives = tuple(
                 EmulatedDrive(self.network, node_id, side, Path(eds), values, not_mappable,

@@ -32,82 +32,25 @@ in-process run uses it.
 
 from __future__ import annotations
 
-import time
-from collections.abc import Callable, Iterator
+import uuid
+from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import Any, Literal
+from dataclasses import replace
+from typing import Any
 
 from core.bench_interface import Clock
 from core.profiles import TestProfile
 from core.validation import one_of
-from drivers.can.bench import CanDrives
+from drivers.can.bench import CanDrives, open_can_bench
 from drivers.can.config import CanBenchConfig, loop_config
 from drivers.can.emulated_nodes import EmulatedCanNodes, emulated_can_bench
+from drivers.can.node_process import NodesProcess, NodesSpec
+from drivers.can.plant_clock import PlantClock, PlantTiming
+from drivers.can.unix_bus import INTERFACE as UNIX
 from drivers.emulated import EmulatorParams
 from drivers.profile_bench import emulated_bench_for
 
-PlantTiming = Literal["realtime", "sync"]
-
-
-class PlantClock:
-    """Time of an emulated plant: 0 until it starts, then seconds of real time since; or, with
-    ``sync_period``, ``sync_period`` per SYNC since (see the module docstring).
-
-    ``start()`` starts it now; ``start_at_sync(n)`` at the nodes' n-th SYNC, which they report
-    through ``on_sync`` as they process it (SYNCs still queued for them when the loop starts
-    must not move the plant); ``start_sync`` asks for that number when none was given (a
-    CanBench's ``first_command_sync``, None until its first command).
-    """
-
-    def __init__(self, sync_period: float | None = None,
-                 start_sync: Callable[[], int | None] | None = None) -> None:
-        if sync_period is not None and not 0 < sync_period < 1.0:
-            raise ValueError(f"sync_period: must be None or in (0, 1) s, got {sync_period!r}")
-        self.sync_period = sync_period
-        self.start_sync = start_sync
-        self._origin: float | None = None
-        self._start_sync: int | None = None
-        self._syncs = 0  # SYNCs since the start
-
-    @property
-    def started(self) -> bool:
-        return self._origin is not None
-
-    @property
-    def armed(self) -> bool:
-        return self._start_sync is not None or self.started
-
-    def start(self) -> None:
-        if self._origin is None:
-            self._origin = time.perf_counter()
-
-    def start_at_sync(self, number: int) -> None:
-        if not self.armed:
-            self._start_sync = number
-
-    def on_sync(self, number: int) -> None:
-        """The nodes process their ``number``-th SYNC (before reading the plant)."""
-        if self._start_sync is None and self.start_sync is not None:
-            self._start_sync = self.start_sync()
-        if self._start_sync is None or number < self._start_sync:
-            return
-        self.start()
-        self._syncs = number - self._start_sync
-
-    def now(self) -> float:
-        origin = self._origin
-        if origin is None:
-            return 0.0
-        if self.sync_period is not None:
-            return self._syncs * self.sync_period
-        return time.perf_counter() - origin
-
-    def wait_until(self, t: float) -> None:
-        """For the Clock protocol: the plant never waits."""
-        if not self.started:
-            raise RuntimeError("PlantClock.wait_until: the clock has not started")
-        time.sleep(max(0.0, t - self.now()))
-
+__all__ = ["PlantClock", "PlantTiming", "can_bench_for"]
 
 @contextmanager
 def can_bench_for(
@@ -120,7 +63,7 @@ def can_bench_for(
     plant_timing: PlantTiming = "realtime",
     activate: bool = True,
     **node_options: Any,
-) -> Iterator[tuple[CanDrives, EmulatedCanNodes]]:
+) -> Iterator[tuple[CanDrives, EmulatedCanNodes | NodesProcess]]:
     """A CanBench on ``clock`` and emulated nodes backed by ``emulated_bench_for(profile,
     plant_clock, params, seed)``, ready for ``run_loop(profile, bench, clock)``; both closed on
     exit. The plant's clock is a PlantClock that starts at the SYNC of
@@ -129,10 +72,18 @@ def can_bench_for(
     activates it).
 
     ``config`` defaults to CanBenchConfig on the virtual interface (a fresh channel unless it
-    names one); its loop rate is the profile's. ``node_options`` go to EmulatedCanNodes.
+    names one); its loop rate is the profile's. Its interface places the nodes: ``virtual``
+    in this process (EmulatedCanNodes), ``unix`` in a process of their own (NodesProcess, see
+    the module docstring). ``node_options`` go to EmulatedCanNodes (plain values only for
+    ``unix``: they are pickled).
     """
     one_of("plant_timing", plant_timing, ("realtime", "sync"))
     config = loop_config(profile, config or CanBenchConfig(interface="virtual", channel=""))
+    if config.interface == UNIX:
+        with _nodes_in_a_process(profile, clock, config, params, seed, plant_timing, activate,
+                                 node_options) as pair:
+            yield pair
+        return
     plant_clock = PlantClock(profile.control.lower_period if plant_timing == "sync" else None)
     plant = emulated_bench_for(profile, plant_clock, params, seed)
     node_options.setdefault("on_sync", plant_clock.on_sync)
@@ -142,3 +93,28 @@ def can_bench_for(
         if activate:
             bench.activate()
         yield bench, nodes
+
+
+@contextmanager
+def _nodes_in_a_process(
+    profile: TestProfile, clock: Clock, config: CanBenchConfig, params: EmulatorParams | None,
+    seed: int | None, plant_timing: PlantTiming, activate: bool, node_options: dict[str, Any],
+) -> Iterator[tuple[CanDrives, NodesProcess]]:
+    """can_bench_for with the nodes in a child process on a ``unix`` channel (fresh unless
+    named); the bench is configured first (its checks need no child)."""
+    if not config.channel:
+        config = replace(config, channel=f"trackbench-{uuid.uuid4().hex[:12]}")
+    bench = open_can_bench(config, clock)
+    options = {"node_ids": config.node_ids, "eds": str(config.eds), "dbc": str(config.dbc),
+               **node_options}
+    spec = NodesSpec(profile.model_dump(mode="json"), config.channel, config.interface,
+                     config.bitrate, params, seed, plant_timing, options)
+    with NodesProcess(spec, on_exit=lambda text: bench.report_fault("nodes", text)) as nodes:
+        # the plant starts at the first command's SYNC: the child is told just before it
+        bench.on_first_command = lambda sync: nodes.tell("start_plant_at_sync", sync)
+        try:
+            if activate:
+                bench.activate()
+            yield bench, nodes
+        finally:
+            bench.close()

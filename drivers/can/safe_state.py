@@ -17,6 +17,7 @@ import can
 
 from drivers.can import protocol as p
 from drivers.can.config import CanBenchConfig
+from drivers.can.unix_bus import open_bus
 
 logger = logging.getLogger(__name__)
 
@@ -38,8 +39,7 @@ def disable_frames(node_id: int) -> list[can.Message]:
 def disable_drives(config: CanBenchConfig) -> str:
     """Disable both drives over a bus of our own; what was done (or why it could not be)."""
     try:
-        bus = can.Bus(interface=config.interface, channel=config.channel,
-                      bitrate=config.bitrate)
+        bus = open_bus(config.interface, config.channel, config.bitrate)
     except Exception as exc:  # noqa: BLE001 - python-can raises many kinds here
         return (f"CAN safe state NOT reached: cannot open {config.interface} {config.channel!r} "
                 f"({type(exc).__name__}: {exc})")
