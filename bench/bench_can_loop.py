@@ -37,8 +37,10 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 import time
+from array import array
 from pathlib import Path
 
 import numpy as np
@@ -46,11 +48,13 @@ import numpy as np
 if __package__ in (None, ""):  # run as a file: make the repository importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from app.worker import BenchSpec, run_test, warm_up  # noqa: E402
+from app.worker import BenchSpec, warm_up  # noqa: E402
+from core.loop import run_loop  # noqa: E402
 from core.pair import Pair  # noqa: E402
 from core.profiles import TestProfile, preset  # noqa: E402
 from core.realtime_clock import LatenessStats, RealTimeClock  # noqa: E402
 from drivers.can import CanBenchConfig  # noqa: E402
+from drivers.can.bench import can_metrics  # noqa: E402
 from drivers.can.emulated_nodes import emulated_can_bench  # noqa: E402
 from drivers.emulated import EmulatedBench  # noqa: E402
 
@@ -145,44 +149,117 @@ def loop_profile(rate: float, seconds: float) -> TestProfile:
     )  # fmt: skip
 
 
-def loop_run(rate: float, seconds: float, feedback_timeout: float) -> dict:
-    """The two-layer loop as the worker runs it; the run's status, events and metrics."""
-    messages: list[tuple] = []
-    bench = BenchSpec("emulated-can", {"feedback_timeout": feedback_timeout})
-    status, metrics = run_test(loop_profile(rate, seconds), True, messages.append, bench=bench)
-    events = [m[1:] for m in messages if m[0] == "event" and m[2] not in ("start", "end")]
-    rows = sum(len(m[1]) for m in messages if m[0] == "frames")
-    return {"status": status, "events": events, "metrics": metrics or {}, "rows": rows}
+def process_cpu(pid: int) -> float:
+    """CPU time (s, user + system) of a process so far, from /proc (10 ms steps)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def loop_report(rate: float, run: dict) -> bool:
-    m = run["metrics"]
-    print(f"\ntwo-layer loop at {rate:g} Hz (upper 100 Hz), period {1e6 / rate:.0f} µs: "
-          f"{run['status']}, {run['rows']} periods recorded")
-    if "lateness_p50" not in m:
-        print(f"  no metrics: {run['events']}")
-        return rate != TARGET_RATE
+def child_pids() -> list[int]:
+    """This process's children (the emulated nodes' process, when there is one)."""
+    me = os.getpid()
+    return [int(task) for task in Path(f"/proc/{me}/task/{me}/children").read_text().split()]
+
+
+class MeteredClock(RealTimeClock):
+    """The worker's RealTimeClock that also meters CPU time during a run: the loop thread's
+    outside its waits, per period (``work``: read, both layers, write, the trace), the whole
+    loop process's, and its children's (the emulated nodes)."""
+
+    def start_run(self, reset_time: bool = False) -> None:
+        super().start_run(reset_time)
+        self.work = array("d")
+        self.wait_cpu = 0.0
+        self._metering = True
+        self._children = child_pids()
+        self._children_cpu = sum(map(process_cpu, self._children))
+        self._process_cpu = time.process_time()
+        self._left_wait = time.thread_time()
+
+    def wait_until(self, t: float) -> None:
+        if not getattr(self, "_metering", False):
+            super().wait_until(t)
+            return
+        entered = time.thread_time()
+        self.work.append(entered - self._left_wait)
+        super().wait_until(t)
+        self._left_wait = time.thread_time()
+        self.wait_cpu += self._left_wait - entered
+
+    def end_run(self) -> LatenessStats:
+        self._metering = False
+        self.process_cpu = time.process_time() - self._process_cpu - self.wait_cpu
+        self.children_cpu = sum(map(process_cpu, self._children)) - self._children_cpu
+        return super().end_run()
+
+
+def loop_run(rate: float, seconds: float, interface: str, feedback_timeout: float) -> dict:
+    """The two-layer loop as the worker runs it (an ``emulated-can`` bench on ``interface``:
+    ``unix``, the nodes in a process of their own; ``virtual``, in this one), metered."""
+    profile = loop_profile(rate, seconds)
+    clock = MeteredClock(period=profile.control.lower_period)
+    spec = BenchSpec("emulated-can", {"interface": interface,
+                                      "feedback_timeout": feedback_timeout})
+    with spec.open(profile, clock) as bench:
+        bench.activate()
+        try:
+            result = run_loop(profile, bench, clock, keep_trace=False,
+                              on_start=lambda: clock.start_run(reset_time=True))
+        finally:
+            lateness = clock.end_run()
+    events = [(e.time, e.kind, e.message) for e in result.events
+              if e.kind not in ("start", "end")]
+    return {"status": result.status, "events": events, "lateness": lateness,
+            "can": can_metrics(bench), "work": np.array(clock.work[1:]),  # [0]: before t = 0
+            "process_cpu": clock.process_cpu, "children_cpu": clock.children_cpu,
+            "children": len(clock._children)}
+
+
+NODES = {"unix": "nodes in a process of their own (unix bus)",
+         "virtual": "nodes in the loop's process (virtual bus)"}
+
+
+def loop_report(rate: float, interface: str, base: LatenessStats, run: dict) -> dict[str, bool]:
+    """Print one run; the targets it is judged on (bench README), met or not."""
+    late, m, work, period = run["lateness"], run["can"], run["work"], 1.0 / rate
+    cycles = max(1, late.cycles)
+    print(f"\ntwo-layer loop at {rate:g} Hz (upper 100 Hz), {NODES[interface]}: "
+          f"{run['status']}, {late.cycles} cycles")
     print("                         p50 µs   p99 µs p99.9 µs   max µs  overruns  missed")
-    print(f"  loop lateness        {us(m['lateness_p50'])} {us(m['lateness_p99'])} "
-          f"{us(m['lateness_p999'])} {us(m['lateness_max'])}  {m['overruns']:8d}  "
-          f"{m['missed_periods']:6d}   ({m['cycles']} cycles, the stop ramp's included)")
+    print(f"  bare clock lateness  {us(base.p50)} {us(base.p99)} {us(base.p999)} {us(base.max)}"
+          f"  {base.overruns:8d}  {base.missed_periods:6d}")
+    print(f"  loop lateness        {us(late.p50)} {us(late.p99)} {us(late.p999)} {us(late.max)}"
+          f"  {late.overruns:8d}  {late.missed_periods:6d}")
+    ratio = late.p99 / base.p99 if base.p99 > 0 else float("inf")
+    print(f"  loop p99 / bare p99  {ratio:8.2f}")
+    if work.size:
+        print(f"  loop thread CPU      {us(np.median(work))} {us(np.percentile(work, 99))} "
+              f"{us(np.percentile(work, 99.9))} {us(work.max())}   per period; mean "
+              f"{1e6 * work.mean():.0f} µs = {100 * work.mean() / period:.1f} % of the period")
+    print(f"  process CPU          mean {1e6 * run['process_cpu'] / cycles:.0f} µs per period "
+          f"= {100 * run['process_cpu'] / cycles / period:.1f} % (every thread of the loop's "
+          f"process, its waits left out)")
+    if run["children"]:
+        print(f"  nodes process CPU    mean {1e6 * run['children_cpu'] / cycles:.0f} µs per "
+              f"period = {100 * run['children_cpu'] / cycles / period:.1f} %")
     print(f"  round trip           {us(m['can_round_trip_p50'])} {us(m['can_round_trip_p99'])} "
           f"{'':8} {us(m['can_round_trip_max'])}   ({m['can_round_trips']} of "
-          f"{m['can_cycles']} cycles, {m['can_lost_frames']} sensor frames lost, "
-          f"{m['can_error_frames']} error frames)")
-    print(f"  bus load {100 * m['can_bus_load']:.1f} % at 1 Mbit/s; stop "
-          f"{1e3 * m.get('can_stop_duration', float('nan')):.0f} ms, drives disabled: "
-          f"{m.get('can_drives_disabled')}; real-time scheduling "
-          f"{'granted' if m['realtime_scheduling'] else 'NOT granted'}, memory "
-          f"{'locked' if m['memory_locked'] else 'NOT locked'}")
+          f"{m['can_cycles']} cycles, {m['can_lost_frames']} sensor frames lost)")
+    print(f"  real-time scheduling {'granted' if late.realtime_scheduling else 'NOT granted'}, "
+          f"memory {'locked' if late.memory_locked else 'NOT locked'}")
     for time_, kind, message in run["events"]:
         print(f"  {kind} at {time_:.3f} s: {message}")
-    ok = (run["status"] == "completed" and m["lateness_p99"] < TARGET_P99
-          and m["overruns"] == 0)
-    if rate == TARGET_RATE:
-        print(f"  target (p99 < {1e6 * TARGET_P99:.0f} µs, no overruns, completed): "
-              f"{'PASS' if ok else 'FAIL'}")
-    return ok or rate != TARGET_RATE
+    completed = run["status"] == "completed"
+    targets = {}
+    if interface == "unix" and rate == 1000.0:
+        targets["1 kHz: loop p99 <= 2 x bare p99"] = completed and ratio <= 2.0
+        targets["1 kHz: loop thread CPU <= 25 % of the period"] = (
+            completed and work.size > 0 and work.mean() <= 0.25 * period)
+    if interface == "unix" and rate == TARGET_RATE:
+        targets["500 Hz: no overruns"] = completed and late.overruns == 0
+    for name, met in targets.items():
+        print(f"  target {name}: {'PASS' if met else 'FAIL'}")
+    return targets
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -190,7 +267,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=30.0, help="per rate (default 30)")
     parser.add_argument("--rates", type=float, nargs="+", default=[500.0, 1000.0])
     parser.add_argument("--baseline-seconds", type=float, default=5.0)
-    parser.add_argument("--mode", choices=("roundtrip", "loop", "all"), default="roundtrip",
+    parser.add_argument("--mode", choices=("roundtrip", "loop", "all"), default="loop",
                         help="the CAN round trip, the full two-layer loop, or both")
     parser.add_argument("--no-realtime", action="store_true",
                         help="do not ask for SCHED_FIFO and mlockall (round-trip mode; the "
@@ -199,7 +276,10 @@ def main(argv: list[str] | None = None) -> int:
                         default=CanBenchConfig.feedback_timeout,
                         help="s of SYNC cycles without feedback that trip (default %(default)s, "
                              "the bench's)")
-    parser.add_argument("--check", action="store_true", help="exit 1 if the target is missed")
+    parser.add_argument("--nodes", nargs="+", choices=tuple(NODES), default=list(NODES),
+                        help="loop mode: where the emulated nodes run (default both: unix, "
+                             "their own process; virtual, the loop's)")
+    parser.add_argument("--check", action="store_true", help="exit 1 if a target is missed")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     realtime = not args.no_realtime
@@ -211,8 +291,15 @@ def main(argv: list[str] | None = None) -> int:
             ok = report(rate, base, run) and ok
     if args.mode in ("loop", "all"):
         warm_up()  # numba's caches and first calls, as the worker does before its hello
+        print(f"load average before: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+        results: dict[str, bool] = {}
         for rate in args.rates:
-            ok = loop_report(rate, loop_run(rate, args.seconds, args.feedback_timeout)) and ok
+            base = baseline(rate, args.baseline_seconds, realtime=True)
+            for interface in args.nodes:
+                run = loop_run(rate, args.seconds, interface, args.feedback_timeout)
+                results |= loop_report(rate, interface, base, run)
+        print(f"\nload average after: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+        ok = all(results.values()) and ok
     return 1 if args.check and not ok else 0
 
 

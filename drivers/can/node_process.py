@@ -13,7 +13,8 @@ The child builds the same plant as the in-process rehearsal (drivers/can/rehears
 ``emulated_bench_for(profile, PlantClock, params, seed)``) behind EmulatedCanNodes, says
 "ready" (or why it could not: the construction's exception), then serves calls until told to
 close or until the control connection ends, which it does when the parent dies: the child
-never outlives its parent. It ignores Ctrl-C (its parent's to handle).
+never outlives its parent. It ignores Ctrl-C (its parent's to handle). Its threads ask for
+SCHED_FIFO below the loop's (``NodesSpec.priority``), as a real node does not wait for a CPU.
 
 Bring-up failure raises CanBenchError naming the reason (the child's exception, or its exit
 code and the last lines of its standard error). A child that exits while it should be running
@@ -24,6 +25,7 @@ loop stops at once, before the drives' heartbeat timeout says the same less clea
 from __future__ import annotations
 
 import argparse
+import gc
 import logging
 import os
 import signal
@@ -48,6 +50,7 @@ logger = logging.getLogger(__name__)
 
 START_TIMEOUT = 60.0  # s: a cold start imports numpy, canopen and the plant's kernels
 CLOSE_TIMEOUT = 5.0  # s: then the child is killed
+NODES_PRIORITY = 45  # SCHED_FIFO, below the loop's threads (50 and 49)
 _ROOT = Path(__file__).resolve().parents[2]  # the repository: the child imports this code
 
 
@@ -65,6 +68,7 @@ class NodesSpec:
     seed: int | None = None
     plant_timing: PlantTiming = "realtime"
     options: dict[str, Any] = field(default_factory=dict)
+    priority: int | None = NODES_PRIORITY  # SCHED_FIFO for the nodes' threads (None: normal)
 
 
 class NodesProcess:
@@ -270,6 +274,19 @@ def serve(conn: Connection, nodes: EmulatedCanNodes, plant_clock: PlantClock) ->
             conn.send(answer)
 
 
+def _real_time(priority: int | None) -> None:
+    """SCHED_FIFO at ``priority`` for this thread and so every thread the nodes start (the
+    loop's thread has 50, its other threads 49, see core/realtime_clock.py): a real node is
+    hardware of its own, not a process a busy machine may leave waiting. Logged if refused."""
+    if priority is None:
+        return
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (AttributeError, OSError) as exc:
+        logger.warning("emulated CAN nodes: SCHED_FIFO not granted (%s: %s); normal "
+                       "scheduling", type(exc).__name__, exc)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="emulated CAN nodes for a parent process")
     parser.add_argument("--control-fd", type=int, required=True)
@@ -279,10 +296,15 @@ def main(argv: list[str] | None = None) -> int:
     conn = Connection(args.control_fd)
     try:
         spec = conn.recv()
+        _real_time(spec.priority)
         nodes, plant_clock = build_nodes(spec)
     except Exception as exc:  # noqa: BLE001 - the reason goes to the parent
         conn.send(("error", f"{type(exc).__name__}: {exc}"))
         return 1
+    # what the imports and the build left is never scanned again: a full collection of it
+    # would stall the nodes for tens of ms (the real-time clock does the same in the loop's)
+    gc.collect()
+    gc.freeze()
     try:
         conn.send(("ready", os.getpid()))
         serve(conn, nodes, plant_clock)
