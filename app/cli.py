@@ -267,6 +267,29 @@ def cmd_can_check(args: argparse.Namespace) -> int:
     return 1 if problems else 0
 
 
+def cmd_can_emulate_nodes(args: argparse.Namespace) -> int:
+    """Run the emulated drives and sensor node on a unix channel in the foreground until
+    Ctrl-C, for a ``can`` bench on that channel."""
+    from app.simulate import resolve_profile
+    from drivers.can import protocol as p
+    from drivers.can.node_process import NodesSpec, run_nodes
+
+    profile = resolve_profile(args.profile)
+    spec = NodesSpec(profile.model_dump(mode="json"), args.channel, bitrate=args.bitrate,
+                     plant_timing=args.plant_timing, plant_start="first-torque",
+                     options={"node_ids": tuple(args.node_ids), "eds": args.eds or p.DEFAULT_EDS,
+                              "dbc": args.dbc or p.DEFAULT_DBC})
+
+    def ready(nodes: object) -> None:
+        print(f"emulated CAN nodes: drives {args.node_ids[0]} and {args.node_ids[1]} and the "
+              f"sensor node on unix channel {args.channel!r}, plant of {profile.name} "
+              f"(Ctrl-C stops)", file=sys.stderr, flush=True)
+
+    run_nodes(spec, ready)
+    print("emulated CAN nodes stopped", file=sys.stderr)
+    return 0
+
+
 def build_parser(settings: Settings | None = None) -> argparse.ArgumentParser:
     """The parser; options default to ``settings`` (default: read from the environment, so
     ValueError naming a variable whose value is bad)."""
@@ -419,6 +442,19 @@ def build_parser(settings: Settings | None = None) -> argparse.ArgumentParser:
                         "for a drive without cst; csv, pv: the velocity bench, pv profile "
                         "velocity for a drive without csv)")
     q.set_defaults(handler=cmd_can_check)
+    q = can.add_parser("emulate-nodes", help="run the emulated drives and sensor node on a unix "
+                                             "channel until Ctrl-C (see docs/can.md)")
+    q.add_argument("--channel", required=True,
+                   help="the unix bus channel (a name, or an absolute directory)")
+    q.add_argument("--profile", default="ramp-steering", metavar="PRESET_OR_FILE",
+                   help="the profile whose plant the nodes play (default ramp-steering)")
+    q.add_argument("--plant-timing", choices=("realtime", "sync"), default="realtime",
+                   help="the plant's time: real time, or one period per SYNC")
+    q.add_argument("--bitrate", type=int, default=1_000_000)
+    q.add_argument("--node-ids", type=int, nargs=2, default=[1, 2], metavar=("LEFT", "RIGHT"))
+    q.add_argument("--eds", metavar="FILE", help="the drives' EDS (default the shipped one)")
+    q.add_argument("--dbc", metavar="FILE", help="the sensor node's DBC (default the shipped one)")
+    q.set_defaults(handler=cmd_can_emulate_nodes)
 
     return parser
 

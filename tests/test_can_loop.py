@@ -1,9 +1,11 @@
 """The two-layer loop (core/loop.py) in real time over CAN: emulated CiA 402 drives and sensor
-node on python-can's virtual bus, backed by the same plant as the in-process emulated bench.
+node on python-can's virtual bus (or in a process of their own on the unix bus), backed by the
+same plant as the in-process emulated bench.
 
-A steering profile over CAN matches the in-process run; each fault injected during the loop
-ends the run failed with an event naming the cause, the drives at zero torque and disabled and
-the trace kept up to the trip; an e-stop ends it aborted; the worker runs CAN benches.
+A steering profile over CAN, either way, matches the in-process run; each fault injected during
+the loop ends the run failed with an event naming the cause, the drives at zero torque and
+disabled and the trace kept up to the trip; an e-stop ends it aborted; the worker runs CAN
+benches.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ import re
 import time
 import uuid
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pytest
@@ -30,11 +32,14 @@ from drivers.can import CanBenchConfig, StopReport
 from drivers.can import protocol as p
 from drivers.can.config import config_from_dict, loop_config
 from drivers.can.emulated_nodes import EmulatedCanNodes
+from drivers.can.node_process import NodesProcess
 from drivers.can.rehearsal import PlantClock, PlantTiming, can_bench_for
 from drivers.emulated import TrueState
 from drivers.profile_bench import emulated_bench_for
 
 pytestmark = pytest.mark.integration
+
+Nodes = EmulatedCanNodes | NodesProcess
 
 RATE = 500.0  # Hz, the lower layer: kind to a busy 2-core machine (1 kHz: bench/)
 PERIOD = 1.0 / RATE
@@ -69,19 +74,23 @@ class CanRun:
     report: StopReport | None
     drive_states: list[str]
     drive_torques: list[float]
-    plant: TrueState  # after the motors' torque lag settled
+    plant: TrueState | None  # after the motors' torque lag settled (None: not asked)
     faults_after: tuple[str, ...]  # read() after the stop: the data is kept
     lateness: LatenessStats
 
 
-def run_over_can(profile: TestProfile, inject: Callable[[EmulatedCanNodes], None] | None = None,
+def run_over_can(profile: TestProfile, inject: Callable[[Nodes], None] | None = None,
                  stop_request: Callable[[RealTimeClock], str | None] | None = None,
-                 realtime: bool = False, plant_timing: PlantTiming = "realtime") -> CanRun:
+                 realtime: bool = False, plant_timing: PlantTiming = "realtime",
+                 interface: str = "virtual", collect_nodes: bool = True) -> CanRun:
     """run_loop over emulated CAN in real time; ``inject`` is called once at INJECT_AT.
     ``realtime``: ask for SCHED_FIFO and mlockall (RealTimeClock's ``realtime``);
-    ``plant_timing``: the plant's clock, real time or SYNC (see drivers/can/rehearsal.py)."""
+    ``plant_timing``: the plant's clock, real time or SYNC (see drivers/can/rehearsal.py);
+    ``interface``: ``virtual``, the nodes in this process, or ``unix``, in their own;
+    ``collect_nodes``: ask the nodes their state after the run (not if they are gone)."""
     clock = RealTimeClock(profile.control.lower_period, realtime=realtime)
-    with can_bench_for(profile, clock, CONFIG, plant_timing=plant_timing) as (bench, nodes):
+    config = replace(CONFIG, interface=interface)
+    with can_bench_for(profile, clock, config, plant_timing=plant_timing) as (bench, nodes):
         injected = []
 
         def progress(t: float) -> None:  # every upper step, in the loop's thread
@@ -94,6 +103,9 @@ def run_over_can(profile: TestProfile, inject: Callable[[EmulatedCanNodes], None
             result = run_loop(profile, bench, clock, safety=SAFETY, progress=progress,
                               stop_request=stop)
         time.sleep(0.03)  # the load motors' torque lag (3 ms) settles
+        if not collect_nodes:
+            return CanRun(result, bench.stop_report, [], [], None, bench.read().faults,
+                          clock.last_stats)
         return CanRun(result, bench.stop_report, [nodes.drive_state(s) for s in p.SIDES],
                       [nodes.drive_torque(s) for s in p.SIDES], nodes.true_state(),
                       bench.read().faults, clock.last_stats)
@@ -108,21 +120,22 @@ def rms(x: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.square(x))))
 
 
-def kept_real_time(profile: TestProfile, attempts: int = 3) -> CanRun:
+def kept_real_time(profile: TestProfile, interface: str, attempts: int = 3) -> CanRun:
     """A run over CAN on the SYNC-clocked plant whose loop kept real time (99 % of cycles
     within one period); a shared VM sometimes falls behind whatever the scheduling class, so
     such a run is repeated, and after ``attempts`` the one with the lowest p99 lateness is
     compared, with bounds that grow with it (see the test)."""
     runs = []
     for _ in range(attempts):
-        run = run_over_can(profile, realtime=True, plant_timing="sync")
+        run = run_over_can(profile, realtime=True, plant_timing="sync", interface=interface)
         if run.lateness.p99 <= profile.control.lower_period:
             return run
         runs.append(run)
     return min(runs, key=lambda r: r.lateness.p99)
 
 
-def test_steering_profile_over_can_matches_the_in_process_run() -> None:
+@pytest.mark.parametrize("interface", ["virtual", "unix"])
+def test_steering_profile_over_can_matches_the_in_process_run(interface: str) -> None:
     """4 s of the circular-ramp turn with the 2000 N·m pulse at 2-2.5 s, at 500 Hz, with the
     plant clocked by SYNC (one period per SYNC, as a CST drive applies a set-point for one
     cycle): what is compared is what the CAN path does to a run, not the host's stalls, which
@@ -144,12 +157,14 @@ def test_steering_profile_over_can_matches_the_in_process_run() -> None:
       bring-up too): 15 N·m and 0.005 rad/s rms per reading, so 21 N·m and 0.007 rad/s rms in
       a difference. Flange torque: rms 30-32 / 48-66 N·m, max 210-240 / 260-420 N·m.
     Tolerances: about four times the idle machine's numbers; the steady end (last second) to
-    what noise and quantisation leave. A loop whose p99 lateness reaches n periods reads its
+    what noise and quantisation leave. The same bounds hold with the nodes in a process of
+    their own (``unix``): the plant is the same, clocked by the same SYNCs; what differs is
+    which feedback a late loop reads. A loop whose p99 lateness reaches n periods reads its
     feedback up to n periods staler, so the bounds on differences grow by that factor.
     """
     profile = steering_profile(4.0, pulse_at=2.0)
     reference = in_process(profile)
-    run = kept_real_time(profile)
+    run = kept_real_time(profile, interface)
     assert reference.status == "completed"
     assert run.result.status == "completed", run.result.events
     ref, can = reference.trace, run.result.trace
@@ -337,7 +352,9 @@ def test_worker_takes_the_bench_from_the_server(info: dict | None, options: dict
     ("emulated", {"channel": "can0"}, r"bench config: the emulated bench takes none, got "
                                       r"'channel'"),
     ("emulated-can", {"interface": "socketcan"}, r"bench config: interface of an emulated-can "
-                                                 r"bench must be 'virtual', got 'socketcan'"),
+                                                 r"bench must be 'unix' \(nodes in a process of "
+                                                 r"their own\) or 'virtual' \(in the worker's\), "
+                                                 r"got 'socketcan'"),
     ("can", {"loop_rate": 500}, r"bench config: 'loop_rate' is set by the test profile "
                                 r"\(control.lower_rate_hz\), not by the bench"),
     ("can", {"left_node_id": 0}, r"CanBenchConfig.left_node_id: must be >= 1, got 0"),

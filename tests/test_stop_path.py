@@ -287,7 +287,7 @@ def queue_on(engine: Engine, scheduler: Scheduler, bench: str, seconds: float) -
     return run_id
 
 
-def test_a_stuck_can_worker_is_killed_and_the_server_disables_the_drives_itself(
+def test_a_stuck_can_worker_is_killed_and_the_server_reports_its_nodes_gone(
     scheduler: Scheduler, engine: Engine
 ) -> None:
     assert scheduler.wait_ready(RIG, TIMEOUT)
@@ -304,7 +304,9 @@ def test_a_stuck_can_worker_is_killed_and_the_server_disables_the_drives_itself(
     (note,) = stop_note(engine, run_id)
     assert note.data["stop_path"] == "server" and note.kind is EventKind.FAULT
     assert f"worker process {pid} killed (SIGKILL)" in note.message
-    assert "CAN safe state: disable voltage and NMT stop sent to nodes 1, 2" in note.message
+    # its emulated nodes were the worker's child, on the worker's own channel: gone with it
+    assert ("emulated-can bench: its nodes ended with the worker (their channel is the "
+            "worker's own)") in note.message
     assert note.data["stop_s"] <= GRACE + KILL_WAIT + 0.5  # + the safe state's bus and frames
     scheduler.reset(RIG, "alice")
     scheduler.resume(RIG, "alice")

@@ -41,6 +41,7 @@ from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
+from drivers.can import protocol as p
 from drivers.can.bringup import CanBenchError
 from drivers.can.emulated_nodes import EmulatedCanNodes
 from drivers.can.plant_clock import PlantClock, PlantTiming
@@ -69,6 +70,9 @@ class NodesSpec:
     plant_timing: PlantTiming = "realtime"
     options: dict[str, Any] = field(default_factory=dict)
     priority: int | None = NODES_PRIORITY  # SCHED_FIFO for the nodes' threads (None: normal)
+    # the plant starts at the SYNC the parent names ("told"), or at the first SYNC after a
+    # drive asked for torque ("first-torque": no parent knows the loop's first command)
+    plant_start: str = "told"
 
 
 class NodesProcess:
@@ -239,7 +243,7 @@ class NodesProcess:
 
 def build_nodes(spec: NodesSpec) -> tuple[EmulatedCanNodes, PlantClock]:
     """The nodes and their plant, as drivers/can/rehearsal.py builds them in-process; the
-    plant starts at the SYNC the parent names (``start_plant_at_sync``)."""
+    plant starts as ``spec.plant_start`` says."""
     from core.profiles import TestProfile  # the child's: the parent sends the profile as JSON
     from drivers.profile_bench import emulated_bench_for
 
@@ -249,7 +253,26 @@ def build_nodes(spec: NodesSpec) -> tuple[EmulatedCanNodes, PlantClock]:
     plant = emulated_bench_for(profile, plant_clock, spec.params, spec.seed)
     nodes = EmulatedCanNodes(plant, channel=spec.channel, interface=spec.interface,
                              bitrate=spec.bitrate, on_sync=plant_clock.on_sync, **spec.options)
+    if spec.plant_start == "first-torque":  # a drive's torque is that of the SYNC before
+        plant_clock.start_sync = lambda: (nodes.sync_count if any(
+            nodes.drive_torque(side) for side in p.SIDES) else None)
     return nodes, plant_clock
+
+
+def run_nodes(spec: NodesSpec, ready: Callable[[EmulatedCanNodes], None]) -> None:
+    """The nodes in this process's foreground (``trackbench can emulate-nodes``) until
+    Ctrl-C; ``ready`` is called once they are on the bus."""
+    _real_time(spec.priority)
+    nodes, _ = build_nodes(spec)
+    gc.collect()
+    gc.freeze()
+    try:
+        ready(nodes)
+        threading.Event().wait()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        nodes.close()
 
 
 def serve(conn: Connection, nodes: EmulatedCanNodes, plant_clock: PlantClock) -> None:

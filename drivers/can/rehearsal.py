@@ -105,6 +105,11 @@ def _nodes_in_a_process(
     if not config.channel:
         config = replace(config, channel=f"trackbench-{uuid.uuid4().hex[:12]}")
     bench = open_can_bench(config, clock)
+    # the plant's kernels, which the loop shares, compile (or load) here, as the in-process
+    # nodes' construction does, not in the loop's first cycles
+    warm = emulated_bench_for(profile, PlantClock(), params, seed)
+    warm.true_state()
+    warm.read()
     options = {"node_ids": config.node_ids, "eds": str(config.eds), "dbc": str(config.dbc),
                **node_options}
     spec = NodesSpec(profile.model_dump(mode="json"), config.channel, config.interface,

@@ -16,8 +16,9 @@ pair has exactly one connection). A frame sent goes to every other bus on the ch
 and each sees the frames of one sender in the order it sent them (not its own, unless
 ``receive_own_messages``). A peer that closes, or whose process dies, drops out. There is no
 arbitration and no bitrate: a frame takes as long as a socket write. A receiver that reads
-nothing fills its connection's buffer (200 kB, some ten thousand frames), then the sender
-blocks, as a CAN controller whose frames nobody acknowledges keeps retrying.
+nothing (a stopped process) fills its connection's buffer (about 280 frames); a send to it then
+waits ``send_timeout`` (0.1 s) and raises CanOperationError, as a CAN controller whose frames
+nobody takes ends in an error, never blocking the sender for good.
 """
 
 from __future__ import annotations
@@ -100,9 +101,10 @@ class UnixBus(BusABC):
     """The ``unix`` interface (see the module docstring). ``bitrate`` is accepted and unused."""
 
     def __init__(self, channel: str, receive_own_messages: bool = False, fd: bool = True,
-                 **kwargs: Any) -> None:
+                 send_timeout: float = 0.1, **kwargs: Any) -> None:
         kwargs.pop("bitrate", None)
         super().__init__(channel, **kwargs)
+        self.send_timeout = send_timeout
         self.channel_info = f"unix channel {channel!r}"
         self._channel = channel
         self._own = receive_own_messages
@@ -171,15 +173,20 @@ class UnixBus(BusABC):
             self._add_peer(peer)
 
     def send(self, msg: Message, timeout: float | None = None) -> None:
+        """To every other bus; ``timeout`` (default ``send_timeout``) bounds the wait for a
+        peer whose buffer is full: then CanOperationError, the others have the frame."""
         if self._closed:
             raise can.CanOperationError(f"{self.channel_info}: the bus is shut down")
         if msg.is_fd and self._can_protocol is not CanProtocol.CAN_FD:
             raise can.CanOperationError("cannot send a CAN FD frame on a bus without CAN FD")
         self._accept()
         data = encode(msg)
+        full = 0
         for peer in self._peers:
             try:
-                peer.send(data)
+                if not self._send_to(peer, data, self.send_timeout if timeout is None
+                                     else timeout):
+                    full += 1
             except OSError as exc:
                 if exc.errno not in (errno.EPIPE, errno.ECONNRESET, errno.EBADF):
                     raise can.CanOperationError(f"{self.channel_info}: send failed: {exc}"
@@ -187,6 +194,24 @@ class UnixBus(BusABC):
                 self._drop_peer(peer)  # that bus is gone
         if self._own:
             self._own_frames.append(data)
+        if full:
+            raise can.CanOperationError(f"{self.channel_info}: {full} bus(es) read nothing, "
+                                        f"their buffers full (frame not delivered to them)")
+
+    @staticmethod
+    def _send_to(peer: socket.socket, data: bytes, timeout: float) -> bool:
+        """One frame to one peer, waiting up to ``timeout`` s for room; False if none came."""
+        try:
+            peer.send(data, socket.MSG_DONTWAIT)
+            return True
+        except BlockingIOError:
+            pass
+        wait = select.poll()
+        wait.register(peer, select.POLLOUT)
+        if not wait.poll(max(0, round(timeout * 1000))):
+            return False
+        peer.send(data, socket.MSG_DONTWAIT)
+        return True
 
     def _recv_internal(self, timeout: float | None) -> tuple[Message | None, bool]:
         if self._own_frames:
