@@ -124,7 +124,8 @@ def test_a_profile_torque_drive_runs_end_to_end(tmp_path: Path) -> None:
     with pytest.raises(FileCheckError, match=r"lacks cyclic synchronous torque .*offered: PT"):
         BenchSpec("emulated-can", {"eds": str(eds)})
     spec = BenchSpec("emulated-can", {"eds": str(eds), "mode": "PT", "heartbeat_timeout": 0.5,
-                                      "feedback_timeout": 0.2})
+                                      "feedback_timeout": 0.2,
+                                      "interface": "virtual"})  # nodes here: inspected
     clock = RealTimeClock(PROFILE.control.lower_period, realtime=False)
     with can_bench_for(PROFILE, clock, spec.settings(), sync_timeout=None) as (bench, nodes):
         assert [d.value(p.MODES_OF_OPERATION) for d in nodes.drives] == [4, 4]
@@ -143,7 +144,7 @@ def pt_by_sdo_eds(directory: Path) -> Path:
 
 def test_profile_torque_by_sdo_runs_at_a_rate_it_holds(tmp_path: Path) -> None:
     config = replace(BenchSpec("emulated-can", {"eds": str(pt_by_sdo_eds(tmp_path)),
-                                                "mode": "PT"}).settings(),
+                                                "mode": "PT", "interface": "virtual"}).settings(),
                      heartbeat_timeout=0.5, feedback_timeout=0.2)
     profile = PROFILE.replace(control={"lower_rate_hz": 100.0, "upper_rate_hz": 100.0})
     clock = RealTimeClock(profile.control.lower_period, realtime=False)
