@@ -97,6 +97,29 @@ def _locked(directory: Path):
         os.close(fd)
 
 
+def _connect(path: str) -> socket.socket | None:
+    """A connection to the bus listening at ``path``; None (and its socket file removed) if
+    that bus died. Under the directory's lock."""
+    peer = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    try:
+        peer.connect(path)
+    except (ConnectionRefusedError, FileNotFoundError):
+        peer.close()
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(path)
+        return None
+    return peer
+
+
+def _stale(path: str) -> bool:
+    """No bus listens at ``path`` (its file is removed then). Under the directory's lock."""
+    peer = _connect(path)
+    if peer is None:
+        return True
+    peer.close()
+    return False
+
+
 class UnixBus(BusABC):
     """The ``unix`` interface (see the module docstring). ``bitrate`` is accepted and unused."""
 
@@ -135,15 +158,9 @@ class UnixBus(BusABC):
             for entry in os.scandir(self._directory):
                 if entry.name == _LOCK_NAME or entry.path == os.fspath(self._path):
                     continue
-                peer = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
-                try:
-                    peer.connect(entry.path)
-                except (ConnectionRefusedError, FileNotFoundError):  # a bus that died
-                    peer.close()
-                    with contextlib.suppress(FileNotFoundError):
-                        os.unlink(entry.path)
-                    continue
-                self._add_peer(peer)
+                peer = _connect(entry.path)
+                if peer is not None:
+                    self._add_peer(peer)
         return listener
 
     def _add_peer(self, peer: socket.socket) -> None:
@@ -268,8 +285,9 @@ class UnixBus(BusABC):
             self._listener.close()
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(self._path)
-            if [e.name for e in os.scandir(self._directory)] == [_LOCK_NAME]:
-                os.unlink(self._directory / _LOCK_NAME)  # the last one out: no directory left
+            left = [e for e in os.scandir(self._directory) if e.name != _LOCK_NAME]
+            if all(_stale(entry.path) for entry in left):  # the last one out: no directory
+                os.unlink(self._directory / _LOCK_NAME)
                 self._directory.rmdir()
 
 
