@@ -10,8 +10,9 @@ it, starts the run's clock and runs the loop:
 - ``emulated``: the in-process emulated bench (drivers/profile_bench.py), either clock;
 - ``can``: CiA 402 drives and DBC sensors on a real bus (drivers/can/), configured by the bench's
   config JSON (CanBenchConfig's fields: interface, channel, bitrate, node ids, ...);
-- ``emulated-can``: the same CAN bench against emulated nodes on python-can's virtual bus
-  (drivers/can/rehearsal.py), for demos and CI.
+- ``emulated-can``: the same CAN bench against emulated nodes in a child process of the
+  worker's on the unix bus (or in its own process on python-can's virtual bus;
+  drivers/can/rehearsal.py), for demos and CI.
 
 A CAN bench runs in real time only (a run asked for as fast as possible runs in real time, and
 an event says so). The kind and config come from the server — the ``Welcome``'s ``kind`` and

@@ -1,36 +1,34 @@
-"""The CAN bench over emulated nodes in real time: lateness, overruns, round trip, bus load.
+"""The CAN bench over emulated nodes in real time: lateness, overruns, CPU, round trip, bus load.
 
-    .venv/bin/python -m bench.bench_can_loop                 # 30 s at 500 Hz and at 1 kHz
-    .venv/bin/python -m bench.bench_can_loop --seconds 10 --rates 500
-    .venv/bin/python -m bench.bench_can_loop --mode loop     # the full two-layer loop
-    .venv/bin/python -m bench.bench_can_loop --mode all --check  # both; exit 1 if 500 Hz misses
+    .venv/bin/python -m bench.bench_can_loop                 # the loop, 30 s per rate and nodes
+    .venv/bin/python -m bench.bench_can_loop --seconds 60 --check  # exit 1 if a target is missed
+    .venv/bin/python -m bench.bench_can_loop --rates 500 --nodes unix
+    .venv/bin/python -m bench.bench_can_loop --mode roundtrip  # the CAN exchange alone
+    .venv/bin/python -m bench.bench_can_loop --mode all        # both
 
-Two modes. ``roundtrip`` (the default) times the CAN exchange under a trivial controller;
-``loop`` runs the full two-layer loop (core/loop.py: upper layer at 100 Hz, lower layer at the
-rate) exactly as the server's bench worker runs it (``app.worker.run_test`` on an
-``emulated-can`` bench: RealTimeClock run from the loop's first wait, SCHED_FIFO and mlockall
-when granted) on the ramp-steering profile cut to ``--seconds`` (the 50 m turn on the 10°
-circular ramp from 5 m/s, the 2000 N·m pulse halfway).
+Loop (the default mode). For each rate (500 Hz, 1 kHz): first the bare clock, the same waits
+with no work and no CAN (``--baseline-seconds``, default 5), then the full two-layer loop
+(core/loop.py: upper layer at 100 Hz, lower layer at the rate) as the server's bench worker
+runs it (an ``emulated-can`` bench, a RealTimeClock run from the loop's first wait, SCHED_FIFO
+and mlockall when granted) on the ramp-steering profile cut to ``--seconds`` (the 50 m turn on
+the 10° circular ramp from 5 m/s, the 2000 N·m pulse halfway), once per ``--nodes``: ``unix``,
+the emulated nodes in a process of their own (the kind's default), and ``virtual``, in the
+loop's process. All in one run, so the ratios compare like with like.
 
-Round trip. For each rate: the CAN bench (drivers/can/bench.py) brings up the two emulated
-CiA 402 drives and the sensor node (drivers/can/emulated_nodes.py) on python-can's virtual
-bus, then a loop of read(), a speed controller (load torque = K (ω - ω*), ω* = 10 and 6 rad/s)
-and write() runs for the given time on core.realtime_clock.RealTimeClock inside a run (GC out
-of the cycle, SCHED_FIFO and mlockall when granted). A late cycle skips ahead rather than
-catching up.
+Reported per run: lateness (p50, p99, p99.9, max), overruns (a wait whose deadline had passed)
+and missed periods; the ratio loop p99 / bare p99; CPU time per period, metered by the clock:
+the loop thread's own outside its waits (``time.thread_time``: read, both layers, write),
+the loop process's (every thread, the loop's waits left out: the CAN receive thread's too) and
+the nodes' process's (/proc); the round trip and the frames lost.
 
-Reported per rate: lateness of the waits (p50, p99, p99.9, max), overruns (a deadline already
-past when the wait began) and missed periods (a wait a whole period late), the loop's own work
-per cycle (read + control + write), the command-to-feedback round trip (write() until the last
-of the cycle's TPDO1s and sprocket frames arrived) and the computed bus load. A bare-clock run
-(no CAN, the same waits) first shows how much lateness the machine itself adds. Everything --
-loop, CAN stack, emulated drives and plant -- shares one Python process and its GIL, so this
-measures the worst case of the emulation, not of a real bench.
+Targets (``--check``), on the ``unix`` runs: at 1 kHz, loop p99 <= 2 x the bare clock's p99 and
+the loop thread's CPU <= 25 % of the period; at 500 Hz, no overruns (the claim is for 60 s on a
+quiet machine: ``--seconds 60``).
 
-Loop. For each rate: the run's status, its lateness and overruns (a loop that falls behind
-catches up, it does not skip), the round trip and the bus load, from the run's metrics.
-
-Target: p99 lateness under 100 µs and no overruns at 500 Hz; 1 kHz is reported as it is.
+Round trip (``--mode roundtrip``): the CAN bench against in-process nodes on the virtual bus
+under a trivial speed controller (load torque = K (ω - ω*)), a late cycle skipping ahead: the
+lateness, the loop's work per cycle, the command-to-feedback round trip and the bus load, with
+the bare clock first. Its target: p99 lateness under 100 µs and no overruns at 500 Hz.
 """
 
 from __future__ import annotations
