@@ -278,6 +278,21 @@ def test_a_stuck_worker_is_killed_and_the_run_ends_aborted_with_its_data(
     assert ready.bench_status(BENCH)["state"] == "estopped"
 
 
+def node_processes(pid: int) -> list[int]:
+    """The emulated CAN nodes' processes among ``pid``'s children."""
+    children = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+    return [int(c) for c in children
+            if b"drivers.can.node_process" in Path(f"/proc/{c}/cmdline").read_bytes()]
+
+
+def process_state(pid: int) -> str | None:
+    """The process's state letter (Z: ended, not yet reaped), None if there is none."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except FileNotFoundError:
+        return None
+
+
 def queue_on(engine: Engine, scheduler: Scheduler, bench: str, seconds: float) -> int:
     (run_id,) = add_runs(engine, (short(seconds), True, {}))
     with session_scope(make_sessionmaker(engine)) as session:
@@ -294,6 +309,7 @@ def test_a_stuck_can_worker_is_killed_and_the_server_reports_its_nodes_gone(
     run_id = queue_on(engine, scheduler, RIG, 30.0)
     wait_samples(engine, run_id, 200)
     pid = scheduler.worker_pid(RIG)
+    (nodes,) = node_processes(pid)  # the emulated nodes: the worker's child
     os.kill(pid, signal.SIGSTOP)
     try:
         scheduler.estop(RIG, "alice")
@@ -307,6 +323,8 @@ def test_a_stuck_can_worker_is_killed_and_the_server_reports_its_nodes_gone(
     # its emulated nodes were the worker's child, on the worker's own channel: gone with it
     assert ("emulated-can bench: its nodes ended with the worker (their channel is the "
             "worker's own)") in note.message
+    eventually(lambda: process_state(nodes) in (None, "Z"), TIMEOUT,
+               message="the nodes' process ended with its worker")
     assert note.data["stop_s"] <= GRACE + KILL_WAIT + 0.5  # + the safe state's bus and frames
     scheduler.reset(RIG, "alice")
     scheduler.resume(RIG, "alice")
