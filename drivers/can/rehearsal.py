@@ -3,7 +3,10 @@
 (This was drivers/can/loop.py: it builds a bench for a run, it is not a loop.)
 ``can_bench_for(profile, clock)`` is ``drivers.profile_bench.emulated_bench_for`` over CAN: the
 same plant (stand-in driver, disturbances, start state, seed) behind the emulated CiA 402 drives
-and sensor node on python-can's virtual bus, and a CanBench talking to them on ``clock``::
+and sensor node, and a CanBench talking to them on ``clock``. The config's interface places the
+nodes: ``virtual`` (the default here) in this process on python-can's virtual bus; ``unix`` (the
+``emulated-can`` kind's default) in a process of their own on the unix bus, as real nodes are
+hardware of their own (drivers/can/node_process.py, drivers/can/unix_bus.py)::
 
     clock = RealTimeClock(profile.control.lower_period)
     with can_bench_for(profile, clock) as (bench, nodes):  # activated: drives enabled

@@ -281,8 +281,11 @@ class UnixBus(BusABC):
             peers, self._peers = self._peers, ()
         for peer in peers:
             peer.close()
+        listener = getattr(self, "_listener", None)  # None: __init__ failed to join
+        if listener is None:
+            return
         with contextlib.suppress(OSError), _locked(self._directory):
-            self._listener.close()
+            listener.close()
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(self._path)
             left = [e for e in os.scandir(self._directory) if e.name != _LOCK_NAME]
