@@ -348,7 +348,7 @@ def test_worker_takes_the_bench_from_the_server(info: dict | None, options: dict
 
 
 @pytest.mark.parametrize(("kind", "config", "message"), [
-    ("nope", {}, r"bench kind: must be one of emulated, can, emulated-can, got 'nope'"),
+    ("nope", {}, r"bench kind: must be one of emulated, can, emulated-can, virtual, got 'nope'"),
     ("emulated", {"channel": "can0"}, r"bench config: the emulated bench takes none, got "
                                       r"'channel'"),
     ("emulated-can", {"interface": "socketcan"}, r"bench config: interface of an emulated-can "

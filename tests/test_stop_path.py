@@ -27,9 +27,11 @@ from app.storage import (
     Run,
     RunState,
     create_user,
+    make_engine,
     make_sessionmaker,
     session_scope,
     trace_info,
+    upgrade,
 )
 from app.worker import _Worker
 from core.bench_interface import VirtualClock
@@ -45,7 +47,6 @@ from tests.test_scheduler import (
     TIMEOUT,
     add_runs,
     get_run,
-    new_database,
     short,
     wait_samples,
 )
@@ -57,6 +58,13 @@ CONFIG = CanBenchConfig(interface="virtual", channel="", loop_rate=RATE, heartbe
                         feedback_timeout=0.2)
 GRACE = 0.5  # s: the stop grace the scheduler tests run with (the default)
 RIG = "rig"  # an emulated-can bench
+
+
+def new_database(path: Path) -> Engine:
+    """A migrated SQLite database (the stop path does not depend on the backend)."""
+    url = f"sqlite:///{path}"
+    upgrade(url)
+    return make_engine(url)
 
 
 # --- Bench.halt() from another thread ----------------------------------------------------------
