@@ -519,7 +519,10 @@ def bench_spec_from_args(kind: str | None, config: str | None) -> BenchSpec | No
             data = json.loads(text)
         except json.JSONDecodeError as exc:
             raise ValueError(f"--config: not valid JSON ({exc})") from exc
-    return BenchSpec(kind or "emulated", data)
+    kind = kind or "emulated"
+    if kind not in BENCH_KINDS:  # a virtual bench runs nothing: no worker drives one
+        raise ValueError(f"bench kind: must be one of {', '.join(BENCH_KINDS)}, got {kind!r}")
+    return BenchSpec(kind, data)
 
 
 def run_worker(bench_name: str | None, address: tuple[str, int] | None, *,

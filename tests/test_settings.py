@@ -107,6 +107,11 @@ def test_both_worker_commands_are_one(monkeypatch: pytest.MonkeyPatch) -> None:
     assert result.returncode == 2
     assert "error: bench kind: must be one of emulated, can, emulated-can, got 'teapot'" in \
         result.stderr
+    result = subprocess.run([sys.executable, "-m", "app.worker", "--bench", "b", "--connect",
+                             "127.0.0.1:1", "--kind", "virtual"], cwd=REPO, env=env,
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2  # a virtual bench runs nothing: no worker drives one
+    assert "must be one of emulated, can, emulated-can, got 'virtual'" in result.stderr
 
 
 def test_every_setting_is_documented_with_its_default() -> None:
