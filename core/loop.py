@@ -467,23 +467,24 @@ class _Run:
         state = profile.state_at(min(t, profile.duration))
         delay = profile.disturbances_at(t).delay
         delay_steps = (round(delay[0] / dt), round(delay[1] / dt))
-        out = self.upper.step(sample, self.heading.terrain(state, self.yaw_angle))
-        self.yaw_angle += out.yaw_rate * profile.control.upper_period
+        # the output's numbers (core.upper.VALUE_FIELDS): no UpperOutput on a compiled step
+        out, out_flags = self.upper.step_values(sample, self.heading.terrain(state, self.yaw_angle))
+        self.yaw_angle += out[11] * profile.control.upper_period  # yaw_rate
         if profile.control.mode == "torque":
-            self.lower.set_road_load(out.road_load, out.inertia)
+            self.lower.set_road_load(tuple_new(Pair, out[2:4]), tuple_new(Pair, out[4:6]))
         flags = 0
-        for flag in out.flags:
+        for flag in out_flags:
             flags |= FLAG_BITS.get(flag, 0)
             if flag not in self.flags_seen:
                 self.flags_seen.add(flag)
                 self.emit("upper_flag", f"upper layer: {flag} first at {t:.3f} s")
+        # targets, road loads, inertias, speed, the profile's, curvature, yaw rate, heading
         held = (
-            *out.target_speed, *out.road_load, *out.inertia, out.speed, state.speed,
-            out.curvature, out.yaw_rate, out.heading, state.slope, *out.slip_ratio,
-            *out.normal_load, out.transfer_force, delay_steps[0] * dt, delay_steps[1] * dt, flags,
+            *out[0:6], out[10], state.speed, out[12], out[11], out[13], state.slope, *out[14:18],
+            out[8], delay_steps[0] * dt, delay_steps[1] * dt, flags,
             *(NO_ENVIRONMENT if self.environment is None else self.environment(t)),
         )  # fmt: skip
-        return out.target_speed, held, delay_steps
+        return tuple_new(Pair, out[0:2]), held, delay_steps
 
     def _end(self, status: str, kind: str, message: str) -> str:
         self.bench.stop()

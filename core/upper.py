@@ -98,6 +98,19 @@ class UpperOutput:
     flags: tuple[str, ...] = field(default_factory=tuple)
 
 
+# the numbers of an UpperOutput in the order the compiled step gives them (its first outputs)
+VALUE_FIELDS = upper_compiled.OUTPUT_FIELDS[:18]
+
+
+def output_values(out: UpperOutput) -> list[float]:
+    """An UpperOutput's numbers in VALUE_FIELDS order (case as its index in CASES)."""
+    return [
+        *out.target_speed, *out.road_load, *out.inertia, *out.compensation_torque,
+        out.transfer_force, float(CASES.index(out.case)), out.speed, out.yaw_rate, out.curvature,
+        out.heading, *out.slip_ratio, *out.normal_load,
+    ]  # fmt: skip
+
+
 def _sample_problem(sample: BenchSample, steering: SteeringMap) -> str:
     """What is wrong with a sample ('' if nothing)."""
     values = (*sample.sprocket_speed, *sample.sprocket_torque, sample.steering_angle)
@@ -125,7 +138,9 @@ class UpperLayer:
         self._heading_turned = 0.0  # how far the heading has followed the yaw
         self._turn_value: SteadyTurn | None = None
         self._turn_pending: tuple | None = None  # a compiled step's turn, built when asked for
-        self._last: UpperOutput | None = None
+        self._last_value: UpperOutput | None = None
+        self._last_pending: tuple | None = None  # a compiled step's (time, outputs), built lazily
+        self._kernel_ahead = False  # a compiled step moved the state: the kernel's is newer
         self._max_slope = max_slope(config.soil)
         self._max_curvature = max_model_curvature(config.vehicle)
         self._kernel = _Kernel(config) if compiled else None
@@ -143,12 +158,44 @@ class UpperLayer:
     def _turn(self, turn: SteadyTurn | None) -> None:
         self._turn_value, self._turn_pending = turn, None
 
+    @property
+    def _last(self) -> UpperOutput | None:
+        """The last good output (what a flagged step holds)."""
+        if self._last_pending is not None:
+            time, o = self._last_pending
+            self._last_value = UpperOutput(
+                time, tuple_new(Pair, o[0:2]), tuple_new(Pair, o[2:4]), tuple_new(Pair, o[4:6]),
+                tuple_new(Pair, o[6:8]), o[8], CASES[int(o[9])], o[10], o[11], o[12], o[13],
+                tuple_new(Pair, o[14:16]), tuple_new(Pair, o[16:18]), (),
+            )  # fmt: skip
+            self._last_pending = None
+        return self._last_value
+
+    @_last.setter
+    def _last(self, out: UpperOutput | None) -> None:
+        self._last_value, self._last_pending = out, None
+
     def step(self, sample: BenchSample, terrain: Terrain) -> UpperOutput:
         """Next target speeds from a bench sample. Never raises inside the loop; flags instead."""
-        if self._kernel is not None and (self._turn_pending or self._turn_value) is not None:
-            out = self._compiled_step(sample, terrain)
-            if out is not None:
-                return out
+        if self._compiled_values(sample, terrain) is not None:
+            return self._last
+        return self._python_step(sample, terrain)
+
+    def step_values(self, sample: BenchSample, terrain: Terrain) -> tuple[list[float], tuple]:
+        """``step`` as the loop takes it: the output's numbers (VALUE_FIELDS order) and flags;
+        a compiled step builds no UpperOutput."""
+        values = self._compiled_values(sample, terrain)
+        if values is not None:
+            return values, ()
+        out = self._python_step(sample, terrain)
+        return output_values(out), out.flags
+
+    def _python_step(self, sample: BenchSample, terrain: Terrain) -> UpperOutput:
+        if self._kernel_ahead:  # take the compiled steps' state back
+            state = self._kernel.state.tolist()
+            self._target = tuple_new(Pair, state[0:2])
+            self._acceleration, self._heading_turned = state[2], state[3]
+            self._kernel_ahead = False
         self._kernel_synced = False
         problem = _sample_problem(sample, self.config.steering)
         # the solver's range checks on the terrain, inline (NaN fails both comparisons)
@@ -160,26 +207,22 @@ class UpperLayer:
         except ValueError:
             return self._hold(sample.time, FLAG_BAD_SAMPLE)
 
-    def _compiled_step(self, sample: BenchSample, terrain: Terrain) -> UpperOutput | None:
-        """The step as one compiled call, or None (nothing changed) where it cannot finish."""
+    def _compiled_values(self, sample: BenchSample, terrain: Terrain) -> list[float] | None:
+        """The step as one compiled call (its outputs, OUTPUT_FIELDS order then the track
+        table), or None (nothing changed) where it cannot finish or there is no kernel."""
         kernel = self._kernel
+        if kernel is None or (self._turn_pending or self._turn_value) is None:
+            return None
         if not self._kernel_synced:
             kernel.load(self._target, self._acceleration, self._heading_turned, self._turn)
             self._kernel_synced = True
         out = kernel.step(sample, terrain)
         if out is None:
             return None
-        state = kernel.state.tolist()
-        self._target = tuple_new(Pair, state[0:2])
-        self._acceleration, self._heading_turned = state[2], state[3]
+        self._kernel_ahead = True
         self._turn_pending = (out, kernel.warm.copy(), kernel.jacobian.copy())
-        o = out[:18]
-        self._last = UpperOutput(
-            sample.time, tuple_new(Pair, o[0:2]), tuple_new(Pair, o[2:4]), tuple_new(Pair, o[4:6]),
-            tuple_new(Pair, o[6:8]), o[8], CASES[int(o[9])], o[10], o[11], o[12], o[13],
-            tuple_new(Pair, o[14:16]), tuple_new(Pair, o[16:18]), (),
-        )  # fmt: skip
-        return self._last
+        self._last_pending = (sample.time, out)
+        return out
 
     def _hold(self, time: float, flag: str) -> UpperOutput:
         if self._last is None:  # nothing good yet: stand still at the current targets
