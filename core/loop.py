@@ -38,7 +38,7 @@ from core.lower_periods import ROW_VALUES, LowerPeriods, PeriodRunner, lower_per
 from core.pair import Pair, tuple_new
 from core.profiles import MAX_DELAY_SAMPLES, CommandDelay, ProfileState, TestProfile
 from core.safety import SafetyLimits, check_sample
-from core.upper import FLAG_BAD_SAMPLE, FLAG_NO_STEADY_STATE, Terrain, UpperConfig, UpperLayer
+from core.upper import FLAG_BAD_SAMPLE, FLAG_NO_STEADY_STATE, UpperConfig, UpperLayer
 
 # The description of each recorded channel, (name, unit), in row order: first what changes every
 # lower-layer period, then what the upper layer holds between its steps. Per-side channels end
@@ -178,13 +178,14 @@ class _HeadingTracker:
         self._since = math.nan
         self._yaw_at_since = 0.0
 
-    def terrain(self, state: ProfileState, yaw_angle: float) -> Terrain:
+    def heading(self, state: ProfileState, yaw_angle: float) -> float:
+        """The terrain's heading θ at this step."""
         heading = state.heading
         if state.heading_mode == "follow-yaw":
             if state.heading_since != self._since:
                 self._since, self._yaw_at_since = state.heading_since, yaw_angle
             heading += yaw_angle - self._yaw_at_since
-        return Terrain(slope=state.slope, heading=heading, adhesion=state.adhesion)
+        return heading
 
 
 def run_loop(
@@ -340,7 +341,10 @@ class _Run:
         self.heading = _HeadingTracker()
         self.yaw_angle = 0.0
         self.flags_seen: set[str] = set()
-        self.per_upper = profile.control.lower_steps_per_upper
+        control = profile.control  # its periods are properties: computed once, here
+        self.per_upper = control.lower_steps_per_upper
+        self.lower_period, self.upper_period = control.lower_period, control.upper_period
+        self.duration, self.torque_mode = profile.duration, control.mode == "torque"
 
     def emit(self, kind: str, message: str) -> None:
         event = LoopEvent(self.last_time, kind, message)
@@ -463,14 +467,15 @@ class _Run:
 
     def _upper_step(self, sample: BenchSample, t: float) -> tuple[Pair, tuple, tuple]:
         """One upper-layer step: (targets, the channels it holds, delay in periods per side)."""
-        profile, dt = self.profile, self.profile.control.lower_period
-        state = profile.state_at(min(t, profile.duration))
+        profile, dt = self.profile, self.lower_period
+        state = profile.state_at(min(t, self.duration))
         delay = profile.disturbances_at(t).delay
         delay_steps = (round(delay[0] / dt), round(delay[1] / dt))
         # the output's numbers (core.upper.VALUE_FIELDS): no UpperOutput on a compiled step
-        out, out_flags = self.upper.step_values(sample, self.heading.terrain(state, self.yaw_angle))
-        self.yaw_angle += out[11] * profile.control.upper_period  # yaw_rate
-        if profile.control.mode == "torque":
+        heading = self.heading.heading(state, self.yaw_angle)
+        out, out_flags = self.upper.step_values(sample, state.slope, heading, state.adhesion)
+        self.yaw_angle += out[11] * self.upper_period  # yaw_rate
+        if self.torque_mode:
             self.lower.set_road_load(tuple_new(Pair, out[2:4]), tuple_new(Pair, out[4:6]))
         flags = 0
         for flag in out_flags:

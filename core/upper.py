@@ -177,17 +177,21 @@ class UpperLayer:
 
     def step(self, sample: BenchSample, terrain: Terrain) -> UpperOutput:
         """Next target speeds from a bench sample. Never raises inside the loop; flags instead."""
-        if self._compiled_values(sample, terrain) is not None:
+        values = self._compiled_values(sample, terrain.slope, terrain.heading,
+                                       terrain.follow_yaw, terrain.adhesion)
+        if values is not None:
             return self._last
         return self._python_step(sample, terrain)
 
-    def step_values(self, sample: BenchSample, terrain: Terrain) -> tuple[list[float], tuple]:
-        """``step`` as the loop takes it: the output's numbers (VALUE_FIELDS order) and flags;
-        a compiled step builds no UpperOutput."""
-        values = self._compiled_values(sample, terrain)
+    def step_values(self, sample: BenchSample, slope: float, heading: float,
+                    adhesion: Pair | None) -> tuple[list[float], tuple]:
+        """``step`` on Terrain(slope, heading, adhesion=adhesion) as the loop takes it: the
+        output's numbers (VALUE_FIELDS order) and flags; a compiled step builds no Terrain and
+        no UpperOutput."""
+        values = self._compiled_values(sample, slope, heading, False, adhesion)
         if values is not None:
             return values, ()
-        out = self._python_step(sample, terrain)
+        out = self._python_step(sample, Terrain(slope, heading, adhesion=adhesion))
         return output_values(out), out.flags
 
     def _python_step(self, sample: BenchSample, terrain: Terrain) -> UpperOutput:
@@ -207,7 +211,8 @@ class UpperLayer:
         except ValueError:
             return self._hold(sample.time, FLAG_BAD_SAMPLE)
 
-    def _compiled_values(self, sample: BenchSample, terrain: Terrain) -> list[float] | None:
+    def _compiled_values(self, sample: BenchSample, slope: float, heading: float,
+                         follow_yaw: bool, adhesion: Pair | None) -> list[float] | None:
         """The step as one compiled call (its outputs, OUTPUT_FIELDS order then the track
         table), or None (nothing changed) where it cannot finish or there is no kernel."""
         kernel = self._kernel
@@ -216,7 +221,7 @@ class UpperLayer:
         if not self._kernel_synced:
             kernel.load(self._target, self._acceleration, self._heading_turned, self._turn)
             self._kernel_synced = True
-        out = kernel.step(sample, terrain)
+        out = kernel.step(sample, slope, heading, follow_yaw, adhesion)
         if out is None:
             return None
         self._kernel_ahead = True
@@ -394,12 +399,13 @@ class _Kernel:
         self.warm[:] = turn.unknowns
         self.jacobian[:, :] = turn.jacobian
 
-    def step(self, sample: BenchSample, terrain: Terrain) -> list[float] | None:
-        """The outputs (OUTPUT_FIELDS, then the track table) of a compiled step, or None."""
+    def step(self, sample: BenchSample, slope: float, heading: float, follow_yaw: bool,
+             adhesion: Pair | None) -> list[float] | None:
+        """The outputs (OUTPUT_FIELDS, then the track table) of a compiled step on that terrain
+        (Terrain's fields), or None."""
         self.sample[:] = (*sample.sprocket_speed, *sample.sprocket_torque, sample.steering_angle)
-        adhesion = terrain.adhesion
         self.terrain[:] = (
-            terrain.slope, terrain.heading, terrain.follow_yaw, adhesion is not None,
+            slope, heading, follow_yaw, adhesion is not None,
             *(adhesion if adhesion is not None else (0.0, 0.0)),
         )  # fmt: skip
         failed = upper_compiled.upper_step(self.packed, self.model, self.state, self.warm,

@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 from bisect import bisect_right
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Literal
 
 from core.pair import Pair
@@ -93,10 +93,21 @@ class Schedule:
     rows: tuple[_SegmentRow, ...]
     adhesion: _Piecewise
     disturbances: _Piecewise
+    # the last (t, state) state_at gave: the loop and the emulated bench's driver ask for the
+    # same t in turn (one slot, replaced whole, so a reader never sees half of it)
+    _last: list = field(default_factory=lambda: [None], compare=False, repr=False)
 
     def state_at(self, t: float) -> ProfileState:
         """The demands at time t (no range check; ``TestProfile.state_at`` has it). At a
         segment boundary the later segment applies."""
+        last = self._last[0]
+        if last is not None and last[0] == t:
+            return last[1]
+        state = self._state_at(t)
+        self._last[0] = (t, state)
+        return state
+
+    def _state_at(self, t: float) -> ProfileState:
         index = max(bisect_right(self.segment_starts, t) - 1, 0)
         row = self.rows[index]
         return ProfileState(
