@@ -430,6 +430,11 @@ class EmulatedBench:
     ) -> None:
         self._clock = clock
         self.params = params if params is not None else EmulatorParams()
+        veh = self.params.vehicle  # the drive unit's constants, looked up once
+        self._drive_low, self._drive_high = -veh.max_brake_torque, veh.max_torque
+        self._max_power = veh.max_power
+        self._driver_gains = (veh.sprocket_radius, veh.speed_kp, veh.speed_ki, veh.steer_kp,
+                              veh.steer_ki)  # fmt: skip
         self._driver_input = driver_input
         self._feedforward = feedforward
         self._h = self.params.substep
@@ -556,14 +561,16 @@ class EmulatedBench:
         )
 
     def _drive_limits(self, speed: float) -> tuple[float, float]:
-        veh = self.params.vehicle
-        low, high = -veh.max_brake_torque, veh.max_torque
-        if veh.max_power is not None and speed != 0.0:
-            by_power = veh.max_power / abs(speed)
+        low, high = self._drive_low, self._drive_high
+        if self._max_power is not None and speed != 0.0:
+            by_power = self._max_power / abs(speed)
             low, high = max(low, -by_power), min(high, by_power)
         return low, high
 
     def _clamp_drive(self, left: float, right: float, w_l: float, w_r: float) -> tuple:
+        if self._max_power is None:  # the limits do not depend on the speeds
+            low, high = self._drive_low, self._drive_high
+            return max(low, min(high, left)), max(low, min(high, right))
         lo_l, hi_l = self._drive_limits(w_l)
         lo_r, hi_r = self._drive_limits(w_r)
         return max(lo_l, min(hi_l, left)), max(lo_r, min(hi_r, right))
@@ -573,13 +580,13 @@ class EmulatedBench:
         ff_l, ff_r = _split_torque(self._feedforward_at(t))
         if self._driver_input is None:
             return self._clamp_drive(ff_l, ff_r, w_l, w_r)
-        veh = self.params.vehicle
-        speed = veh.sprocket_radius * (w_l + w_r) / 2
+        r, speed_kp, speed_ki, steer_kp, steer_ki = self._driver_gains
+        speed = r * (w_l + w_r) / 2
         target_speed, self._steering_angle, target_difference = self._driver_input(t, speed)
         speed_err = target_speed - speed
         dw_err = target_difference - (w_r - w_l)
-        total = ff_l + ff_r + veh.speed_kp * speed_err + veh.speed_ki * self._speed_int
-        diff = ff_r - ff_l + veh.steer_kp * dw_err + veh.steer_ki * self._steer_int
+        total = ff_l + ff_r + speed_kp * speed_err + speed_ki * self._speed_int
+        diff = ff_r - ff_l + steer_kp * dw_err + steer_ki * self._steer_int
         want_l, want_r = (total - diff) / 2, (total + diff) / 2
         t_l, t_r = self._clamp_drive(want_l, want_r, w_l, w_r)
         self._integrate_driver(speed_err, dw_err, want_l - t_l, want_r - t_r)
