@@ -94,7 +94,8 @@ class Schedule:
     adhesion: _Piecewise
     disturbances: _Piecewise
     # the last (t, state) state_at gave: the loop and the emulated bench's driver ask for the
-    # same t in turn (one slot, replaced whole, so a reader never sees half of it)
+    # same t in turn, and a constant-speed segment's state is the same at every t (one slot,
+    # replaced whole, so a reader never sees half of it)
     _last: list = field(default_factory=lambda: [None], compare=False, repr=False)
 
     def state_at(self, t: float) -> ProfileState:
@@ -103,25 +104,28 @@ class Schedule:
         last = self._last[0]
         if last is not None and last[0] == t:
             return last[1]
-        state = self._state_at(t)
-        self._last[0] = (t, state)
-        return state
-
-    def _state_at(self, t: float) -> ProfileState:
         index = max(bisect_right(self.segment_starts, t) - 1, 0)
         row = self.rows[index]
-        return ProfileState(
-            segment_index=index,
-            speed=row.start_speed + row.acceleration * (t - row.start),
-            acceleration=row.acceleration,
-            steering_wheel_angle=row.steering_wheel_angle,
-            curvature=row.curvature,
-            slope=row.slope,
-            heading_mode=row.heading_mode,
-            heading=row.heading,
-            heading_since=row.heading_since,
-            adhesion=self.adhesion.at(t),
-        )
+        speed = row.start_speed + row.acceleration * (t - row.start)
+        adhesion = self.adhesion.at(t)
+        state = None if last is None else last[1]
+        # the same values as the last state (a zero speed could differ in its sign: built anew)
+        if not (state is not None and state.segment_index == index and state.speed == speed
+                and speed != 0.0 and state.adhesion is adhesion):  # fmt: skip
+            state = ProfileState(
+                segment_index=index,
+                speed=speed,
+                acceleration=row.acceleration,
+                steering_wheel_angle=row.steering_wheel_angle,
+                curvature=row.curvature,
+                slope=row.slope,
+                heading_mode=row.heading_mode,
+                heading=row.heading,
+                heading_since=row.heading_since,
+                adhesion=adhesion,
+            )
+        self._last[0] = (t, state)
+        return state
 
     def disturbances_at(self, t: float) -> DisturbanceState:
         return self.disturbances.at(t)
