@@ -34,7 +34,7 @@ from core.control import (
     LowerLayerConfig,
     SpeedTrackingGains,
 )
-from core.lower_periods import ROW_VALUES, LowerPeriods, PeriodRunner, lower_period
+from core.lower_periods import LowerPeriods, PeriodRunner, lower_period
 from core.pair import Pair, tuple_new
 from core.profiles import MAX_DELAY_SAMPLES, CommandDelay, ProfileState, TestProfile
 from core.safety import SafetyLimits, check_sample
@@ -422,8 +422,7 @@ class _Run:
             k = k0
             try:
                 while k < end:
-                    status = self._python_period(periods, table, k, row0, k == k0,
-                                                 stop_request, progress)
+                    status = self._python_period(periods, k, k == k0, stop_request, progress)
                     if status is not None:
                         return status
                     k += 1
@@ -436,8 +435,8 @@ class _Run:
                 table.recorded_to(k, row0)
         return self._end("completed", "end", f"completed at {self.last_time:.3f} s")
 
-    def _python_period(self, periods: LowerPeriods, table: _Table, k: int, row0: int,
-                       upper: bool, stop_request, progress) -> str | None:
+    def _python_period(self, periods: LowerPeriods, k: int, upper: bool, stop_request,
+                       progress) -> str | None:
         """One period of ``execute_compiled`` in Python; the run's status if it ends here."""
         t = k * periods.dt
         self.clock.wait_until(t)
@@ -453,9 +452,7 @@ class _Run:
             target, held, delay_steps = self._upper_step(sample, t)
             if not math.isfinite(target[0] + target[1]):
                 self.lower.cycle(target, speed, torque)  # raises the lower layer's ValueError
-            periods.hold(target, delay_steps)
-            row = k - row0
-            table.rows[row:row + self.per_upper, ROW_VALUES:] = held
+            periods.hold(target, delay_steps, held)
             if progress is not None:
                 progress(t)
         if not lower_period(periods.control_state, periods.control_gains, periods.variables,

@@ -28,10 +28,10 @@ from core.safety import SafetyLimits
 
 # the loop's variables (LowerPeriods.variables): the upper layer's held targets, the delay in
 # periods per side, whether the profile delays at all, the table row of period 0, the safety
-# limits, each delay line's write index
+# limits, each delay line's write index, then the upper step's held channels (the rest of a row)
 (_TARGET_L, _TARGET_R, _DELAY_L, _DELAY_R, _DELAYED, _ROW0, _MAX_SPEED, _MAX_TORQUE, _MAX_SYNC,
- _INDEX_L, _INDEX_R) = range(11)  # fmt: skip
-ROW_VALUES = 14  # what lower_period writes of a row: time, sample (5), CYCLE_OUTPUTS (8)
+ _INDEX_L, _INDEX_R, _HELD) = range(12)  # fmt: skip
+ROW_VALUES = 14  # what lower_period computes of a row: time, sample (5), CYCLE_OUTPUTS (8)
 
 
 @dataclass
@@ -49,18 +49,21 @@ class LowerPeriods:
     @classmethod
     def create(cls, dt: float, control_state: np.ndarray, control_gains: np.ndarray,
                safety: SafetyLimits, delayed: bool, rows: np.ndarray) -> LowerPeriods:
-        variables = np.zeros(11)
+        variables = np.zeros(_HELD + rows.shape[1] - ROW_VALUES)
         variables[_DELAYED] = float(delayed)
         variables[[_MAX_SPEED, _MAX_TORQUE, _MAX_SYNC]] = (
             safety.max_speed, safety.max_torque, safety.max_sync_error)  # fmt: skip
         delay_lines = np.full((2, MAX_DELAY_SAMPLES + 1), math.nan)
         return cls(dt, control_state, control_gains, variables, delay_lines, rows)
 
-    def hold(self, target: tuple[float, float], delay_steps: tuple[int, int]) -> None:
-        """The upper step's targets and delays for the periods until the next one."""
+    def hold(self, target: tuple[float, float], delay_steps: tuple[int, int],
+             held: tuple[float, ...]) -> None:
+        """The upper step's targets, delays and held channels (each row's values after
+        ROW_VALUES) for the periods until the next one."""
         variables = self.variables  # element by element: a fancy index costs more than all four
         variables[_TARGET_L], variables[_TARGET_R] = target
         variables[_DELAY_L], variables[_DELAY_R] = delay_steps
+        variables[_HELD:] = held
 
     def start_rows(self, first_period: int) -> None:
         """Period ``first_period`` writes row 0 of ``rows`` from now on."""
@@ -104,7 +107,8 @@ def lower_period(state, gains, variables, delay_lines, rows, k, t, speed_l, spee
                  torque_r, angle):
     """Period k (at time t) after the bench's read: False, and nothing changed, when the
     sample breaks a safety limit (the loop then finds which, core.safety); else the lower
-    layer's step (its commands in state[0, 2:4]) and the row's first ROW_VALUES values."""
+    layer's step (its commands in state[0, 2:4]) and the row: its first ROW_VALUES values,
+    then the upper step's held channels."""
     max_speed, max_torque, max_sync = (variables[_MAX_SPEED], variables[_MAX_TORQUE],
                                        variables[_MAX_SYNC])  # fmt: skip
     sync = state[0, 4]  # the last period's, as check_sample is given it
@@ -130,4 +134,6 @@ def lower_period(state, gains, variables, delay_lines, rows, k, t, speed_l, spee
     row[0], row[1], row[2], row[3], row[4], row[5] = t, speed_l, speed_r, torque_l, torque_r, angle
     for i in range(2, 8):
         row[6 + i] = out[i]
+    for i in range(ROW_VALUES, row.size):
+        row[i] = variables[_HELD + i - ROW_VALUES]
     return True

@@ -344,7 +344,8 @@ def _periods_kernel(sides, noise, j, k, cmd_l, cmd_r, delay_l, delay_r, ramp_ste
     it through read() and write() (drivers/emulated.py's plant, core.lower_periods' period), as
     long as no period's integration reaches substep k_limit (the driver's next update or the
     next event, Python's). Stops before a period whose sample breaks a safety limit, its noise
-    not drawn. Returns (periods done, substeps integrated, commands, the noise index)."""
+    not drawn. Returns (periods done, substeps integrated, commands, the noise index). (numba's
+    cache does not see a change in lower_period: change this file with it.)"""
     done = 0
     while done < count:
         p = first + done
