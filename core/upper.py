@@ -137,7 +137,7 @@ class UpperLayer:
         self._acceleration = 0.0
         self._heading_turned = 0.0  # how far the heading has followed the yaw
         self._turn_value: SteadyTurn | None = None
-        self._turn_pending: tuple | None = None  # a compiled step's turn, built when asked for
+        self._turn_pending: list | None = None  # a compiled step's outputs: its turn, lazily
         self._last_value: UpperOutput | None = None
         self._last_pending: tuple | None = None  # a compiled step's (time, outputs), built lazily
         self._kernel_ahead = False  # a compiled step moved the state: the kernel's is newer
@@ -149,8 +149,10 @@ class UpperLayer:
     @property
     def _turn(self) -> SteadyTurn | None:
         """The last converged steady turn (the warm start, and what a failed solve holds)."""
-        if self._turn_pending is not None:
-            self._turn_value = self._kernel.turn(*self._turn_pending)
+        if self._turn_pending is not None:  # the kernel's warm start is still that step's
+            kernel = self._kernel
+            self._turn_value = kernel.turn(self._turn_pending, kernel.warm.copy(),
+                                           kernel.jacobian.copy())
             self._turn_pending = None
         return self._turn_value
 
@@ -225,7 +227,9 @@ class UpperLayer:
         if out is None:
             return None
         self._kernel_ahead = True
-        self._turn_pending = (out, kernel.warm.copy(), kernel.jacobian.copy())
+        # the turn is built from out and the kernel's warm start when asked for: only a step
+        # that finishes changes that start, and it replaces the pending turn
+        self._turn_pending = out
         self._last_pending = (sample.time, out)
         return out
 
