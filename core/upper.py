@@ -393,8 +393,6 @@ class _Kernel:
         self.warm = np.zeros(3)
         self.jacobian = np.eye(3)
         self.out = np.zeros(len(upper_compiled.OUTPUT_FIELDS) + 14)
-        self.sample = np.zeros(5)
-        self.terrain = np.zeros(6)
 
     def load(self, target: Pair, acceleration: float, heading_turned: float,
              turn: SteadyTurn) -> None:
@@ -407,13 +405,15 @@ class _Kernel:
              adhesion: Pair | None) -> list[float] | None:
         """The outputs (OUTPUT_FIELDS, then the track table) of a compiled step on that terrain
         (Terrain's fields), or None."""
-        self.sample[:] = (*sample.sprocket_speed, *sample.sprocket_torque, sample.steering_angle)
-        self.terrain[:] = (
-            slope, heading, follow_yaw, adhesion is not None,
-            *(adhesion if adhesion is not None else (0.0, 0.0)),
-        )  # fmt: skip
-        failed = upper_compiled.upper_step(self.packed, self.model, self.state, self.warm,
-                                           self.jacobian, self.sample, self.terrain, self.out)
+        speed, torque = sample.sprocket_speed, sample.sprocket_torque
+        limit = adhesion is not None
+        adhesion_l, adhesion_r = adhesion if limit else (0.0, 0.0)
+        # floats throughout (an int or a bool would make numba compile it again)
+        failed = upper_compiled.upper_step_scalars(
+            self.packed, self.model, self.state, self.warm, self.jacobian, float(speed[0]),
+            float(speed[1]), float(torque[0]), float(torque[1]), float(sample.steering_angle),
+            float(slope), float(heading), 1.0 if follow_yaw else 0.0, 1.0 if limit else 0.0,
+            float(adhesion_l), float(adhesion_r), self.out)  # fmt: skip
         return None if failed else self.out.tolist()
 
     def turn(self, out: list[float], warm: np.ndarray, jacobian: np.ndarray) -> SteadyTurn:

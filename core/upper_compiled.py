@@ -233,3 +233,13 @@ def upper_step(packed, model, state, warm, jacobian, sample, terrain, out):
         out[i] = values[i]
     out[len(values):len(values) + 14] = tracks.ravel()
     return 0
+
+
+@njit(cache=True)
+def upper_step_scalars(packed, model, state, warm, jacobian, speed_l, speed_r, torque_l, torque_r,
+                       angle, slope, heading, follow_yaw, limit, adhesion_l, adhesion_r, out):
+    """``upper_step`` with the sample and the terrain as numbers (no arrays to fill from
+    Python for each step)."""
+    sample = np.array((speed_l, speed_r, torque_l, torque_r, angle))
+    terrain = np.array((slope, heading, follow_yaw, limit, adhesion_l, adhesion_r))
+    return upper_step(packed, model, state, warm, jacobian, sample, terrain, out)
