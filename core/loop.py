@@ -34,11 +34,11 @@ from core.control import (
     LowerLayerConfig,
     SpeedTrackingGains,
 )
-from core.lower_periods import ROW_VALUES, LowerPeriods, PeriodRunner, lower_period
+from core.lower_periods import LowerPeriods, PeriodRunner, lower_period
 from core.pair import Pair, tuple_new
 from core.profiles import MAX_DELAY_SAMPLES, CommandDelay, ProfileState, TestProfile
 from core.safety import SafetyLimits, check_sample
-from core.upper import FLAG_BAD_SAMPLE, FLAG_NO_STEADY_STATE, Terrain, UpperConfig, UpperLayer
+from core.upper import FLAG_BAD_SAMPLE, FLAG_NO_STEADY_STATE, UpperConfig, UpperLayer
 
 # The description of each recorded channel, (name, unit), in row order: first what changes every
 # lower-layer period, then what the upper layer holds between its steps. Per-side channels end
@@ -178,13 +178,14 @@ class _HeadingTracker:
         self._since = math.nan
         self._yaw_at_since = 0.0
 
-    def terrain(self, state: ProfileState, yaw_angle: float) -> Terrain:
+    def heading(self, state: ProfileState, yaw_angle: float) -> float:
+        """The terrain's heading θ at this step."""
         heading = state.heading
         if state.heading_mode == "follow-yaw":
             if state.heading_since != self._since:
                 self._since, self._yaw_at_since = state.heading_since, yaw_angle
             heading += yaw_angle - self._yaw_at_since
-        return Terrain(slope=state.slope, heading=heading, adhesion=state.adhesion)
+        return heading
 
 
 def run_loop(
@@ -340,7 +341,10 @@ class _Run:
         self.heading = _HeadingTracker()
         self.yaw_angle = 0.0
         self.flags_seen: set[str] = set()
-        self.per_upper = profile.control.lower_steps_per_upper
+        control = profile.control  # its periods are properties: computed once, here
+        self.per_upper = control.lower_steps_per_upper
+        self.lower_period, self.upper_period = control.lower_period, control.upper_period
+        self.duration, self.torque_mode = profile.duration, control.mode == "torque"
 
     def emit(self, kind: str, message: str) -> None:
         event = LoopEvent(self.last_time, kind, message)
@@ -418,8 +422,7 @@ class _Run:
             k = k0
             try:
                 while k < end:
-                    status = self._python_period(periods, table, k, row0, k == k0,
-                                                 stop_request, progress)
+                    status = self._python_period(periods, k, k == k0, stop_request, progress)
                     if status is not None:
                         return status
                     k += 1
@@ -432,8 +435,8 @@ class _Run:
                 table.recorded_to(k, row0)
         return self._end("completed", "end", f"completed at {self.last_time:.3f} s")
 
-    def _python_period(self, periods: LowerPeriods, table: _Table, k: int, row0: int,
-                       upper: bool, stop_request, progress) -> str | None:
+    def _python_period(self, periods: LowerPeriods, k: int, upper: bool, stop_request,
+                       progress) -> str | None:
         """One period of ``execute_compiled`` in Python; the run's status if it ends here."""
         t = k * periods.dt
         self.clock.wait_until(t)
@@ -449,9 +452,7 @@ class _Run:
             target, held, delay_steps = self._upper_step(sample, t)
             if not math.isfinite(target[0] + target[1]):
                 self.lower.cycle(target, speed, torque)  # raises the lower layer's ValueError
-            periods.hold(target, delay_steps)
-            row = k - row0
-            table.rows[row:row + self.per_upper, ROW_VALUES:] = held
+            periods.hold(target, delay_steps, held)
             if progress is not None:
                 progress(t)
         if not lower_period(periods.control_state, periods.control_gains, periods.variables,
@@ -463,27 +464,29 @@ class _Run:
 
     def _upper_step(self, sample: BenchSample, t: float) -> tuple[Pair, tuple, tuple]:
         """One upper-layer step: (targets, the channels it holds, delay in periods per side)."""
-        profile, dt = self.profile, self.profile.control.lower_period
-        state = profile.state_at(min(t, profile.duration))
+        profile, dt = self.profile, self.lower_period
+        state = profile.state_at(min(t, self.duration))
         delay = profile.disturbances_at(t).delay
         delay_steps = (round(delay[0] / dt), round(delay[1] / dt))
-        out = self.upper.step(sample, self.heading.terrain(state, self.yaw_angle))
-        self.yaw_angle += out.yaw_rate * profile.control.upper_period
-        if profile.control.mode == "torque":
-            self.lower.set_road_load(out.road_load, out.inertia)
+        # the output's numbers (core.upper.VALUE_FIELDS): no UpperOutput on a compiled step
+        heading = self.heading.heading(state, self.yaw_angle)
+        out, out_flags = self.upper.step_values(sample, state.slope, heading, state.adhesion)
+        self.yaw_angle += out[11] * self.upper_period  # yaw_rate
+        if self.torque_mode:
+            self.lower.set_road_load(tuple_new(Pair, out[2:4]), tuple_new(Pair, out[4:6]))
         flags = 0
-        for flag in out.flags:
+        for flag in out_flags:
             flags |= FLAG_BITS.get(flag, 0)
             if flag not in self.flags_seen:
                 self.flags_seen.add(flag)
                 self.emit("upper_flag", f"upper layer: {flag} first at {t:.3f} s")
+        # targets, road loads, inertias, speed, the profile's, curvature, yaw rate, heading
         held = (
-            *out.target_speed, *out.road_load, *out.inertia, out.speed, state.speed,
-            out.curvature, out.yaw_rate, out.heading, state.slope, *out.slip_ratio,
-            *out.normal_load, out.transfer_force, delay_steps[0] * dt, delay_steps[1] * dt, flags,
+            *out[0:6], out[10], state.speed, out[12], out[11], out[13], state.slope, *out[14:18],
+            out[8], delay_steps[0] * dt, delay_steps[1] * dt, flags,
             *(NO_ENVIRONMENT if self.environment is None else self.environment(t)),
         )  # fmt: skip
-        return out.target_speed, held, delay_steps
+        return tuple_new(Pair, out[0:2]), held, delay_steps
 
     def _end(self, status: str, kind: str, message: str) -> str:
         self.bench.stop()
