@@ -35,8 +35,8 @@ lower-layer periods in one compiled call (``period_runner``: the plant's substep
 with core.lower_periods' period and the write in between), bit-identical to read() and write().
 One file: the kernels and the class share the column layout of the plant's state array
 (``_sides``), which must not drift apart. numba's cache does not notice a change in a kernel
-from another module (``_periods_kernel`` inlines core.lower_periods and core.control): after
-editing one, delete the ``*.nbi``/``*.nbc`` files in drivers/__pycache__.
+from another module (``_periods_kernel`` inlines core.lower_periods and core.control):
+core.kernel_cache drops the cached kernels whenever one of their sources changed.
 """
 
 from __future__ import annotations
