@@ -270,7 +270,10 @@ def test_an_estop_shows_a_red_banner_until_reset_then_resume_names_the_next_run(
     make_bench_idle(http)
     page.focus("#estop")
     page.keyboard.press("Enter")  # the keyboard fires it too
-    page.wait_for_selector("#estop-status[data-result=confirmed]")
+    # any outcome, then which: a stop not confirmed fails with the console's words, not a timeout
+    page.wait_for_selector("#estop-status[data-result]:not([data-result=pending])")
+    outcome = page.get_attribute("#estop-status", "data-result")
+    assert outcome == "confirmed", (outcome, page.inner_text("#estop-status"), bench_status(http))
     for route in ("#/profiles", "#/results", "#/benches"):  # on every page
         page.goto(f"{server.url}/console/{route}")
         banner = page.inner_text("#latch [data-latched=emulated]")
