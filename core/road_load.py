@@ -650,6 +650,48 @@ def solve_checked(
     return _result(p, z, reason, evaluation)
 
 
+class WarmTurn(NamedTuple):
+    """What a warm-started steady turn gives a driver: the numbers of its SteadyTurn."""
+
+    sprocket_torque: Pair  # N·m, as SteadyTurn.sprocket_torque
+    sprocket_speed: Pair  # rad/s, as SteadyTurn.sprocket_speed
+    unknowns: np.ndarray  # (w_left, w_right, beta): pass on to the next solve_warm
+    jacobian: np.ndarray  # of the residual, for the next warm start
+
+
+def solve_warm(
+    vehicle: VehicleParams,
+    soil: SoilParams,
+    *,
+    slope: float,
+    heading: float,
+    speed: float,
+    curvature: float,
+    unknowns: np.ndarray,
+    jacobian: np.ndarray,
+    friction: str = "element",
+) -> WarmTurn | None:
+    """``solve_steady_turn``'s warm start alone, numbers only (a driver's hot path: no
+    SteadyTurn built). From ``unknowns`` and ``jacobian`` of a converged solve (a WarmTurn's,
+    or a SteadyTurn's as float arrays, shapes (3,) and (3, 3)); the same numbers as
+    ``solve_steady_turn(..., initial=that)``. None when the warm start does not reach the
+    physical root: ``solve_steady_turn`` with ``initial=tuple(unknowns)`` then goes on as it
+    would have (from the same start, without the Jacobian)."""
+    _validate(vehicle, soil, slope, heading, speed, curvature, friction)
+    p = _problem(vehicle, soil, float(slope), float(heading), float(speed), float(curvature),
+                 friction)  # fmt: skip
+    z, jacobian, success, *fields = _broyden(p.packed, unknowns, jacobian)
+    if not success:
+        return None
+    evaluation = _Evaluation(*fields)
+    if _unphysical(p, z, evaluation):
+        return None
+    left, right = evaluation.tracks.tolist()
+    r = p.vehicle.sprocket_radius
+    torque = Pair(left[_FY] * r, right[_FY] * r)
+    return WarmTurn(torque, Pair(left[_BELT] / r, right[_BELT] / r), z, jacobian)
+
+
 def _result(
     p: _Problem,
     z: np.ndarray,

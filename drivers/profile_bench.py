@@ -11,10 +11,12 @@ from __future__ import annotations
 import math
 from dataclasses import replace
 
+import numpy as np
+
 from core.bench_interface import Clock
 from core.pair import Pair
 from core.profiles import ProfileState, SensorBias, TestProfile, TorquePulse
-from core.road_load import SteadyTurn, max_model_curvature, solve_steady_turn
+from core.road_load import WarmTurn, max_model_curvature, solve_steady_turn, solve_warm
 from core.upper import MIN_MODEL_SPEED
 from drivers.emulated import EmulatedBench, EmulatorParams
 
@@ -64,7 +66,7 @@ class ProfileDriver:
         self._steering = profile.steering.to_map()
         self._vehicle = profile.vehicle.to_params()
         self._soil = profile.soil.to_params()
-        self._turn: SteadyTurn | None = None
+        self._turn: WarmTurn | None = None  # the last converged steady turn
         self._key: tuple[int, float, float] | None = None
         self._yaw, self._yaw_at_since, self._since = 0.0, 0.0, math.nan
         self._last_t = 0.0
@@ -110,13 +112,30 @@ class ProfileDriver:
         speed = max(state.speed, MIN_MODEL_SPEED)
         key = (state.segment_index, speed, heading)
         if self._moved(key):
-            turn = solve_steady_turn(
-                self._vehicle, self._soil, slope=state.slope, heading=heading, speed=speed,
-                curvature=curvature, initial=self._turn,
-            )  # fmt: skip
-            if turn.converged:
+            turn = self._solve(state.slope, heading, speed, curvature)
+            if turn is not None:
                 self._turn, self._key = turn, key
         return self._turn.sprocket_torque if self._turn is not None else Pair(0.0, 0.0)
+
+    def _solve(
+        self, slope: float, heading: float, speed: float, curvature: float
+    ) -> WarmTurn | None:
+        """The steady turn warm-started from the last one (numbers only, the common case), else
+        solve_steady_turn as it would go on from there; None when it does not converge."""
+        last, state = self._turn, dict(slope=slope, heading=heading, speed=speed,
+                                       curvature=curvature)  # fmt: skip
+        if last is not None:
+            turn = solve_warm(self._vehicle, self._soil, **state, unknowns=last.unknowns,
+                              jacobian=last.jacobian)  # fmt: skip
+            if turn is not None:
+                return turn
+        initial = tuple(last.unknowns.tolist()) if last is not None else None
+        full = solve_steady_turn(self._vehicle, self._soil, **state, initial=initial)
+        if not full.converged:
+            return None
+        unknowns = np.array(full.unknowns, dtype=float)
+        jacobian = np.ascontiguousarray(full.jacobian, dtype=float)
+        return WarmTurn(full.sprocket_torque, full.sprocket_speed, unknowns, jacobian)
 
     def __call__(self, t: float, vehicle_speed: float) -> tuple[float, float, float]:
         """DriverInput: target speed, steering-wheel angle, target ω_r − ω_l."""

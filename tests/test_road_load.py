@@ -12,6 +12,7 @@ from core.road_load import (
     posture,
     slip_ratio,
     solve_steady_turn,
+    solve_warm,
 )
 from core.terramechanics import compaction_resistance, friction_coefficient, pressure
 
@@ -215,6 +216,24 @@ def test_warm_start_finds_the_same_root():
     warm_tuple = solve_steady_turn(V, S, **state, initial=near.unknowns)
     assert warm.unknowns == pytest.approx(cold.unknowns, abs=1e-8)
     assert warm_tuple.sprocket_torque == pytest.approx(cold.sprocket_torque, rel=1e-6)
+
+
+def test_numbers_only_warm_start_gives_the_steady_turns_numbers():
+    state = dict(curvature=1 / 30, slope=10 * DEG, heading=45 * DEG, speed=3.0)
+    near = solve(**dict(state, heading=46 * DEG))
+    arrays = dict(unknowns=np.array(near.unknowns), jacobian=near.jacobian)
+    warm, full = solve_warm(V, S, **state, **arrays), solve_steady_turn(V, S, **state, initial=near)
+    assert warm is not None and full.converged
+    assert warm.sprocket_torque == full.sprocket_torque
+    assert warm.sprocket_speed == full.sprocket_speed
+    assert tuple(warm.unknowns.tolist()) == full.unknowns
+    assert np.array_equal(warm.jacobian, full.jacobian)
+    # a start the warm steps cannot take to the root: left to solve_steady_turn
+    far = solve(**dict(state, curvature=-1 / 30, heading=-45 * DEG))
+    far_arrays = dict(unknowns=np.array(far.unknowns), jacobian=far.jacobian)
+    assert solve_warm(V, S, **state, **far_arrays) is None
+    with pytest.raises(ValueError, match="slope"):
+        solve_warm(V, S, **dict(state, slope=-DEG), **arrays)
 
 
 def test_no_steady_state_on_a_steep_side_slope():
