@@ -277,6 +277,46 @@ _BUF = 26  # from here to the row's end: the ring buffer of commands (the comman
 
 
 @njit(cache=True)
+def _clamped(value, low, high):
+    """max(low, min(high, value)) as Python's min and max pick (the first of equal values)."""
+    below = value if value < high else high
+    return below if below > low else low
+
+
+@njit(cache=True)
+def _drive_unit(ff_l, ff_r, w_l, w_r, speed, target_speed, target_difference, unit, integrals):
+    """The drive unit's update: feedforward plus PI on the speed and on ω_r − ω_l, clamped to
+    its limits, with conditional integration (anti-windup): an integrator whose error would
+    push a clamped side further into its limit is frozen. unit: (speed_kp, speed_ki, steer_kp,
+    steer_ki, low, high, max_power or 0 for none, dt); integrals: (speed, Δω), updated.
+    Returns the drive torque per side."""
+    speed_kp, speed_ki, steer_kp, steer_ki, low, high, max_power, dt = unit
+    speed_err = target_speed - speed
+    dw_err = target_difference - (w_r - w_l)
+    total = ff_l + ff_r + speed_kp * speed_err + speed_ki * integrals[0]
+    diff = ff_r - ff_l + steer_kp * dw_err + steer_ki * integrals[1]
+    want_l, want_r = (total - diff) / 2, (total + diff) / 2
+    lo_l, hi_l, lo_r, hi_r = low, high, low, high
+    if max_power > 0.0:  # the power limit, per side at its speed
+        if w_l != 0.0:
+            by_power = max_power / abs(w_l)
+            lo_l, hi_l = _clamped(-by_power, low, math.inf), _clamped(by_power, -math.inf, high)
+        if w_r != 0.0:
+            by_power = max_power / abs(w_r)
+            lo_r, hi_r = _clamped(-by_power, low, math.inf), _clamped(by_power, -math.inf, high)
+    t_l, t_r = _clamped(want_l, lo_l, hi_l), _clamped(want_r, lo_r, hi_r)
+    cut_l, cut_r = want_l - t_l, want_r - t_r  # > 0: that side is at its upper limit
+    at_high, at_low = cut_l > 0 or cut_r > 0, cut_l < 0 or cut_r < 0
+    if not ((speed_err > 0 and at_high) or (speed_err < 0 and at_low)):
+        integrals[0] += speed_err * dt
+    # a positive Δω error raises the right side's torque and lowers the left's
+    widening, narrowing = cut_r > 0 or cut_l < 0, cut_r < 0 or cut_l > 0
+    if not ((dw_err > 0 and widening) or (dw_err < 0 and narrowing)):
+        integrals[1] += dw_err * dt
+    return t_l, t_r
+
+
+@njit(cache=True)
 def _shaft_substep(row, u):
     """One substep of one side's row with motor input u: Eq. 8, exact for the linear part, the
     Coulomb term linearly implicit."""
@@ -434,8 +474,7 @@ class EmulatedBench:
         veh = self.params.vehicle  # the drive unit's constants, looked up once
         self._drive_low, self._drive_high = -veh.max_brake_torque, veh.max_torque
         self._max_power = veh.max_power
-        self._driver_gains = (veh.sprocket_radius, veh.speed_kp, veh.speed_ki, veh.steer_kp,
-                              veh.steer_ki)  # fmt: skip
+        self._sprocket_radius = veh.sprocket_radius
         self._driver_input = driver_input
         self._feedforward = feedforward
         self._h = self.params.substep
@@ -486,10 +525,14 @@ class EmulatedBench:
         self._halted = False  # halt() from another thread: the next write() stops instead
         self._ramp_steps = max(1, round(self.params.stop_ramp_time * self._inv_h))
         self.stop_time: float | None = None
-        self._speed_int = 0.0  # driver's integrated speed error (m)
-        self._steer_int = 0.0  # driver's integrated Δω error (rad)
         self._steering_angle = 0.0
         self._driver_steps = max(1, round(veh.driver_period * self._inv_h))
+        # _drive_unit's constants and its integrated speed error (m) and Δω error (rad)
+        power = veh.max_power if veh.max_power is not None else 0.0
+        self._drive_unit = (veh.speed_kp, veh.speed_ki, veh.steer_kp, veh.steer_ki,
+                            self._drive_low, self._drive_high, power,
+                            self._driver_steps * self._h)  # fmt: skip
+        self._driver_integrals = np.zeros(2)
         self._next_driver_k = self._k
 
     def _init_sensors(self, seed: int | None) -> None:
@@ -581,31 +624,11 @@ class EmulatedBench:
         ff_l, ff_r = _split_torque(self._feedforward_at(t))
         if self._driver_input is None:
             return self._clamp_drive(ff_l, ff_r, w_l, w_r)
-        r, speed_kp, speed_ki, steer_kp, steer_ki = self._driver_gains
-        speed = r * (w_l + w_r) / 2
+        speed = self._sprocket_radius * (w_l + w_r) / 2
         target_speed, self._steering_angle, target_difference = self._driver_input(t, speed)
-        speed_err = target_speed - speed
-        dw_err = target_difference - (w_r - w_l)
-        total = ff_l + ff_r + speed_kp * speed_err + speed_ki * self._speed_int
-        diff = ff_r - ff_l + steer_kp * dw_err + steer_ki * self._steer_int
-        want_l, want_r = (total - diff) / 2, (total + diff) / 2
-        t_l, t_r = self._clamp_drive(want_l, want_r, w_l, w_r)
-        self._integrate_driver(speed_err, dw_err, want_l - t_l, want_r - t_r)
-        return t_l, t_r
-
-    def _integrate_driver(
-        self, speed_err: float, dw_err: float, cut_l: float, cut_r: float
-    ) -> None:
-        """Conditional integration (anti-windup): freeze an integrator whose error would push a
-        clamped side further into its limit. cut_x > 0: side x is at its upper limit."""
-        dt = self._driver_steps * self._h
-        high, low = cut_l > 0 or cut_r > 0, cut_l < 0 or cut_r < 0
-        if not ((speed_err > 0 and high) or (speed_err < 0 and low)):
-            self._speed_int += speed_err * dt
-        # a positive Δω error raises the right side's torque and lowers the left's
-        widening, narrowing = cut_r > 0 or cut_l < 0, cut_r < 0 or cut_l > 0
-        if not ((dw_err > 0 and widening) or (dw_err < 0 and narrowing)):
-            self._steer_int += dw_err * dt
+        targets = float(target_speed), float(target_difference)
+        return _drive_unit(ff_l, ff_r, w_l, w_r, speed, *targets, self._drive_unit,
+                           self._driver_integrals)  # fmt: skip
 
     def _update_driver(self, k: int) -> None:
         """The driver's update at substep k: drive-torque commands from the speeds now."""
