@@ -58,6 +58,10 @@ CONFIG = CanBenchConfig(interface="virtual", channel="", loop_rate=RATE, heartbe
                         feedback_timeout=0.2)
 GRACE = 0.5  # s: the stop grace the scheduler tests run with (the default)
 RIG = "rig"  # an emulated-can bench
+# the stop path is the subject, not the drives' timing: the module's heartbeat timeout (at the
+# kind's 100 ms, a nodes process starved for 134 ms on a loaded 2-core machine ended the run,
+# heartbeat lost, before the test could stop it)
+RIG_CONFIG = {"heartbeat_timeout": 0.5, "feedback_timeout": 0.2}
 
 
 def new_database(path: Path) -> Engine:
@@ -217,7 +221,8 @@ def engine(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Engine]:
     engine = new_database(tmp_path_factory.mktemp("stop") / "trackbench.db")
     with session_scope(make_sessionmaker(engine)) as session:
         create_user(session, "alice", "operator", "alice-password")
-        session.add_all([BenchRow(name=BENCH), BenchRow(name=RIG, kind="emulated-can")])
+        session.add_all([BenchRow(name=BENCH),
+                         BenchRow(name=RIG, kind="emulated-can", config=RIG_CONFIG)])
     yield engine
     engine.dispose()
 
@@ -287,8 +292,10 @@ def test_a_stuck_worker_is_killed_and_the_run_ends_aborted_with_its_data(
 
 
 def node_processes(pid: int) -> list[int]:
-    """The emulated CAN nodes' processes among ``pid``'s children."""
-    children = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+    """The emulated CAN nodes' processes among ``pid``'s children (of any of its threads: a
+    thread's children file lists only the processes that thread started)."""
+    children = [c for task in Path(f"/proc/{pid}/task").iterdir()
+                for c in (task / "children").read_text().split()]
     return [int(c) for c in children
             if b"drivers.can.node_process" in Path(f"/proc/{c}/cmdline").read_bytes()]
 
