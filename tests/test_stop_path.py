@@ -292,12 +292,19 @@ def test_a_stuck_worker_is_killed_and_the_run_ends_aborted_with_its_data(
 
 
 def node_processes(pid: int) -> list[int]:
-    """The emulated CAN nodes' processes among ``pid``'s children (of any of its threads: a
-    thread's children file lists only the processes that thread started)."""
-    children = [c for task in Path(f"/proc/{pid}/task").iterdir()
-                for c in (task / "children").read_text().split()]
-    return [int(c) for c in children
-            if b"drivers.can.node_process" in Path(f"/proc/{c}/cmdline").read_bytes()]
+    """The emulated CAN nodes' processes among ``pid``'s children: every process whose parent
+    is ``pid`` (any of its threads; /proc/PID/task/*/children missed one once under load, as
+    proc(5) warns it may while the process tree changes)."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            ppid = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+            cmdline = (stat.parent / "cmdline").read_bytes()
+        except (FileNotFoundError, ProcessLookupError, IndexError, ValueError):
+            continue  # ended while we looked
+        if ppid == pid and b"drivers.can.node_process" in cmdline:
+            found.append(int(stat.parent.name))
+    return found
 
 
 def process_state(pid: int) -> str | None:
@@ -324,7 +331,9 @@ def test_a_stuck_can_worker_is_killed_and_the_server_reports_its_nodes_gone(
     run_id = queue_on(engine, scheduler, RIG, 30.0)
     wait_samples(engine, run_id, 200)
     pid = scheduler.worker_pid(RIG)
-    (nodes,) = node_processes(pid)  # the emulated nodes: the worker's child
+    (nodes,) = eventually(lambda: node_processes(pid), TIMEOUT,  # the worker's child
+                          message=lambda: f"the nodes process; run {run_id}: "
+                          f"{get_run(engine, run_id).state}, {events(engine, run_id)}")
     os.kill(pid, signal.SIGSTOP)
     try:
         scheduler.estop(RIG, "alice")
