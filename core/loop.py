@@ -402,9 +402,10 @@ class _Run:
 
     def execute_compiled(self, runner: PeriodRunner, table: _Table, stop_request, progress,
                          on_start=None) -> str:
-        """``execute`` with the bench's compiled periods: each upper step's period in Python
-        (read, safety, upper step, then core.lower_periods' period and write), the periods up
-        to the next upper step through ``runner``, and in Python again any it hands back."""
+        """``execute`` with the bench's compiled periods: each upper step in Python on its
+        period's sample (the one the runner read at the end of its last call, else read and
+        checked here), then that period and the ones up to the next upper step through
+        ``runner``, and in Python again any it hands back."""
         profile, control = self.profile, self.profile.control
         dt, per_upper = control.lower_period, control.lower_steps_per_upper
         steps = round(profile.duration / dt)
@@ -421,43 +422,70 @@ class _Run:
             periods.start_rows(row0)
             k = k0
             try:
+                status = self._upper_period(periods, k0, stop_request, progress)
+                if status is not None:
+                    return status
                 while k < end:
-                    status = self._python_period(periods, k, k == k0, stop_request, progress)
-                    if status is not None:
-                        return status
-                    k += 1
-                    if k < end:
-                        done = runner(periods, k, end - k)
-                        if done:
-                            k += done
-                            self.last_time = (k - 1) * dt
+                    done = runner(periods, k, end - k, end < steps)  # and the next step's read
+                    if done:
+                        k += done
+                        self.last_time = (k - 1) * dt
+                    if k < end:  # handed back: this period in Python
+                        status = self._python_period(periods, k)
+                        if status is not None:
+                            return status
+                        k += 1
             finally:  # also on the way out: the rows so far, as the per-period path has them
                 table.recorded_to(k, row0)
         return self._end("completed", "end", f"completed at {self.last_time:.3f} s")
 
-    def _python_period(self, periods: LowerPeriods, k: int, upper: bool, stop_request,
-                       progress) -> str | None:
-        """One period of ``execute_compiled`` in Python; the run's status if it ends here."""
+    def _read(self, periods: LowerPeriods, k: int, store: bool = False) -> BenchSample | str:
+        """Period k's sample: the stored one if it was read already (checked then), else read
+        from the bench, checked and, with ``store``, stored for the runner; or the run's status
+        if it ends here."""
         t = k * periods.dt
+        self.last_time = t
+        sample = periods.read_sample(k)
+        if sample is not None:
+            return sample
         self.clock.wait_until(t)
         sample = self.bench.read()
-        self.last_time = t
         trip = check_sample(sample, self.safety, periods.sync_error, t)
         if trip:
             return self._end("failed", *trip)
-        speed, torque = sample.sprocket_speed, sample.sprocket_torque
-        if upper:
-            if stop_request is not None and (reason := stop_request()):
-                return self._end(*_stop_kind(reason))
-            target, held, delay_steps = self._upper_step(sample, t)
-            if not math.isfinite(target[0] + target[1]):
-                self.lower.cycle(target, speed, torque)  # raises the lower layer's ValueError
-            periods.hold(target, delay_steps, held)
-            if progress is not None:
-                progress(t)
+        if store:
+            periods.store_sample(k, sample)
+        return sample
+
+    def _upper_period(self, periods: LowerPeriods, k: int, stop_request,
+                      progress) -> str | None:
+        """The Python part of an upper step's period k (its sample, the stop request, the upper
+        step); the sample stays stored for the period's lower layer. The run's status if it
+        ends here."""
+        sample = self._read(periods, k, store=True)
+        if isinstance(sample, str):
+            return sample
+        if stop_request is not None and (reason := stop_request()):
+            return self._end(*_stop_kind(reason))
+        t = self.last_time
+        target, held, delay_steps = self._upper_step(sample, t)
+        if not math.isfinite(target[0] + target[1]):  # raises the lower layer's ValueError
+            self.lower.cycle(target, sample.sprocket_speed, sample.sprocket_torque)
+        periods.hold(target, delay_steps, held)
+        if progress is not None:
+            progress(t)
+        return None
+
+    def _python_period(self, periods: LowerPeriods, k: int) -> str | None:
+        """Period k's lower layer and write in Python (one the runner handed back); the run's
+        status if it ends here."""
+        sample = self._read(periods, k)
+        if isinstance(sample, str):
+            return sample
+        (speed_l, speed_r), (torque_l, torque_r) = sample.sprocket_speed, sample.sprocket_torque
         if not lower_period(periods.control_state, periods.control_gains, periods.variables,
-                            periods.delay_lines, periods.rows, k, t, *speed, *torque,
-                            sample.steering_angle):
+                            periods.delay_lines, periods.rows, k, self.last_time, speed_l,
+                            speed_r, torque_l, torque_r, sample.steering_angle):
             raise RuntimeError("the compiled safety check disagrees with check_sample")
         self.bench.write(tuple_new(Pair, periods.commands))
         return None

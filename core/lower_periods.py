@@ -7,8 +7,11 @@ layer in speed mode (core.control's kernels, with a profile's command delay betw
 stages, as core/loop.py applies it) and the row's per-period values written into the trace table.
 The loop's Python runs the rest at the edges of each block of periods (the upper step, stop
 requests, events) and every period the bench hands back (a limit broken, a fault, a disturbance
-edge). The arithmetic is core.control's own kernels in the loop's order, so both paths give the
-same numbers.
+edge). A runner also reads the next upper step's sample when it can (``read_next``): the loop's
+upper step then takes it from ``LowerPeriods.read_sample`` instead of the bench's read(), and the
+next call runs that period's lower layer and write with the periods after it, so an upper step
+costs Python only its own layer (issue 18). The arithmetic is core.control's own kernels in the
+loop's order, so both paths give the same numbers.
 
 ``LowerPeriods`` carries the arrays; core does not know the bench behind the runner.
 """
@@ -22,15 +25,20 @@ from typing import Protocol
 import numpy as np
 from numba import njit
 
+from core.bench_interface import BenchSample
 from core.control import _commands, _cycle, _references
+from core.pair import Pair, tuple_new
 from core.profiles import MAX_DELAY_SAMPLES
 from core.safety import SafetyLimits
 
 # the loop's variables (LowerPeriods.variables): the upper layer's held targets, the delay in
 # periods per side, whether the profile delays at all, the table row of period 0, the safety
-# limits, each delay line's write index, then the upper step's held channels (the rest of a row)
+# limits, each delay line's write index, the period whose sample was read but not yet run (-1:
+# none) and that sample (speeds, torques, steering angle), then the upper step's held channels
+# (the rest of a row)
 (_TARGET_L, _TARGET_R, _DELAY_L, _DELAY_R, _DELAYED, _ROW0, _MAX_SPEED, _MAX_TORQUE, _MAX_SYNC,
- _INDEX_L, _INDEX_R, _HELD) = range(12)  # fmt: skip
+ _INDEX_L, _INDEX_R, _READ, _SAMPLE, _HELD) = (*range(12), 12, 17)  # fmt: skip
+SAMPLE_VALUES = _HELD - _SAMPLE  # speed l, r, torque l, r, steering angle
 ROW_VALUES = 14  # what lower_period computes of a row: time, sample (5), CYCLE_OUTPUTS (8)
 
 
@@ -51,6 +59,7 @@ class LowerPeriods:
                safety: SafetyLimits, delayed: bool, rows: np.ndarray) -> LowerPeriods:
         variables = np.zeros(_HELD + rows.shape[1] - ROW_VALUES)
         variables[_DELAYED] = float(delayed)
+        variables[_READ] = -1.0
         variables[[_MAX_SPEED, _MAX_TORQUE, _MAX_SYNC]] = (
             safety.max_speed, safety.max_torque, safety.max_sync_error)  # fmt: skip
         delay_lines = np.full((2, MAX_DELAY_SAMPLES + 1), math.nan)
@@ -64,6 +73,23 @@ class LowerPeriods:
         variables[_TARGET_L], variables[_TARGET_R] = target
         variables[_DELAY_L], variables[_DELAY_R] = delay_steps
         variables[_HELD:] = held
+
+    def read_sample(self, k: int) -> BenchSample | None:
+        """The sample of period k if it was read but not yet run (by a runner's ``read_next`` or
+        ``store_sample``), as the bench's read() gave it; else None."""
+        variables = self.variables
+        if variables[_READ] != k:
+            return None
+        speed_l, speed_r, torque_l, torque_r, angle = variables[_SAMPLE:_HELD].tolist()
+        # faults: none (a runner does not run while the bench reports one)
+        return tuple_new(BenchSample, (k * self.dt, tuple_new(Pair, (speed_l, speed_r)),
+                                       tuple_new(Pair, (torque_l, torque_r)), angle, ()))
+
+    def store_sample(self, k: int, sample: BenchSample) -> None:
+        """Period k's sample, read (and checked) by the loop: the runner's next call runs that
+        period from it instead of reading the bench again."""
+        self.variables[_READ:_HELD] = (k, *sample.sprocket_speed, *sample.sprocket_torque,
+                                       sample.steering_angle)  # fmt: skip
 
     def start_rows(self, first_period: int) -> None:
         """Period ``first_period`` writes row 0 of ``rows`` from now on."""
@@ -83,10 +109,14 @@ class LowerPeriods:
 class PeriodRunner(Protocol):
     """A bench's compiled run of lower-layer periods (an optional capability, see
     core.bench_interface.Bench): periods ``first`` .. ``first + count − 1``, each a read of the
-    bench, ``lower_period`` and a write. Returns how many ran; period ``first + done`` (when
-    done < count) has not been read: the loop takes it in Python."""
+    bench (none for a period whose sample ``LowerPeriods.read_sample`` holds), ``lower_period``
+    and a write. Returns how many ran; period ``first + done`` (when done < count) has not been
+    run: the loop takes it in Python. With ``read_next`` and all ``count`` done, it also reads
+    period ``first + count`` when it can do so without the loop's Python (that sample within the
+    safety limits) and leaves the sample to ``read_sample``."""
 
-    def __call__(self, periods: LowerPeriods, first: int, count: int) -> int: ...
+    def __call__(self, periods: LowerPeriods, first: int, count: int,
+                 read_next: bool) -> int: ...
 
 
 @njit(cache=True)
@@ -103,18 +133,47 @@ def _delayed(line, variables, index, value, steps):
 
 
 @njit(cache=True)
+def within_limits(state, variables, speed_l, speed_r, torque_l, torque_r):
+    """core.safety.check_sample's normal case (no fault, a fresh sample): every reading and
+    the last period's sync error within the limits (NaN fails every comparison)."""
+    max_speed, max_torque, max_sync = (variables[_MAX_SPEED], variables[_MAX_TORQUE],
+                                       variables[_MAX_SYNC])  # fmt: skip
+    sync = state[0, 4]  # the last period's, as check_sample is given it
+    return (-max_speed <= speed_l <= max_speed and -max_speed <= speed_r <= max_speed
+            and -max_torque <= torque_l <= max_torque and -max_torque <= torque_r <= max_torque
+            and -max_sync <= sync <= max_sync)  # fmt: skip
+
+
+@njit(cache=True)
+def store_sample(variables, k, speed_l, speed_r, torque_l, torque_r, angle):
+    """LowerPeriods.store_sample in a kernel."""
+    variables[_READ] = k
+    variables[_SAMPLE], variables[_SAMPLE + 1] = speed_l, speed_r
+    variables[_SAMPLE + 2], variables[_SAMPLE + 3] = torque_l, torque_r
+    variables[_SAMPLE + 4] = angle
+
+
+@njit(cache=True)
+def stored_sample(variables):
+    """The stored sample's values (speed l, r, torque l, r, steering angle)."""
+    return (variables[_SAMPLE], variables[_SAMPLE + 1], variables[_SAMPLE + 2],
+            variables[_SAMPLE + 3], variables[_SAMPLE + 4])
+
+
+@njit(cache=True)
+def is_stored(variables, k):
+    """Whether period k's sample is stored (read, not yet run)."""
+    return variables[_READ] == k
+
+
+@njit(cache=True)
 def lower_period(state, gains, variables, delay_lines, rows, k, t, speed_l, speed_r, torque_l,
                  torque_r, angle):
     """Period k (at time t) after the bench's read: False, and nothing changed, when the
     sample breaks a safety limit (the loop then finds which, core.safety); else the lower
     layer's step (its commands in state[0, 2:4]) and the row: its first ROW_VALUES values,
     then the upper step's held channels."""
-    max_speed, max_torque, max_sync = (variables[_MAX_SPEED], variables[_MAX_TORQUE],
-                                       variables[_MAX_SYNC])  # fmt: skip
-    sync = state[0, 4]  # the last period's, as check_sample is given it
-    if not (-max_speed <= speed_l <= max_speed and -max_speed <= speed_r <= max_speed
-            and -max_torque <= torque_l <= max_torque and -max_torque <= torque_r <= max_torque
-            and -max_sync <= sync <= max_sync):  # fmt: skip
+    if not within_limits(state, variables, speed_l, speed_r, torque_l, torque_r):
         return False
     target_l, target_r = variables[_TARGET_L], variables[_TARGET_R]
     out = state[0]

@@ -52,7 +52,15 @@ from numba import njit
 from scipy.linalg import expm
 
 from core.bench_interface import BenchSample, Clock, VirtualClock
-from core.lower_periods import LowerPeriods, PeriodRunner, lower_period
+from core.lower_periods import (
+    LowerPeriods,
+    PeriodRunner,
+    is_stored,
+    lower_period,
+    store_sample,
+    stored_sample,
+    within_limits,
+)
 from core.pair import Pair, tuple_new
 from core.profiles import CommandDelay, SensorBias, TorquePulse
 from core.validation import check_fields, finite, in_range, one_of
@@ -378,34 +386,57 @@ def _measure(sides, noise, j):
 
 @njit(cache=True)
 def _periods_kernel(sides, noise, j, k, cmd_l, cmd_r, delay_l, delay_r, ramp_steps, inv_h, k_limit,
-                 angle, motor_l, motor_r, first, count, dt, state, gains, variables, delay_lines,
-                 rows):
+                 angle, motor_l, motor_r, first, count, read_next, dt, state, gains, variables,
+                 delay_lines, rows):
     """Lower-layer periods first .. first + count − 1 in one call, each as the loop would run
     it through read() and write() (drivers/emulated.py's plant, core.lower_periods' period), as
     long as no period's integration reaches substep k_limit (the driver's next update or the
-    next event, Python's). Stops before a period whose sample breaks a safety limit, its noise
-    not drawn. Returns (periods done, substeps integrated, commands, the noise index). (numba's
-    cache does not see a change in lower_period: change this file with it.)"""
+    next event, Python's). A period whose sample is stored (read already) runs from it. Stops
+    before a period whose sample breaks a safety limit, its noise not drawn. With read_next
+    and every period done, reads period first + count as read() would and stores its sample
+    if it is within the limits. Returns (periods done, whether the next was read, substeps
+    integrated, commands, the noise index). (numba's cache does not see a change in
+    core.lower_periods: change this file with it.)"""
     done = 0
     while done < count:
         p = first + done
         t = p * dt
-        k_end = math.floor(t * inv_h + 1e-6)
-        if k_end > k_limit or j + 4 > noise.size:
-            break
-        if k_end > k:
-            _substeps(k, k_end, cmd_l, cmd_r, delay_l, delay_r, -1, ramp_steps, sides)
-            k = k_end
-        (speed_l, speed_r), (torque_l, torque_r) = _measure(sides, noise, j)
+        read = is_stored(variables, p)
+        if read:  # the loop's upper step used this sample: its noise is drawn
+            speed_l, speed_r, torque_l, torque_r, sample_angle = stored_sample(variables)
+        else:
+            k_end = math.floor(t * inv_h + 1e-6)
+            if k_end > k_limit or j + 4 > noise.size:
+                break
+            if k_end > k:
+                _substeps(k, k_end, cmd_l, cmd_r, delay_l, delay_r, -1, ramp_steps, sides)
+                k = k_end
+            (speed_l, speed_r), (torque_l, torque_r) = _measure(sides, noise, j)
+            sample_angle = angle
         if not lower_period(state, gains, variables, delay_lines, rows, p, t, speed_l, speed_r,
-                            torque_l, torque_r, angle):
+                            torque_l, torque_r, sample_angle):
             break  # the loop reads this period again (same state, same noise) and trips
-        j += 4
+        if not read:
+            j += 4
         left, right = state[0, 2], state[0, 3]  # write(): the commands, clamped
         cmd_l = motor_l if left > motor_l else -motor_l if left < -motor_l else left
         cmd_r = motor_r if right > motor_r else -motor_r if right < -motor_r else right
         done += 1
-    return done, k, cmd_l, cmd_r, j
+    ahead = False
+    if read_next and done == count:  # the next upper step's read, as read() makes it
+        p = first + count
+        k_end = math.floor(p * dt * inv_h + 1e-6)
+        if k_end <= k_limit and j + 4 <= noise.size:
+            if k_end > k:
+                _substeps(k, k_end, cmd_l, cmd_r, delay_l, delay_r, -1, ramp_steps, sides)
+                k = k_end
+            (speed_l, speed_r), (torque_l, torque_r) = _measure(sides, noise, j)
+            # a sample beyond a limit is the loop's to read again (same state, same noise)
+            if within_limits(state, variables, speed_l, speed_r, torque_l, torque_r):
+                store_sample(variables, p, speed_l, speed_r, torque_l, torque_r, angle)
+                j += 4
+                ahead = True
+    return done, ahead, k, cmd_l, cmd_r, j
 
 
 def _side_row(side: SideParams, drive_time_constant: float, h: float, speed: float,
@@ -720,29 +751,32 @@ class EmulatedBench:
             return None
         return self._run_periods
 
-    def _run_periods(self, periods: LowerPeriods, first: int, count: int) -> int:
+    def _run_periods(self, periods: LowerPeriods, first: int, count: int,
+                     read_next: bool) -> int:
         """PeriodRunner: the periods as read(), the loop's lower_period and write() would run
         them, compiled up to the next event or driver update that falls inside a period's
         integration (the driver's update due at the start is made here, as _advance_to would
-        make it first). A fault, a stop or a halt leaves every period to the loop's Python; a
-        halt() that lands during a call acts at the loop's next Python period (at most one upper
-        step later in virtual time, microseconds of wall time) instead of at the next write."""
+        make it first; the sample of a period read before it is the stored one). A fault, a
+        stop or a halt leaves every period to the loop's Python; a halt() that lands during a
+        call acts at the loop's next Python period (at most one upper step later in virtual
+        time, microseconds of wall time) instead of at the next write. The read of the next
+        period (``read_next``) moves the clock to it, as the loop's wait and read() would."""
         if self._faults or self._halted or self._stop_k >= 0 or self._next_event_k <= self._k:
             return 0
         if self._k == self._next_driver_k:
             self._update_driver(self._k)
         j = self._noise_i
-        if j + 4 * count > len(self._noise):  # the same normals in the same order as read()
+        if j + 4 * (count + 1) > len(self._noise):  # the same normals in the same order as read()
             self._noise = np.concatenate((self._noise[j:], self._rng.standard_normal(_NOISE_BLOCK)))
             j = 0
         k_limit = min(self._next_driver_k, self._next_event_k - 1, 2**62)
-        done, self._k, self._cmd_l, self._cmd_r, self._noise_i = _periods_kernel(
+        done, ahead, self._k, self._cmd_l, self._cmd_r, self._noise_i = _periods_kernel(
             self._sides, self._noise, j, self._k, self._cmd_l, self._cmd_r, self._delay_l,
             self._delay_r, self._ramp_steps, self._inv_h, int(k_limit), self._steering_angle,
-            *self._motor_limits, first, count, periods.dt, periods.control_state,
+            *self._motor_limits, first, count, read_next, periods.dt, periods.control_state,
             periods.control_gains, periods.variables, periods.delay_lines, periods.rows)
         if done:
-            t = (first + done - 1) * periods.dt
+            t = (first + done if ahead else first + done - 1) * periods.dt
             self._advanced_to = t
             self._clock.wait_until(t)
         return done

@@ -89,6 +89,21 @@ def test_a_safety_trip_inside_a_block_ends_the_run_at_the_same_period():
     assert round(result.end_time * 1000) % 10 != 0  # inside a block, not at an upper step
 
 
+def test_a_safety_trip_at_an_upper_step_ends_the_run_at_that_step():
+    # the runner reads an upper step's sample ahead only within the limits: a sample beyond
+    # one is read again in Python, and check_sample words the trip before the upper step runs.
+    # The limit: between the largest flange torque before an upper step's period and its own.
+    free, _ = _run(SHORT_RAMP, False)
+    torque = np.maximum(np.abs(free.trace["torque_l"]), np.abs(free.trace["torque_r"]))
+    record = np.maximum.accumulate(torque)
+    k = next(k for k in range(1010, len(torque), 10) if torque[k] > record[k - 1])
+    limit = (record[k - 1] + torque[k]) / 2
+    result = _assert_same_runs(SHORT_RAMP, safety=SafetyLimits(max_torque=limit))
+    assert result.status == "failed"
+    assert [e.kind for e in result.events][-2:] == ["limit_trip", "end"]
+    assert round(result.end_time * 1000) == k  # the upper step's period
+
+
 def test_a_drive_fault_inside_a_block_ends_the_run_at_the_same_period():
     result = _assert_same_runs(SHORT_RAMP, inject=[DriveFault(side="left", start=1.5063)])
     assert result.status == "failed" and result.end_time == pytest.approx(1.507)
