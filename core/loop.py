@@ -293,8 +293,11 @@ class _Table:
         self.recorded = k
 
     def trace(self) -> TraceArrays:
+        """The recorded rows, one array per column: views of the table (column-major, so each
+        is contiguous), not copies: copying 39 columns of a 60 s run cost ~3 % of its CPU, and
+        nothing writes into the table after the run."""
         table = self.rows[:self.recorded]
-        return {name: table[:, i].copy() for i, name in enumerate(TRACE_COLUMNS)}
+        return {name: table[:, i] for i, name in enumerate(TRACE_COLUMNS)}
 
 
 def _recorder(rows, block, on_block, block_steps, keep_trace) -> Callable[[tuple], None]:
