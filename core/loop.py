@@ -348,6 +348,7 @@ class _Run:
         self.per_upper = control.lower_steps_per_upper
         self.lower_period, self.upper_period = control.lower_period, control.upper_period
         self.duration, self.torque_mode = profile.duration, control.mode == "torque"
+        self._disturbances = self._delay = None  # the last disturbance state and its delays
 
     def emit(self, kind: str, message: str) -> None:
         event = LoopEvent(self.last_time, kind, message)
@@ -495,10 +496,8 @@ class _Run:
 
     def _upper_step(self, sample: BenchSample, t: float) -> tuple[Pair, tuple, tuple]:
         """One upper-layer step: (targets, the channels it holds, delay in periods per side)."""
-        profile, dt = self.profile, self.lower_period
-        state = profile.state_at(min(t, self.duration))
-        delay = profile.disturbances_at(t).delay
-        delay_steps = (round(delay[0] / dt), round(delay[1] / dt))
+        state = self.profile.state_at(min(t, self.duration))
+        delay_steps, delays = self._delays(t)
         # the output's numbers (core.upper.VALUE_FIELDS): no UpperOutput on a compiled step
         heading = self.heading.heading(state, self.yaw_angle)
         out, out_flags = self.upper.step_values(sample, state.slope, heading, state.adhesion)
@@ -514,10 +513,21 @@ class _Run:
         # targets, road loads, inertias, speed, the profile's, curvature, yaw rate, heading
         held = (
             *out[0:6], out[10], state.speed, out[12], out[11], out[13], state.slope, *out[14:18],
-            out[8], delay_steps[0] * dt, delay_steps[1] * dt, flags,
+            out[8], *delays, flags,
             *(NO_ENVIRONMENT if self.environment is None else self.environment(t)),
         )  # fmt: skip
         return tuple_new(Pair, out[0:2]), held, delay_steps
+
+    def _delays(self, t: float) -> tuple[tuple[int, int], tuple[float, float]]:
+        """The profile's command delay at t per side: in periods, and as recorded (s). Worked
+        out again only when the disturbance state changes (the schedule hands out one frozen
+        object between two of its edges)."""
+        disturbances = self.profile.disturbances_at(t)
+        if disturbances is not self._disturbances:
+            dt, delay = self.lower_period, disturbances.delay
+            steps = (round(delay[0] / dt), round(delay[1] / dt))
+            self._disturbances, self._delay = disturbances, (steps, (steps[0] * dt, steps[1] * dt))
+        return self._delay
 
     def _end(self, status: str, kind: str, message: str) -> str:
         self.bench.stop()
