@@ -37,8 +37,8 @@ from core.safety import SafetyLimits
 # none) and that sample (speeds, torques, steering angle), then the upper step's held channels
 # (the rest of a row)
 (_TARGET_L, _TARGET_R, _DELAY_L, _DELAY_R, _DELAYED, _ROW0, _MAX_SPEED, _MAX_TORQUE, _MAX_SYNC,
- _INDEX_L, _INDEX_R, _READ, _SAMPLE, _HELD) = (*range(12), 12, 17)  # fmt: skip
-SAMPLE_VALUES = _HELD - _SAMPLE  # speed l, r, torque l, r, steering angle
+ _INDEX_L, _INDEX_R, _READ, _SAMPLE) = range(13)  # fmt: skip
+_HELD = _SAMPLE + 5  # after the sample's five values
 ROW_VALUES = 14  # what lower_period computes of a row: time, sample (5), CYCLE_OUTPUTS (8)
 
 
