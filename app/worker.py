@@ -430,12 +430,20 @@ def run_test(
 
 
 def warm_up() -> None:
-    """A 50 ms run in virtual time: numba's cache load and first-call costs before a real run."""
+    """Two 50 ms runs in virtual time: numba's cache load and first-call costs before a real run.
+
+    Once with the emulated bench's compiled periods, once every period through read() and
+    write(), as on a CAN bench or any bench in real time: that path's kernels (LowerLayer.cycle)
+    would otherwise load from numba's cache in the run's first period (3-7 ms, two or three
+    overruns at the start of every real-time run at 500 Hz).
+    """
     profile = preset("straight").replace(
         duration=0.05, segments=[{"start": 0.0, "end": 0.05, "speed": 5.0}], stable_phase=None
     )
-    clock = VirtualClock()
-    run_loop(profile, emulated_bench_for(profile, clock), clock, keep_trace=False)
+    for compiled_periods in (True, False):
+        clock = VirtualClock()
+        run_loop(profile, emulated_bench_for(profile, clock), clock, keep_trace=False,
+                 compiled_periods=compiled_periods)
 
 
 def connect(address: tuple[str, int], authkey: bytes, timeout: float) -> Connection:

@@ -165,12 +165,13 @@ class MeteredClock(RealTimeClock):
     loop process's, and its children's (the emulated nodes)."""
 
     def start_run(self, reset_time: bool = False) -> None:
+        # /proc before the run starts: its ~0.3 ms are not the first wait's lateness
+        self._children = child_pids()
+        self._children_cpu = sum(map(process_cpu, self._children))
         super().start_run(reset_time)
         self.work = array("d")
         self.wait_cpu = 0.0
         self._metering = True
-        self._children = child_pids()
-        self._children_cpu = sum(map(process_cpu, self._children))
         self._process_cpu = time.process_time()
         self._left_wait = time.thread_time()
 

@@ -51,8 +51,10 @@ LATENESS_SAMPLES = 1 << 18  # kept for the percentiles: 2 MiB, 4.4 min of cycles
 @dataclass(frozen=True)
 class LatenessStats:
     """Lateness of one run's waits, in seconds. An overrun is a wait whose deadline had already
-    passed when it was called (the cycle's work did not fit in its period); a missed period is a
-    wait that returned a whole period or more after its deadline (a cycle was lost)."""
+    passed when it was called (the cycle's work did not fit in its period), except the run's
+    first wait when its deadline is the run's start or before (a loop's t = 0: its first period
+    starts there, there was no work before it to be late); a missed period is a wait that
+    returned a whole period or more after its deadline (a cycle was lost)."""
 
     cycles: int
     period: float | None  # s, the loop period the run was counted against (None: not given)
@@ -128,6 +130,8 @@ class RealTimeClock:
         self._t0 = time.perf_counter()
         self._reset_counts()
         self._in_run = False
+        self._first_wait = False  # the next wait is the run's first
+        self._run_start = 0.0  # clock time of the run's start
         self._gc_was_enabled = True
         self._saved_scheduler: tuple[int, int] | None = None
         self._saved_threads: dict[int, tuple[int, int]] = {}  # native id -> (policy, priority)
@@ -143,9 +147,11 @@ class RealTimeClock:
     def wait_until(self, t: float) -> None:
         """Return at time t: sleep until spin_time before it, then spin."""
         remaining = t - self.now()
+        first, self._first_wait = self._first_wait, False
         if remaining <= 0.0:
             if self._in_run:
-                self._overruns += 1
+                if not (first and t <= self._run_start):  # see LatenessStats
+                    self._overruns += 1
                 self._note(-remaining)
             time.sleep(0)  # late: still let the I/O threads have the GIL for a moment
             return
@@ -203,7 +209,8 @@ class RealTimeClock:
             self._enter_realtime()
         if reset_time:
             self._t0 = time.perf_counter()
-        self._in_run = True
+        self._run_start = self.now()
+        self._first_wait = self._in_run = True
 
     def end_run(self) -> LatenessStats:
         """End the run: restore scheduling and GC, collect, and return the run's statistics."""

@@ -13,10 +13,13 @@ from __future__ import annotations
 import json
 import math
 import re
+import subprocess
+import sys
 import time
 import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -286,6 +289,17 @@ def check_worker_run(messages: list[tuple], status: str, metrics: dict | None,
     assert 0 < metrics["can_round_trip_p50"] < 0.1
     assert metrics["can_bus_load"] == pytest.approx(0.3485, abs=1e-4)  # 500 Hz at 1 Mbit/s
     assert metrics["can_drives_disabled"] is True
+
+
+def test_warm_up_loads_the_per_period_kernels() -> None:
+    """The worker's warm-up leaves nothing for numba to load in a CAN run's first period: the
+    per-period lower layer (LowerLayer.cycle's kernel) is loaded too, not only the emulated
+    bench's compiled periods (a fresh process: this one may have loaded it already)."""
+    code = ("from app.worker import warm_up; from core import control; warm_up(); "
+            "print(len(control._cycle.signatures))")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=120, check=True, cwd=Path(__file__).resolve().parents[1])
+    assert int(done.stdout.split()[-1]) >= 1
 
 
 def test_worker_runs_an_emulated_can_bench() -> None:

@@ -63,6 +63,23 @@ def test_wait_until_never_returns_early_and_counts_every_wait() -> None:
     assert stats.period == 0.002
 
 
+def test_the_first_wait_at_the_runs_start_is_not_an_overrun() -> None:
+    """A loop counting from t = 0 waits for t = 0 first, a deadline that has passed by the
+    time it is called: that is the run's start, not an overrun; any later past deadline is."""
+    clock = RealTimeClock(period=0.002, realtime=False)
+    with clock.run(reset_time=True):
+        clock.wait_until(0.0)
+        clock.wait_until(0.002)
+        clock.wait_until(0.002)  # passed: an overrun
+    stats = clock.last_stats
+    assert stats is not None
+    assert (stats.cycles, stats.overruns) == (3, 1)
+    with clock.run(reset_time=True):
+        clock.wait_until(0.002)
+        clock.wait_until(0.0)  # the run's start, but not its first wait
+    assert clock.last_stats is not None and clock.last_stats.overruns == 1
+
+
 def test_gc_is_out_of_the_run_and_restored() -> None:
     clock = RealTimeClock(realtime=False)
     assert gc.isenabled()
