@@ -21,6 +21,13 @@ the loop thread's own outside its waits (``time.thread_time``: read, both layers
 the loop process's (every thread, the loop's waits left out: the CAN receive thread's too) and
 the nodes' process's (/proc); the round trip and the frames lost.
 
+Overruns beside the machine's stalls: the bare clock's and the loop's overruns a minute and
+their waits that returned 1 ms or more late, side by side, and, unless ``--no-sentinel``, how
+many of the loop's overruns came while a stall sentinel (bench/stall_sentinel.py: another
+process that only sleeps 1 ms at a time) was stalled too: those are the machine's (a VM whose
+vCPUs the host stopped), the rest the loop's own. The reports are printed after the last run
+(the sentinel's stalls are read when it ends).
+
 Targets (``--check``), on the ``unix`` runs: at 1 kHz, loop p99 <= 2 x the bare clock's p99 and
 the loop thread's CPU <= 25 % of the period; at 500 Hz, no overruns (the claim is for 60 s on a
 quiet machine: ``--seconds 60``).
@@ -47,6 +54,7 @@ if __package__ in (None, ""):  # run as a file: make the repository importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from app.worker import BenchSpec, warm_up  # noqa: E402
+from bench.stall_sentinel import STALL, Sentinel, machine_share  # noqa: E402
 from core.loop import run_loop  # noqa: E402
 from core.pair import Pair  # noqa: E402
 from core.profiles import TestProfile, preset  # noqa: E402
@@ -61,16 +69,52 @@ GAIN = 400.0  # N·m per rad/s
 GOAL = Pair(10.0, 6.0)  # rad/s
 
 
+class StallClock(RealTimeClock):
+    """A RealTimeClock that also notes, during a run, when each overrun and each stall
+    happened (CLOCK_MONOTONIC, as ``time.perf_counter``, so another process's times compare):
+    ``overrun_times`` (deadline, entered: the wait was called after its deadline) and
+    ``stall_times`` (deadline, returned: it returned STALL or more after its deadline)."""
+
+    def start_run(self, reset_time: bool = False) -> None:
+        self.overrun_times: list[tuple[float, float]] = []
+        self.stall_times: list[tuple[float, float]] = []
+        super().start_run(reset_time)
+        self.started_at = time.perf_counter()
+
+    def wait_until(self, t: float) -> None:
+        if not self._in_run:
+            super().wait_until(t)
+            return
+        entered = time.perf_counter()
+        due = t + self._t0
+        overruns = self._overruns
+        super().wait_until(t)
+        returned = time.perf_counter()
+        if self._overruns != overruns:
+            self.overrun_times.append((due, entered))
+        if returned - due >= STALL:
+            self.stall_times.append((due, returned))
+
+    def end_run(self) -> LatenessStats:
+        self.ended_at = time.perf_counter()
+        return super().end_run()
+
+
 def baseline(rate: float, seconds: float, realtime: bool) -> LatenessStats:
     """The same waits with no work and no CAN: the machine's own lateness."""
-    clock = RealTimeClock(1.0 / rate, realtime=realtime)
+    return bare_run(rate, seconds, realtime)[0]
+
+
+def bare_run(rate: float, seconds: float, realtime: bool) -> tuple[LatenessStats, StallClock]:
+    """``baseline``, and its clock with the overrun and stall times."""
+    clock = StallClock(1.0 / rate, realtime=realtime)
     with clock.run():
         deadline = clock.now()
         for _ in range(round(seconds * rate)):
             deadline = max(deadline + 1.0 / rate, clock.now())
             clock.wait_until(deadline)
     assert clock.last_stats is not None
-    return clock.last_stats
+    return clock.last_stats, clock
 
 
 def can_run(rate: float, seconds: float, realtime: bool, feedback_timeout: float) -> dict:
@@ -159,7 +203,7 @@ def child_pids() -> list[int]:
     return [int(task) for task in Path(f"/proc/{me}/task/{me}/children").read_text().split()]
 
 
-class MeteredClock(RealTimeClock):
+class MeteredClock(StallClock):
     """The worker's RealTimeClock that also meters CPU time during a run: the loop thread's
     outside its waits, per period (``work``: read, both layers, write, the trace), the whole
     loop process's, and its children's (the emulated nodes)."""
@@ -211,15 +255,37 @@ def loop_run(rate: float, seconds: float, interface: str, feedback_timeout: floa
     return {"status": result.status, "events": events, "lateness": lateness,
             "can": can_metrics(bench), "work": np.array(clock.work[1:]),  # [0]: before t = 0
             "process_cpu": clock.process_cpu, "children_cpu": clock.children_cpu,
-            "children": len(clock._children)}
+            "children": len(clock._children), "clock": clock}
 
 
 NODES = {"unix": "nodes in a process of their own (unix bus)",
          "virtual": "nodes in the loop's process (virtual bus)"}
 
 
-def loop_report(rate: float, interface: str, base: LatenessStats, run: dict) -> dict[str, bool]:
-    """Print one run; the targets it is judged on (bench README), met or not."""
+def stall_report(name: str, clock: StallClock, stalls: list[tuple[float, float]] | None
+                 ) -> str:
+    """One line: a run's overruns and stalls a minute, and how many of its overruns came in a
+    stall the sentinel process saw too (``stalls``; None: no sentinel)."""
+    minutes = max(clock.ended_at - clock.started_at, 1e-9) / 60
+    overruns, own = clock.overrun_times, len(clock.overrun_times)
+    text = (f"  {name:<20} {len(overruns)} overruns ({len(overruns) / minutes:.1f} a minute), "
+            f"{len(clock.stall_times)} waits >= {1e3 * STALL:g} ms late in "
+            f"{60 * minutes:.0f} s")
+    if stalls is not None:
+        inside = [s for s in stalls if clock.started_at <= s[0] <= clock.ended_at]
+        machine = machine_share(overruns, inside, clock.period or 0.0)
+        own -= machine
+        text += (f"; the sentinel stalled {len(inside)} times meanwhile: {machine} overruns "
+                 f"in its stalls (the machine's), {own} outside them (the loop's own)")
+    return text
+
+
+def loop_report(rate: float, interface: str, base: LatenessStats, run: dict,
+                bare: StallClock | None = None,
+                stalls: list[tuple[float, float]] | None = None) -> dict[str, bool]:
+    """Print one run; the targets it is judged on (bench README), met or not. ``bare``: the
+    bare clock's run, ``stalls``: the sentinel's (bench/stall_sentinel.py), to show the
+    overruns beside the machine's stalls."""
     late, m, work, period = run["lateness"], run["can"], run["work"], 1.0 / rate
     cycles = max(1, late.cycles)
     print(f"\ntwo-layer loop at {rate:g} Hz (upper 100 Hz), {NODES[interface]}: "
@@ -246,6 +312,9 @@ def loop_report(rate: float, interface: str, base: LatenessStats, run: dict) -> 
           f"{m['can_cycles']} cycles, {m['can_lost_frames']} sensor frames lost)")
     print(f"  real-time scheduling {'granted' if late.realtime_scheduling else 'NOT granted'}, "
           f"memory {'locked' if late.memory_locked else 'NOT locked'}")
+    if bare is not None:
+        print(stall_report("bare clock", bare, stalls))
+    print(stall_report("loop", run["clock"], stalls))
     for time_, kind, message in run["events"]:
         print(f"  {kind} at {time_:.3f} s: {message}")
     completed = run["status"] == "completed"
@@ -278,6 +347,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--nodes", nargs="+", choices=tuple(NODES), default=list(NODES),
                         help="loop mode: where the emulated nodes run (default both: unix, "
                              "their own process; virtual, the loop's)")
+    parser.add_argument("--no-sentinel", action="store_true",
+                        help="loop mode: no stall sentinel (bench/stall_sentinel.py: a process "
+                             "that only sleeps, to tell the machine's stalls from the loop's)")
     parser.add_argument("--check", action="store_true", help="exit 1 if a target is missed")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
@@ -292,11 +364,19 @@ def main(argv: list[str] | None = None) -> int:
         warm_up()  # numba's caches and first calls, as the worker does before its hello
         print(f"load average before: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
         results: dict[str, bool] = {}
-        for rate in args.rates:
-            base = baseline(rate, args.baseline_seconds, realtime=True)
-            for interface in args.nodes:
-                run = loop_run(rate, args.seconds, interface, args.feedback_timeout)
-                results |= loop_report(rate, interface, base, run)
+        measured = []
+        total = len(args.rates) * (args.baseline_seconds + len(args.nodes) * (args.seconds + 30))
+        sentinel = None if args.no_sentinel else Sentinel(total + 60)
+        try:
+            for rate in args.rates:
+                base, bare = bare_run(rate, args.baseline_seconds, realtime=True)
+                for interface in args.nodes:
+                    run = loop_run(rate, args.seconds, interface, args.feedback_timeout)
+                    measured.append((rate, interface, base, run, bare))
+        finally:
+            stalls = None if sentinel is None else sentinel.close()
+        for rate, interface, base, run, bare in measured:  # after the runs: the sentinel's ended
+            results |= loop_report(rate, interface, base, run, bare, stalls)
         print(f"\nload average after: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
         ok = all(results.values()) and ok
     return 1 if args.check and not ok else 0
