@@ -274,9 +274,11 @@ def stall_report(name: str, clock: StallClock, stalls: list[tuple[float, float]]
     if stalls is not None:
         inside = [s for s in stalls if clock.started_at <= s[0] <= clock.ended_at]
         machine = machine_share(overruns, inside, clock.period or 0.0)
+        late = machine_share(clock.stall_times, inside, clock.period or 0.0)
         own -= machine
         text += (f"; the sentinel stalled {len(inside)} times meanwhile: {machine} overruns "
-                 f"in its stalls (the machine's), {own} outside them (the loop's own)")
+                 f"in its stalls (the machine's), {own} outside them (the loop's own); "
+                 f"{late} of the late waits in its stalls")
     return text
 
 
