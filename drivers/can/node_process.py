@@ -102,7 +102,10 @@ class NodesProcess:
         self.pid = self._process.pid
         self._conn = Connection(ours.detach())
         try:
-            self._conn.send(spec)
+            try:
+                self._conn.send(spec)
+            except OSError:  # it has exited already (BrokenPipeError): _await_ready says why
+                pass
             self._await_ready(start_timeout)
         except BaseException:
             self._stop()
