@@ -12,9 +12,10 @@ Between ``start_run()`` and ``end_run()`` (or inside ``with clock.run():``) the 
   while the bench already holds its drives enabled), ``gc.disable()`` during it, a
   young-generation collection only in the idle part of a wait (when at least ``gc_slack`` is
   left before the deadline), and a full collection after the run (stop the bench first);
-- asks for SCHED_FIFO and ``mlockall`` when the process is allowed them, and logs one clear
-  line either way. The calling thread (the loop) gets ``priority``; every other thread of the
-  process at the start of the run gets ``priority - 1``: with the GIL, a normal-priority I/O
+- asks for SCHED_FIFO and ``mlockall`` (future pages locked as they are first touched, see
+  ``_mlockall``) when the process is allowed them, and logs one clear line either way. The
+  calling thread (the loop) gets ``priority``; every other thread of the process at the start
+  of the run gets ``priority - 1``: with the GIL, a normal-priority I/O
   thread preempted by another process while it holds the lock would stall the loop for a
   scheduler slice (milliseconds). Threads started during the run inherit their creator's
   policy;
@@ -29,6 +30,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import errno as errno_module
 import gc
 import logging
 import math
@@ -44,7 +46,7 @@ import numpy as np
 
 logger = logging.getLogger(__name__)
 
-_MCL_CURRENT, _MCL_FUTURE = 1, 2  # <sys/mman.h> on Linux
+_MCL_CURRENT, _MCL_FUTURE, _MCL_ONFAULT = 1, 2, 4  # <sys/mman.h> on Linux
 LATENESS_SAMPLES = 1 << 18  # kept for the percentiles: 2 MiB, 4.4 min of cycles at 1 kHz
 
 
@@ -318,14 +320,22 @@ def _libc() -> ctypes.CDLL | None:
 
 
 def _mlockall() -> str | None:
-    """Lock current and future pages; None on success, else why not."""
+    """Lock current and future pages; None on success, else why not.
+
+    Future pages are locked as they are first touched (MCL_ONFAULT, Linux 4.4 on), not all at
+    once when they are mapped: with MCL_FUTURE alone every new mapping is faulted in whole by
+    the mmap call, and CPython's allocator maps a 1 MiB arena whenever it runs out (and unmaps
+    an empty one), so every second or two one loop period spent ~300 µs faulting in 256 pages
+    (issue 18, goal 2). A kernel without MCL_ONFAULT (EINVAL) gets MCL_FUTURE alone."""
     libc = _libc()
     if libc is None or not hasattr(libc, "mlockall"):
         return "mlockall is not available on this system"
-    if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) != 0:
-        errno = ctypes.get_errno()
-        return f"{os.strerror(errno)} (errno {errno})"
-    return None
+    if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE | _MCL_ONFAULT) == 0:
+        return None
+    if ctypes.get_errno() == errno_module.EINVAL and libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) == 0:
+        return None
+    errno = ctypes.get_errno()
+    return f"{os.strerror(errno)} (errno {errno})"
 
 
 def _munlockall() -> None:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import ctypes
+import errno
 import gc
 import logging
 import os
@@ -78,6 +80,32 @@ def test_the_first_wait_at_the_runs_start_is_not_an_overrun() -> None:
         clock.wait_until(0.002)
         clock.wait_until(0.0)  # the run's start, but not its first wait
     assert clock.last_stats is not None and clock.last_stats.overruns == 1
+
+
+class _FakeLibc:
+    """mlockall's flags recorded; EINVAL for MCL_ONFAULT when ``onfault`` is False."""
+
+    def __init__(self, onfault: bool) -> None:
+        self.onfault = onfault
+        self.calls: list[int] = []
+
+    def mlockall(self, flags: int) -> int:
+        self.calls.append(flags)
+        if flags & 4 and not self.onfault:
+            ctypes.set_errno(errno.EINVAL)
+            return -1
+        return 0
+
+
+@pytest.mark.parametrize(("onfault", "calls"), [(True, [1 | 2 | 4]), (False, [1 | 2 | 4, 1 | 2])])
+def test_future_pages_are_locked_as_they_are_touched(monkeypatch: pytest.MonkeyPatch,
+                                                     onfault: bool, calls: list[int]) -> None:
+    """MCL_ONFAULT: a new mapping (CPython's 1 MiB arenas) is not faulted in whole by its
+    mmap inside a loop period; a kernel without it gets MCL_CURRENT | MCL_FUTURE."""
+    libc = _FakeLibc(onfault)
+    monkeypatch.setattr(realtime_clock, "_libc", lambda: libc)
+    assert realtime_clock._mlockall() is None
+    assert libc.calls == calls
 
 
 def test_gc_is_out_of_the_run_and_restored() -> None:
