@@ -25,8 +25,10 @@ Overruns beside the machine's stalls: the bare clock's and the loop's overruns a
 their waits that returned 1 ms or more late, side by side, and, unless ``--no-sentinel``, how
 many of the loop's overruns came while a stall sentinel (bench/stall_sentinel.py: another
 process that only sleeps 1 ms at a time) was stalled too: those are the machine's (a VM whose
-vCPUs the host stopped), the rest the loop's own. The reports are printed after the last run
-(the sentinel's stalls are read when it ends).
+vCPUs the host stopped); the rest are the loop's own or a stall of the loop's vCPU alone (the
+sentinel, on the other one, cannot see those: the count is an upper bound of the loop's
+own). The reports are printed after the last run (the sentinel's stalls are read when it
+ends).
 
 Targets (``--check``), on the ``unix`` runs: at 1 kHz, loop p99 <= 2 x the bare clock's p99 and
 the loop thread's CPU <= 25 % of the period; at 500 Hz, no overruns (the claim is for 60 s on a
@@ -277,8 +279,8 @@ def stall_report(name: str, clock: StallClock, stalls: list[tuple[float, float]]
         late = machine_share(clock.stall_times, inside, clock.period or 0.0)
         own -= machine
         text += (f"; the sentinel stalled {len(inside)} times meanwhile: {machine} overruns "
-                 f"in its stalls (the machine's), {own} outside them (the loop's own); "
-                 f"{late} of the late waits in its stalls")
+                 f"in its stalls (the whole machine's), {own} outside them (the loop's own, or "
+                 f"a stall of its vCPU alone); {late} of the late waits in its stalls")
     return text
 
 
