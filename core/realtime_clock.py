@@ -12,9 +12,10 @@ Between ``start_run()`` and ``end_run()`` (or inside ``with clock.run():``) the 
   while the bench already holds its drives enabled), ``gc.disable()`` during it, a
   young-generation collection only in the idle part of a wait (when at least ``gc_slack`` is
   left before the deadline), and a full collection after the run (stop the bench first);
-- asks for SCHED_FIFO and ``mlockall`` when the process is allowed them, and logs one clear
-  line either way. The calling thread (the loop) gets ``priority``; every other thread of the
-  process at the start of the run gets ``priority - 1``: with the GIL, a normal-priority I/O
+- asks for SCHED_FIFO and ``mlockall`` (future pages locked as they are first touched, see
+  ``_mlockall``) when the process is allowed them, and logs one clear line either way. The
+  calling thread (the loop) gets ``priority``; every other thread of the process at the start
+  of the run gets ``priority - 1``: with the GIL, a normal-priority I/O
   thread preempted by another process while it holds the lock would stall the loop for a
   scheduler slice (milliseconds). Threads started during the run inherit their creator's
   policy;
@@ -29,6 +30,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import errno as errno_module
 import gc
 import logging
 import math
@@ -44,15 +46,17 @@ import numpy as np
 
 logger = logging.getLogger(__name__)
 
-_MCL_CURRENT, _MCL_FUTURE = 1, 2  # <sys/mman.h> on Linux
+_MCL_CURRENT, _MCL_FUTURE, _MCL_ONFAULT = 1, 2, 4  # <sys/mman.h> on Linux
 LATENESS_SAMPLES = 1 << 18  # kept for the percentiles: 2 MiB, 4.4 min of cycles at 1 kHz
 
 
 @dataclass(frozen=True)
 class LatenessStats:
     """Lateness of one run's waits, in seconds. An overrun is a wait whose deadline had already
-    passed when it was called (the cycle's work did not fit in its period); a missed period is a
-    wait that returned a whole period or more after its deadline (a cycle was lost)."""
+    passed when it was called (the cycle's work did not fit in its period), except the run's
+    first wait when its deadline is the run's start or before (a loop's t = 0: its first period
+    starts there, there was no work before it to be late); a missed period is a wait that
+    returned a whole period or more after its deadline (a cycle was lost)."""
 
     cycles: int
     period: float | None  # s, the loop period the run was counted against (None: not given)
@@ -128,6 +132,8 @@ class RealTimeClock:
         self._t0 = time.perf_counter()
         self._reset_counts()
         self._in_run = False
+        self._first_wait = False  # the next wait is the run's first
+        self._run_start = 0.0  # clock time of the run's start
         self._gc_was_enabled = True
         self._saved_scheduler: tuple[int, int] | None = None
         self._saved_threads: dict[int, tuple[int, int]] = {}  # native id -> (policy, priority)
@@ -143,9 +149,11 @@ class RealTimeClock:
     def wait_until(self, t: float) -> None:
         """Return at time t: sleep until spin_time before it, then spin."""
         remaining = t - self.now()
+        first, self._first_wait = self._first_wait, False
         if remaining <= 0.0:
             if self._in_run:
-                self._overruns += 1
+                if not (first and t <= self._run_start):  # see LatenessStats
+                    self._overruns += 1
                 self._note(-remaining)
             time.sleep(0)  # late: still let the I/O threads have the GIL for a moment
             return
@@ -203,7 +211,8 @@ class RealTimeClock:
             self._enter_realtime()
         if reset_time:
             self._t0 = time.perf_counter()
-        self._in_run = True
+        self._run_start = self.now()
+        self._first_wait = self._in_run = True
 
     def end_run(self) -> LatenessStats:
         """End the run: restore scheduling and GC, collect, and return the run's statistics."""
@@ -311,14 +320,22 @@ def _libc() -> ctypes.CDLL | None:
 
 
 def _mlockall() -> str | None:
-    """Lock current and future pages; None on success, else why not."""
+    """Lock current and future pages; None on success, else why not.
+
+    Future pages are locked as they are first touched (MCL_ONFAULT, Linux 4.4 on), not all at
+    once when they are mapped: with MCL_FUTURE alone every new mapping is faulted in whole by
+    the mmap call, and CPython's allocator maps a 1 MiB arena whenever it runs out (and unmaps
+    an empty one), so every second or two one loop period spent ~300 µs faulting in 256 pages
+    (issue 18, goal 2). A kernel without MCL_ONFAULT (EINVAL) gets MCL_FUTURE alone."""
     libc = _libc()
     if libc is None or not hasattr(libc, "mlockall"):
         return "mlockall is not available on this system"
-    if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) != 0:
-        errno = ctypes.get_errno()
-        return f"{os.strerror(errno)} (errno {errno})"
-    return None
+    if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE | _MCL_ONFAULT) == 0:
+        return None
+    if ctypes.get_errno() == errno_module.EINVAL and libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) == 0:
+        return None
+    errno = ctypes.get_errno()
+    return f"{os.strerror(errno)} (errno {errno})"
 
 
 def _munlockall() -> None:
