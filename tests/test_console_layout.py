@@ -312,6 +312,27 @@ def test_an_estop_shows_a_red_banner_until_reset_then_resume_names_the_next_run(
     page.context.close()
 
 
+def test_a_keyboard_estop_in_the_pages_first_second_is_sent(
+        browser: Any, server: Server, http: httpx.Client) -> None:
+    # The console ignores a click within 1 s of the e-stop's pointer-down (the pointer fired it
+    # already). With no pointer-down yet, a keyboard e-stop in the page's first second was
+    # dropped: nothing sent, the status "pending" for good (issue 18, 2 of 4 suites). The page's
+    # clock here always reads 0.5 s since its load, whatever the machine's speed.
+    page = new_page(browser, "desktop")
+    page.add_init_script("performance.now = () => 500;")
+    sign_in(page, server)
+    make_bench_idle(http)
+    with page.expect_request(re.compile(r".*/api/benches/emulated/estop$")) as sent:
+        page.focus("#estop")
+        page.keyboard.press("Enter")
+    assert sent.value.method == "POST"
+    page.wait_for_selector("#estop-status[data-result]:not([data-result=pending])")
+    outcome = page.get_attribute("#estop-status", "data-result")
+    assert outcome == "confirmed", (outcome, page.inner_text("#estop-status"), bench_status(http))
+    make_bench_idle(http)
+    page.context.close()
+
+
 def test_the_overlay_table_lists_each_measurement_of_both_runs(
         browser: Any, server: Server, http: httpx.Client, runs: list[int]) -> None:
     page = new_page(browser, "desktop")

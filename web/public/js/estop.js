@@ -16,7 +16,9 @@ const SEND_ATTEMPTS = 3;
 let contextBench = null; // the bench of the page shown (a run's), else every bench
 let knownBenches = [];
 let statusEl = null;
-let lastPointer = 0;
+// No pointer yet: -Infinity, not 0. performance.now() counts from the page's load, so with 0
+// a keyboard e-stop in the page's first second looked like the pointer's and was dropped.
+let lastPointer = -Infinity;
 let lastTargets = []; // the benches the last e-stop was for
 let seenLatched = false; // a bench list has shown the last e-stop's benches latched
 
