@@ -7,6 +7,7 @@ Every refused request is checked to leave every table's row count unchanged.
 
 from __future__ import annotations
 
+import asyncio
 import io
 import json
 import math
@@ -24,9 +25,12 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import scipy.io
+from fastapi.routing import serialize_response
+from pydantic import TypeAdapter
 from sqlalchemy import Engine, func, select
 
 from app import run_record
+from app.api import library, runs
 from app.api.campaigns import MAX_RUNS, SweepError, point_profiles, set_path, sweep_points
 from app.api.exports import ascii_text
 from app.scheduler import TRACE_CHANNELS
@@ -606,6 +610,28 @@ def test_presets_share_one_stored_profile_and_runs_list(api: Api) -> None:
     assert all(r["bench"] == "emulated"
                for r in api.ok("GET", "/api/runs", params={"bench": "emulated"})["items"])
 
+
+
+def test_hot_reads_answer_the_bytes_fastapi_writes(api: Api) -> None:
+    # These routes serialise their answers themselves (app.api.answers: one thread hop fewer);
+    # each answer must be byte for byte what FastAPI writes for the route's response model.
+    run_id = api.ok("POST", "/api/runs", "operator", json={"preset": "pulse-disturbance",
+                                                           "hold": True})["id"]
+    api.ok("POST", f"/api/runs/{run_id}/notes", "operator", json={"text": "Grüße, ≤ 200 ms"})
+    reads = ((runs.router, "list_runs", "/api/runs?limit=5"),
+             (runs.router, "get_run", f"/api/runs/{run_id}"),
+             (library.router, "list_benches", "/api/benches"),
+             (library.router, "get_bench", "/api/benches/emulated"))
+    for router, name, path in reads:
+        route = next(r for r in router.routes if getattr(r, "name", None) == name)
+        answer = api.call("GET", path, "viewer")
+        assert answer.status_code == 200, (name, answer.text)
+        assert answer.headers["content-type"] == "application/json", name
+        value = TypeAdapter(route.response_model).validate_json(answer.content)
+        fastapi_writes = asyncio.run(serialize_response(
+            field=route.response_field, response_content=value, dump_json=True))
+        assert answer.content == fastapi_writes, name
+    api.ok("POST", f"/api/runs/{run_id}/abort", "operator")
 
 # --- campaigns ------------------------------------------------------------------------------------
 

@@ -3,11 +3,12 @@
 
 from typing import Any
 
-from fastapi import APIRouter, status
+from fastapi import APIRouter, Response, status
 from pydantic import BaseModel, ValidationError
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
+from app.api.answers import json_answer
 from app.api.deps import Admin, Operator, SchedulerDep, SessionDep, Viewer
 from app.api.errors import (
     AUTHED,
@@ -162,9 +163,9 @@ bench_tag = ["benches"]
 
 @router.get("/benches", response_model=list[BenchOut], tags=bench_tag,
             summary="List benches with their state", responses=AUTHED)
-def list_benches(user: Viewer, session: SessionDep, scheduler: SchedulerDep) -> list[BenchOut]:
+def list_benches(user: Viewer, session: SessionDep, scheduler: SchedulerDep) -> Response:
     benches = session.scalars(select(BenchRow).order_by(BenchRow.id))
-    return [bench_out(scheduler, b) for b in benches]
+    return json_answer([bench_out(scheduler, b) for b in benches], list[BenchOut])
 
 
 @router.post("/benches", response_model=BenchOut, status_code=status.HTTP_201_CREATED,
@@ -199,8 +200,8 @@ def _check_bench_config(kind: str, config: Any) -> None:
 @router.get("/benches/{name}", response_model=BenchOut, tags=bench_tag,
             summary="One bench with its state", responses=AUTHED | NOT_FOUND)
 def get_bench(name: Name, user: Viewer, session: SessionDep,
-              scheduler: SchedulerDep) -> BenchOut:
-    return bench_out(scheduler, find_bench(session, name))
+              scheduler: SchedulerDep) -> Response:
+    return json_answer(bench_out(scheduler, find_bench(session, name)), BenchOut)
 
 
 @router.patch("/benches/{name}", response_model=BenchOut, tags=bench_tag,

@@ -5,11 +5,12 @@ from __future__ import annotations
 
 from typing import Any
 
-from fastapi import APIRouter, Query, status
+from fastapi import APIRouter, Query, Response, status
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session, joinedload
 
 from app import run_record
+from app.api.answers import json_answer
 from app.api.deps import Operator, SchedulerDep, SessionDep, Viewer
 from app.api.errors import AUTHED, CONFLICT, NOT_FOUND, conflict, not_found
 from app.api.library import bench_out, find_bench
@@ -176,7 +177,7 @@ def list_runs(
     verdict: Verdict | None = None,
     limit: int = Query(50, ge=1, le=1000),
     offset: int = Query(0, ge=0, le=2**31 - 1),
-) -> RunPage:
+) -> Response:
     query = select(Run)
     if state is not None:
         query = query.where(Run.state == state)
@@ -189,14 +190,14 @@ def list_runs(
     total = session.scalar(select(func.count()).select_from(query.subquery())) or 0
     runs = session.scalars(
         query.order_by(Run.id.desc()).limit(limit).offset(offset).options(*RUN_OUT_LOADS))
-    return RunPage(total=total, items=[run_out(session, r) for r in runs])
+    return json_answer(RunPage(total=total, items=[run_out(session, r) for r in runs]), RunPage)
 
 
 @router.get("/runs/{run_id}", response_model=RunOut, tags=["runs"],
             summary="A run: state, profile version, metrics, trace size",
             responses=AUTHED | NOT_FOUND)
-def get_run(run_id: Id, user: Viewer, session: SessionDep) -> RunOut:
-    return run_out(session, find_run(session, run_id, *RUN_OUT_LOADS))
+def get_run(run_id: Id, user: Viewer, session: SessionDep) -> Response:
+    return json_answer(run_out(session, find_run(session, run_id, *RUN_OUT_LOADS)), RunOut)
 
 
 @router.post("/runs/{run_id}/start", response_model=RunOut, tags=["runs"],
