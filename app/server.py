@@ -38,6 +38,7 @@ from app.api.security import (
     script_hashes,
 )
 from app.api.throttle import LoginThrottle
+from app.api.token_checks import TokenChecks
 from app.chamber_run import start_emulator, stop_emulator
 from app.console import PUBLIC, WEB, mount_console
 from app.settings import load_settings
@@ -138,6 +139,7 @@ def create_app(
     app.state.database_url = url
     app.state.login_throttle = LoginThrottle()
     app.state.trace_answers = AnswerCache()
+    app.state.token_checks = TokenChecks()
     app.add_middleware(RequestGuard, max_body_bytes=body_limit, csp=console_csp())
     app.include_router(build_router())
     install_error_handlers(app)

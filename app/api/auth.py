@@ -75,10 +75,12 @@ def login(
     summary="Log out: revoke this token", responses=AUTHED,
 )
 def logout(
-    user: Viewer, session: SessionDep, token: Annotated[str | None, Depends(oauth2_scheme)]
+    request: Request, user: Viewer, session: SessionDep,
+    token: Annotated[str | None, Depends(oauth2_scheme)],
 ) -> None:
     revoke_token(session, token or "")
     session.commit()
+    request.app.state.token_checks.clear()  # refused from the next request on
 
 
 @router.get("/auth/me", response_model=UserOut, tags=["auth"], summary="The logged-in user",
@@ -112,7 +114,7 @@ def create_user(body: UserCreate, user: Admin, session: SessionDep) -> User:
     summary="Change a user's role, password or active flag", responses=AUTHED | NOT_FOUND,
 )
 def update_user(user_id: Id, body: UserUpdate, user: Admin, session: SessionDep,
-                token: Annotated[str | None, Depends(oauth2_scheme)]) -> User:
+                token: Annotated[str | None, Depends(oauth2_scheme)], request: Request) -> User:
     """A new password ends the user's other tokens (all of them but the one making this
     request); their open live sockets close within a second of any change."""
     target = session.get(User, user_id)
@@ -129,4 +131,5 @@ def update_user(user_id: Id, body: UserUpdate, user: Admin, session: SessionDep,
         target.password_hash = hash_password(body.password.get_secret_value())
         revoke_user_tokens(session, target, keep=token)
     session.commit()
+    request.app.state.token_checks.clear()  # the new role, flag or tokens hold at once
     return target

@@ -7,14 +7,18 @@ is closed (uncommitted work rolled back) when the request ends, so an error stor
 from __future__ import annotations
 
 from collections.abc import AsyncIterator, Callable
+from datetime import datetime
 from typing import Annotated, Any
 
 from fastapi import Depends, Request
 from fastapi.security import OAuth2PasswordBearer
 from sqlalchemy.orm import Session
+from starlette.concurrency import run_in_threadpool
 
 from app.api.errors import forbidden, unauthorized
-from app.storage import Role, User, user_for_token
+from app.api.token_checks import TokenChecks
+from app.storage import ApiToken, Role, User
+from app.storage.auth import valid_token
 
 TOKEN_URL = "/api/auth/token"
 ROLE_RANK = {Role.VIEWER: 0, Role.OPERATOR: 1, Role.ADMIN: 2}
@@ -39,14 +43,20 @@ SessionDep = Annotated[Session, Depends(get_session)]
 SchedulerDep = Annotated[Any, Depends(get_scheduler)]
 
 
-def user_from_token(session: Session, token: str | None) -> User:
-    """The token's user; 401 (with the reason) if there is no token or it is not valid."""
+def checked_token(session: Session, token: str | None) -> ApiToken:
+    """The token's row (its user loaded); 401 (with the reason) if there is no token or it is
+    not valid."""
     if not token:
         unauthorized(f"not authenticated: send 'Authorization: Bearer <token>' (from {TOKEN_URL})")
-    user = user_for_token(session, token)
-    if user is None:
+    row = valid_token(session, token)
+    if row is None:
         unauthorized("invalid token: unknown, expired or revoked (log in again)")
-    return user
+    return row
+
+
+def user_from_token(session: Session, token: str | None) -> User:
+    """The token's user; 401 (with the reason) if there is no token or it is not valid."""
+    return checked_token(session, token).user
 
 
 def has_role(user: User, role: Role) -> bool:
@@ -74,6 +84,32 @@ def require(role: Role) -> Callable[..., User]:
     return dependency
 
 
-Viewer = Annotated[User, Depends(require(Role.VIEWER))]
+def _viewer_in_database(sessions: Callable[[], Session],
+                        token: str | None) -> tuple[User, datetime]:
+    with sessions() as session:  # its own short session: the route's may not be opened yet
+        row = checked_token(session, token)
+        if not has_role(row.user, Role.VIEWER):
+            forbidden(f"forbidden: this needs the {Role.VIEWER.value} role (user "
+                      f"{row.user.name!r} is {row.user.role.value})")
+        return row.user, row.expires_at  # loaded: usable detached (expire_on_commit=False)
+
+
+async def require_viewer(
+    request: Request, token: Annotated[str | None, Depends(oauth2_scheme)]
+) -> User:
+    """``require(Role.VIEWER)`` with a passed check kept for a second (app.api.token_checks):
+    a repeated token costs no query and no thread hop; a failed check is never kept."""
+    checks: TokenChecks = request.app.state.token_checks
+    user = checks.get(token) if token else None
+    if user is None:
+        user, expires_at = await run_in_threadpool(
+            _viewer_in_database, request.app.state.sessions, token)
+        checks.put(token, user, expires_at)
+    return user
+
+
+# A viewer's user may be a kept check's, shared by requests and detached from their sessions:
+# read it, never attach it to new rows (the operator and admin routes that do get their own).
+Viewer = Annotated[User, Depends(require_viewer)]
 Operator = Annotated[User, Depends(require(Role.OPERATOR))]
 Admin = Annotated[User, Depends(require(Role.ADMIN))]

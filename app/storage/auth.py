@@ -112,13 +112,20 @@ def issue_token(
     return token
 
 
-def user_for_token(session: Session, token: str, now: datetime | None = None) -> User | None:
-    """The active user a valid (known, unexpired, unrevoked) token belongs to, or None."""
+def valid_token(session: Session, token: str, now: datetime | None = None) -> ApiToken | None:
+    """The token's row (its user loaded) if it is valid (known, unexpired, unrevoked) and its
+    user active, else None."""
     row = session.scalar(select(ApiToken).where(ApiToken.token_hash == hash_token(token))
                          .options(joinedload(ApiToken.user)))  # one query per request, not two
     if row is None or row.revoked or row.expires_at <= (now or utcnow()):
         return None
-    return row.user if row.user.active else None
+    return row if row.user.active else None
+
+
+def user_for_token(session: Session, token: str, now: datetime | None = None) -> User | None:
+    """The active user a valid (known, unexpired, unrevoked) token belongs to, or None."""
+    row = valid_token(session, token, now)
+    return None if row is None else row.user
 
 
 def revoke_user_tokens(session: Session, user: User, keep: str | None = None) -> int:
