@@ -11,6 +11,7 @@ import asyncio
 import io
 import json
 import math
+import secrets
 import shutil
 import subprocess
 from collections import Counter
@@ -33,14 +34,19 @@ from app import run_record
 from app.api import library, runs
 from app.api.campaigns import MAX_RUNS, SweepError, point_profiles, set_path, sweep_points
 from app.api.exports import ascii_text
+from app.api.schemas import RunOut, RunPage
 from app.scheduler import TRACE_CHANNELS
 from app.server import ServerThread, create_app
 from app.storage import (
     Base,
     BenchRow,
+    Campaign,
     Run,
+    RunState,
+    TraceRow,
     TraceWriter,
     User,
+    create_profile,
     create_user,
     make_engine,
     make_sessionmaker,
@@ -632,6 +638,107 @@ def test_hot_reads_answer_the_bytes_fastapi_writes(api: Api) -> None:
             field=route.response_field, response_content=value, dump_json=True))
         assert answer.content == fastapi_writes, name
     api.ok("POST", f"/api/runs/{run_id}/abort", "operator")
+
+def varied_runs(api: Api) -> int:
+    """Runs in every state with and without each optional field RunOut shows; their campaign."""
+    with session_scope(make_sessionmaker(api.engine)) as session:
+        user = session.scalar(select(User).where(User.name == "operator"))
+        version = create_profile(session, f"run list {secrets.token_hex(3)}",
+                                 preset("straight").to_dict())
+        free = BenchRow(name=f"list-free-{secrets.token_hex(3)}", kind="emulated")
+        waits = [BenchRow(name=f"list-{tag}-{secrets.token_hex(3)}", kind="emulated", **state)
+                 for tag, state in (("paused", {"paused": True}), ("off", {"enabled": False}),
+                                    ("estop", {"estop_reason": "e-stopped by ü", "paused": True,
+                                               "estopped_at": utcnow()}))]
+        campaign = Campaign(name="run list", created_by=user)
+        # a held queued run on a free bench (not waiting), and one on each waiting bench
+        runs_ = [Run(bench=free, profile_version=version, parameters={"hold": True, "a.b": 3},
+                     created_by=user, campaign=campaign)]
+        runs_ += [Run(bench=bench, profile_version=version, realtime=False) for bench in waits]
+        for path in (["conditioning"], ["running"], ["conditioning", "interrupted"],
+                     ["running", "completed"], ["running", "failed"], ["aborted"],
+                     ["running", "completed"], ["running", "aborted"]):
+            run = Run(bench=free, profile_version=version, created_by=user if len(runs_) % 2
+                      else None, campaign=campaign if len(runs_) % 3 else None,
+                      parameters={"x": [1.5, None, "ü"], "hold": False})
+            session.add(run)
+            session.flush()
+            for state in path:
+                transition(run, state, message=f"{state} ≤ 200 ms" if state != "running" else "")
+                if state in ("running", "conditioning"):
+                    run.record = run_record.at_start(run, {"host": "rig", "pid": len(runs_)})
+            runs_.append(run)
+        session.add_all(runs_)
+        session.flush()
+        done = [r for r in runs_ if r.state in (RunState.COMPLETED, RunState.FAILED)]
+        measured = {"name": "speed", "value": 1 / 3, "unit": "m/s", "low": 0, "high": 2.5,
+                    "outcome": "pass", "reason": "≤"}
+        for i, (run, verdict) in enumerate(zip(done, ("pass", "fail", "not judged"),
+                                               strict=True)):
+            run.passed = {"pass": True, "fail": False}.get(verdict)
+            run.verdict = verdict
+            run.metrics = {"passed": run.passed, "sync_deviation_max": 0.1 + i, "big": 2**70,
+                           "tiny": 1e-300, "nested": {"ü": [True, None, 3]},
+                           **({"measurements": [measured]} if i == 0 else
+                              {"measurements": []} if i == 1 else {})}
+            run.notes = [None, [], [{"user": "operator", "time": utcnow().isoformat(),
+                                     "text": f"n{j} ✓"} for j in range(2)]][i]
+        for i, run in enumerate(runs_[4:8]):  # traces: none, ints as floats, inf, NULL times
+            session.add(TraceRow(run=run, channels=["speed_l", "ü"], dtype="<f4",
+                                 bucket_samples=64, fanout=16, block_buckets=64,
+                                 n_samples=10 * i, t_first=None if i == 3 else 0.0 + i,
+                                 t_last=[2.0, math.inf, 5.25, None][i], complete=i % 2 == 0))
+        done[1].archive_path = "/archive/ü run"
+        done[1].archived_at = utcnow()
+        session.flush()
+        return campaign.id
+
+
+def test_run_list_answers_what_the_orm_and_pydantic_path_answers(api: Api) -> None:
+    # list_runs reads plain rows (page_query, page_item) instead of ORM objects validated as
+    # RunOut: for every filter and page its bytes must be those of the ORM path, as FastAPI
+    # writes RunPage; a field dropped, renamed, reordered or typed differently shows here.
+    campaign_id = varied_runs(api)
+    route = next(r for r in runs.router.routes if getattr(r, "name", None) == "list_runs")
+    sessions = make_sessionmaker(api.engine)
+
+    def orm_path(session: Any, **filters: Any) -> bytes:
+        limit, offset = filters.pop("limit", 50), filters.pop("offset", 0)
+        query = select(Run)
+        for name, value in filters.items():
+            query = query.join(Run.bench).where(BenchRow.name == value) if name == "bench" \
+                else query.where(getattr(Run, name) == value)
+        total = session.scalar(select(func.count()).select_from(query.subquery()))
+        page = session.scalars(query.order_by(Run.id.desc()).limit(limit).offset(offset)
+                               .options(*runs.RUN_OUT_LOADS))
+        value = RunPage(total=total, items=[runs.run_out(session, r) for r in page])
+        return asyncio.run(serialize_response(field=route.response_field, response_content=value,
+                                              dump_json=True))
+
+    with sessions() as session:
+        free = session.scalar(select(BenchRow.name).where(BenchRow.name.like("list-free-%"))
+                              .order_by(BenchRow.id.desc()))
+    cases = [{"limit": 1000}, {"limit": 3}, {"limit": 4, "offset": 2}, {"offset": 10**6},
+             {"bench": free}, {"bench": free, "state": RunState.COMPLETED, "limit": 1},
+             {"campaign_id": campaign_id}, {"campaign_id": 10**6}, {"bench": "no such"}]
+    cases += [{"state": state} for state in RunState]
+    cases += [{"verdict": verdict} for verdict in ("pass", "fail", "not judged")]
+    seen: set[str] = set()
+    for filters in cases:
+        with sessions() as session:
+            answer = runs.list_runs(user=None, session=session, **{
+                "state": None, "bench": None, "campaign_id": None, "verdict": None, "limit": 50,
+                "offset": 0, **filters})
+            assert answer.body == orm_path(session, **filters), filters
+        for item in json.loads(answer.body)["items"]:
+            seen |= {k for k, v in item.items() if v not in (None, [], {})}
+            seen |= {f"{item['state']}", f"waiting {item['waiting']}"}
+    # the runs covered every state, every waiting reason and every optional field
+    assert seen >= {*RunState, *RunOut.model_fields, "waiting bench paused",
+                    "waiting bench disabled", "waiting bench e-stopped", "waiting None"}
+    http = api.ok("GET", "/api/runs", "viewer", params={"campaign_id": campaign_id})
+    assert http["total"] >= 1 and {r["campaign_id"] for r in http["items"]} == {campaign_id}
+
 
 # --- campaigns ------------------------------------------------------------------------------------
 

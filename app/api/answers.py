@@ -28,3 +28,11 @@ def json_answer(value: Any, model: Any) -> Response:
     """``value`` (an instance of ``model``, e.g. ``RunOut`` or ``list[BenchOut]``) as the 200
     answer FastAPI would make of it for ``response_model=model``."""
     return Response(_adapter(model).dump_json(value, by_alias=True), media_type="application/json")
+
+
+def plain_json_answer(value: Any) -> Response:
+    """``value``, plain dicts and lists already in a response model's field order and with its
+    field types (e.g. the run list's page, app.api.runs.page_item), as the 200 answer FastAPI
+    would make of the model: pydantic's serialiser without the model's validation (the same
+    JSON for datetimes, enums, floats, non-finite floats as null)."""
+    return Response(_adapter(Any).dump_json(value), media_type="application/json")

@@ -10,7 +10,7 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session, joinedload
 
 from app import run_record
-from app.api.answers import json_answer
+from app.api.answers import json_answer, plain_json_answer
 from app.api.deps import Operator, SchedulerDep, SessionDep, Viewer
 from app.api.errors import AUTHED, CONFLICT, NOT_FOUND, conflict, not_found
 from app.api.library import bench_out, find_bench
@@ -35,9 +35,11 @@ from app.storage import (
     BenchRow,
     EventKind,
     EventRow,
+    Profile,
     ProfileVersion,
     Run,
     RunState,
+    TraceRow,
     User,
     utcnow,
 )
@@ -188,9 +190,79 @@ def list_runs(
     if verdict is not None:
         query = query.where(Run.verdict == verdict)
     total = session.scalar(select(func.count()).select_from(query.subquery())) or 0
-    runs = session.scalars(
-        query.order_by(Run.id.desc()).limit(limit).offset(offset).options(*RUN_OUT_LOADS))
-    return json_answer(RunPage(total=total, items=[run_out(session, r) for r in runs]), RunPage)
+    rows = session.execute(
+        page_query(state, bench, campaign_id, verdict).limit(limit).offset(offset))
+    return plain_json_answer({"total": total, "items": [page_item(row) for row in rows]})
+
+
+# A page of the run list is read as rows of exactly the columns RunOut shows, in one Core query,
+# and answered as plain dicts in RunOut's field order (issue 18): no ORM objects, no pydantic
+# validation (3 ms of CPU for 50 runs, most of it holding the interpreter lock, were 1/3 of it).
+# The answer is byte for byte what run_out and RunPage write (tests/test_api.py compares both
+# paths for runs in every state); a field added to RunOut must be added here too.
+_runs, _benches, _versions = Run.__table__.c, BenchRow.__table__.c, ProfileVersion.__table__.c
+_profiles, _users, _traces = Profile.__table__.c, User.__table__.c, TraceRow.__table__.c
+_PAGE_COLUMNS = (
+    _runs.id, _runs.state, _benches.name.label("bench"), _benches.estop_reason.label("estop"),
+    _benches.paused, _benches.enabled, _versions.profile_id, _profiles.name.label("profile_name"),
+    _versions.version, _runs.campaign_id, _runs.realtime, _runs.parameters, _runs.created_at,
+    _runs.started_at, _runs.finished_at, _users.name.label("created_by"), _runs.passed,
+    _runs.verdict, _runs.metrics, _runs.message, _runs.record, _runs.notes,
+    _traces.id.label("trace_id"), _traces.channels, _traces.n_samples, _traces.t_first,
+    _traces.t_last, _traces.complete, _runs.archive_path, _runs.archived_at,
+)  # fmt: skip
+_PAGE_QUERY = (  # built once: a statement costs 0.2 ms to build
+    select(*_PAGE_COLUMNS)
+    .select_from(Run.__table__)
+    .join(BenchRow.__table__, _benches.id == _runs.bench_id)
+    .join(ProfileVersion.__table__, _versions.id == _runs.profile_version_id)
+    .join(Profile.__table__, _profiles.id == _versions.profile_id)
+    .outerjoin(User.__table__, _users.id == _runs.created_by_id)
+    .outerjoin(TraceRow.__table__, _traces.run_id == _runs.id)
+)
+
+
+def page_query(state: RunState | None, bench: str | None, campaign_id: int | None,
+               verdict: str | None) -> Any:
+    """The run list's rows (``_PAGE_COLUMNS``), newest first, with the list's filters."""
+    query = _PAGE_QUERY
+    if state is not None:
+        query = query.where(_runs.state == state)
+    if bench is not None:
+        query = query.where(_benches.name == bench)
+    if campaign_id is not None:
+        query = query.where(_runs.campaign_id == campaign_id)
+    if verdict is not None:
+        query = query.where(_runs.verdict == verdict)
+    return query.order_by(_runs.id.desc())
+
+
+def page_item(row: Any) -> dict[str, Any]:
+    """One row of ``page_query`` as run_out's RunOut dumps it (same keys, order, values)."""
+    given = row.parameters or {}
+    metrics = row.metrics
+    waiting = None
+    if row.state is RunState.QUEUED:
+        waiting = "bench e-stopped" if row.estop is not None else "bench paused" if row.paused \
+            else None if row.enabled else "bench disabled"
+    return {
+        "id": row.id, "state": row.state, "bench": row.bench, "profile_id": row.profile_id,
+        "profile_name": row.profile_name, "profile_version": row.version,
+        "campaign_id": row.campaign_id, "realtime": row.realtime, "hold": bool(given.get("hold")),
+        "parameters": {k: v for k, v in given.items() if k != "hold"},
+        "created_at": row.created_at, "started_at": row.started_at,
+        "finished_at": row.finished_at, "created_by": row.created_by, "passed": row.passed,
+        "verdict": row.verdict, "measurements": (metrics or {}).get("measurements") or [],
+        "message": row.message, "metrics": metrics, "record": run_record.for_run(row),
+        "notes": list(row.notes or []),
+        "trace": None if row.trace_id is None else {
+            "channels": list(row.channels), "n_samples": row.n_samples,
+            "t_first": row.t_first, "t_last": row.t_last,  # floats (REAL on SQLite)
+            "complete": row.complete},
+        "archived": None if row.archive_path is None else {"path": row.archive_path,
+                                                           "at": row.archived_at},
+        "waiting": waiting,
+    }
 
 
 @router.get("/runs/{run_id}", response_model=RunOut, tags=["runs"],
