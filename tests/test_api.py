@@ -28,7 +28,7 @@ import pytest
 import scipy.io
 from fastapi.routing import serialize_response
 from pydantic import TypeAdapter
-from sqlalchemy import Engine, func, select
+from sqlalchemy import Engine, func, select, update
 
 from app import run_record
 from app.api import library, runs
@@ -38,6 +38,7 @@ from app.api.schemas import RunOut, RunPage
 from app.scheduler import TRACE_CHANNELS
 from app.server import ServerThread, create_app
 from app.storage import (
+    FINAL_STATES,
     Base,
     BenchRow,
     Campaign,
@@ -724,15 +725,41 @@ def test_run_list_answers_what_the_orm_and_pydantic_path_answers(api: Api) -> No
     cases += [{"state": state} for state in RunState]
     cases += [{"verdict": verdict} for verdict in ("pass", "fail", "not judged")]
     seen: set[str] = set()
-    for filters in cases:
-        with sessions() as session:
-            answer = runs.list_runs(user=None, session=session, **{
-                "state": None, "bench": None, "campaign_id": None, "verdict": None, "limit": 50,
-                "offset": 0, **filters})
-            assert answer.body == orm_path(session, **filters), filters
-        for item in json.loads(answer.body)["items"]:
-            seen |= {k for k, v in item.items() if v not in (None, [], {})}
-            seen |= {f"{item['state']}", f"waiting {item['waiting']}"}
+
+    def compare() -> None:
+        for filters in cases:
+            with sessions() as session:
+                answer = runs.list_runs(user=None, session=session, **{
+                    "state": None, "bench": None, "campaign_id": None, "verdict": None,
+                    "limit": 50, "offset": 0, **filters})
+                assert answer.body == orm_path(session, **filters), filters
+            for item in json.loads(answer.body)["items"]:
+                seen.update(k for k, v in item.items() if v not in (None, [], {}))
+                seen.update((f"{item['state']}", f"waiting {item['waiting']}"))
+
+    compare()
+    compare()  # the elements kept from the first time
+    # what can still change a finished run's element, through the API or behind its back: the
+    # kept elements must not hide it (they are kept by the whole row they were made of)
+    with session_scope(sessions) as session:
+        page = session.scalars(select(Run).join(Run.bench).where(BenchRow.name == free)
+                               .order_by(Run.id.desc())).all()
+        finished = [r for r in page if r.state in FINAL_STATES]
+        finished[0].archive_path, finished[0].archived_at = "/elsewhere", utcnow()
+        finished[1].profile_version.profile.name += " renamed"
+        session.get(BenchRow, page[0].bench_id).paused = True  # the held run now waits
+        note_to = finished[2].id
+    api.ok("POST", f"/api/runs/{note_to}/notes", "operator", json={"text": "later ✓"})
+    with sessions() as session:
+        changed = runs.list_runs(user=None, session=session, state=None, bench=free,
+                                 campaign_id=None, verdict=None, limit=50, offset=0).body
+    compare()
+    assert b"/elsewhere" in changed and b" renamed" in changed and b"later \xe2\x9c\x93" in changed
+    assert b'"waiting":"bench paused"' in changed
+    # -0.0 == 0.0, the only change to a row (the ORM would write none; SQLite drops the sign)
+    with session_scope(sessions) as session:
+        session.execute(update(TraceRow).where(TraceRow.t_first == 0.0).values(t_first=-0.0))
+    compare()
     # the runs covered every state, every waiting reason and every optional field
     assert seen >= {*RunState, *RunOut.model_fields, "waiting bench paused",
                     "waiting bench disabled", "waiting bench e-stopped", "waiting None"}

@@ -30,9 +30,9 @@ def json_answer(value: Any, model: Any) -> Response:
     return Response(_adapter(model).dump_json(value, by_alias=True), media_type="application/json")
 
 
-def plain_json_answer(value: Any) -> Response:
+def plain_json(value: Any) -> bytes:
     """``value``, plain dicts and lists already in a response model's field order and with its
-    field types (e.g. the run list's page, app.api.runs.page_item), as the 200 answer FastAPI
-    would make of the model: pydantic's serialiser without the model's validation (the same
-    JSON for datetimes, enums, floats, non-finite floats as null)."""
-    return Response(_adapter(Any).dump_json(value), media_type="application/json")
+    field types (e.g. an element of the run list, app.api.runs.page_item), as FastAPI writes
+    the model: pydantic's serialiser without the model's validation (the same JSON for
+    datetimes, enums, floats; non-finite floats as null)."""
+    return _adapter(Any).dump_json(value)

@@ -3,14 +3,16 @@ resume."""
 
 from __future__ import annotations
 
+import json
+from types import SimpleNamespace
 from typing import Any
 
 from fastapi import APIRouter, Query, Response, status
-from sqlalchemy import func, select
+from sqlalchemy import Text, cast, func, select
 from sqlalchemy.orm import Session, joinedload
 
 from app import run_record
-from app.api.answers import json_answer, plain_json_answer
+from app.api.answers import json_answer, plain_json
 from app.api.deps import Operator, SchedulerDep, SessionDep, Viewer
 from app.api.errors import AUTHED, CONFLICT, NOT_FOUND, conflict, not_found
 from app.api.library import bench_out, find_bench
@@ -192,24 +194,33 @@ def list_runs(
     total = session.scalar(select(func.count()).select_from(query.subquery())) or 0
     rows = session.execute(
         page_query(state, bench, campaign_id, verdict).limit(limit).offset(offset))
-    return plain_json_answer({"total": total, "items": [page_item(row) for row in rows]})
+    items = b",".join([_ITEMS.get(key) or _item_bytes(key, row)
+                       for row in rows for key in (_key(row),)])
+    return Response(b'{"total":%d,"items":[%s]}' % (total, items), media_type="application/json")
 
 
 # A page of the run list is read as rows of exactly the columns RunOut shows, in one Core query,
 # and answered as plain dicts in RunOut's field order (issue 18): no ORM objects, no pydantic
-# validation (3 ms of CPU for 50 runs, most of it holding the interpreter lock, were 1/3 of it).
-# The answer is byte for byte what run_out and RunPage write (tests/test_api.py compares both
-# paths for runs in every state); a field added to RunOut must be added here too.
+# validation. The answer is byte for byte what run_out and RunPage write (tests/test_api.py
+# compares both paths for runs in every state); a field added to RunOut must be added here too.
+# The JSON columns are read as their text, so that a row is its own key: the JSON of a run's
+# element is kept by the row it was made of (_ITEMS), and a row that is the same as last time
+# (a finished run, mostly) costs no JSON decoding, no dict and no serialising. Any change to
+# what the element shows (a note, an archive, a renamed bench, user or profile, a trace that
+# grows, a queued run's bench paused), through the API or behind the server's back, changes
+# the row: no invalidation to forget.
 _runs, _benches, _versions = Run.__table__.c, BenchRow.__table__.c, ProfileVersion.__table__.c
 _profiles, _users, _traces = Profile.__table__.c, User.__table__.c, TraceRow.__table__.c
+_JSON_COLUMNS = (_runs.parameters, _runs.metrics, _runs.record, _runs.notes, _traces.channels)
 _PAGE_COLUMNS = (
     _runs.id, _runs.state, _benches.name.label("bench"), _benches.estop_reason.label("estop"),
     _benches.paused, _benches.enabled, _versions.profile_id, _profiles.name.label("profile_name"),
-    _versions.version, _runs.campaign_id, _runs.realtime, _runs.parameters, _runs.created_at,
-    _runs.started_at, _runs.finished_at, _users.name.label("created_by"), _runs.passed,
-    _runs.verdict, _runs.metrics, _runs.message, _runs.record, _runs.notes,
-    _traces.id.label("trace_id"), _traces.channels, _traces.n_samples, _traces.t_first,
+    _versions.version, _runs.campaign_id, _runs.realtime, _runs.created_at, _runs.started_at,
+    _runs.finished_at, _users.name.label("created_by"), _runs.passed, _runs.verdict,
+    _runs.message, _traces.id.label("trace_id"), _traces.n_samples, _traces.t_first,
     _traces.t_last, _traces.complete, _runs.archive_path, _runs.archived_at,
+    # as stored (PostgreSQL's json keeps the text given), decoded only for a row not kept
+    *(cast(column, Text).label(column.name) for column in _JSON_COLUMNS),
 )  # fmt: skip
 _PAGE_QUERY = (  # built once: a statement costs 0.2 ms to build
     select(*_PAGE_COLUMNS)
@@ -220,6 +231,8 @@ _PAGE_QUERY = (  # built once: a statement costs 0.2 ms to build
     .outerjoin(User.__table__, _users.id == _runs.created_by_id)
     .outerjoin(TraceRow.__table__, _traces.run_id == _runs.id)
 )
+_ITEMS: dict[tuple[Any, ...], bytes] = {}  # _key(page row) -> its element's JSON
+_ITEMS_KEPT = 2000  # at most (some 10 MB with their rows): cleared when full
 
 
 def page_query(state: RunState | None, bench: str | None, campaign_id: int | None,
@@ -237,10 +250,28 @@ def page_query(state: RunState | None, bench: str | None, campaign_id: int | Non
     return query.order_by(_runs.id.desc())
 
 
+def _key(row: Any) -> tuple[Any, ...]:
+    """``row`` as the key of its element: its values, and the floats' signs (-0.0 == 0.0)."""
+    return (*row, repr(row.t_first), repr(row.t_last))
+
+
+def _item_bytes(key: tuple[Any, ...], row: Any) -> bytes:
+    """The JSON of ``row``'s element, kept for the next page with the same row."""
+    if len(_ITEMS) >= _ITEMS_KEPT:
+        _ITEMS.clear()
+    _ITEMS[key] = value = plain_json(page_item(row))
+    return value
+
+
+def _decoded(text: str | None) -> Any:
+    return None if text is None else json.loads(text)  # as the JSON type's result processor
+
+
 def page_item(row: Any) -> dict[str, Any]:
     """One row of ``page_query`` as run_out's RunOut dumps it (same keys, order, values)."""
-    given = row.parameters or {}
-    metrics = row.metrics
+    given = _decoded(row.parameters) or {}
+    metrics = _decoded(row.metrics)
+    record = _decoded(row.record)
     waiting = None
     if row.state is RunState.QUEUED:
         waiting = "bench e-stopped" if row.estop is not None else "bench paused" if row.paused \
@@ -253,10 +284,13 @@ def page_item(row: Any) -> dict[str, Any]:
         "created_at": row.created_at, "started_at": row.started_at,
         "finished_at": row.finished_at, "created_by": row.created_by, "passed": row.passed,
         "verdict": row.verdict, "measurements": (metrics or {}).get("measurements") or [],
-        "message": row.message, "metrics": metrics, "record": run_record.for_run(row),
-        "notes": list(row.notes or []),
+        "message": row.message, "metrics": metrics,
+        "record": run_record.for_run(SimpleNamespace(
+            record=record, created_at=row.created_at, started_at=row.started_at,
+            finished_at=row.finished_at)),
+        "notes": list(_decoded(row.notes) or []),
         "trace": None if row.trace_id is None else {
-            "channels": list(row.channels), "n_samples": row.n_samples,
+            "channels": list(_decoded(row.channels)), "n_samples": row.n_samples,
             "t_first": row.t_first, "t_last": row.t_last,  # floats (REAL on SQLite)
             "complete": row.complete},
         "archived": None if row.archive_path is None else {"path": row.archive_path,
