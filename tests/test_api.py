@@ -696,11 +696,13 @@ def varied_runs(api: Api) -> int:
 
 
 def test_run_list_answers_what_the_orm_and_pydantic_path_answers(api: Api) -> None:
-    # list_runs reads plain rows (page_query, page_item) instead of ORM objects validated as
-    # RunOut: for every filter and page its bytes must be those of the ORM path, as FastAPI
-    # writes RunPage; a field dropped, renamed, reordered or typed differently shows here.
+    # list_runs and get_run read plain rows (page_query, page_item) instead of ORM objects
+    # validated as RunOut: for every filter and page (every run) their bytes must be those of the
+    # ORM path, as FastAPI writes RunPage (RunOut); a field dropped, renamed, reordered or typed
+    # differently shows here, and so does a kept element that hides a change to its run.
     campaign_id = varied_runs(api)
-    route = next(r for r in runs.router.routes if getattr(r, "name", None) == "list_runs")
+    route, detail = (next(r for r in runs.router.routes if getattr(r, "name", None) == name)
+                     for name in ("list_runs", "get_run"))
     sessions = make_sessionmaker(api.engine)
 
     def orm_path(session: Any, **filters: Any) -> bytes:
@@ -736,6 +738,11 @@ def test_run_list_answers_what_the_orm_and_pydantic_path_answers(api: Api) -> No
             for item in json.loads(answer.body)["items"]:
                 seen.update(k for k, v in item.items() if v not in (None, [], {}))
                 seen.update((f"{item['state']}", f"waiting {item['waiting']}"))
+        with sessions() as session:  # a run: the list's element, as FastAPI writes RunOut
+            for run in session.scalars(select(Run).options(*runs.RUN_OUT_LOADS)):
+                assert runs.get_run(run.id, None, session).body == asyncio.run(serialize_response(
+                    field=detail.response_field, response_content=runs.run_out(session, run),
+                    dump_json=True)), run.id
 
     compare()
     compare()  # the elements kept from the first time

@@ -12,7 +12,7 @@ from sqlalchemy import Text, cast, func, select
 from sqlalchemy.orm import Session, joinedload
 
 from app import run_record
-from app.api.answers import json_answer, plain_json
+from app.api.answers import plain_json
 from app.api.deps import Operator, SchedulerDep, SessionDep, Viewer
 from app.api.errors import AUTHED, CONFLICT, NOT_FOUND, conflict, not_found
 from app.api.library import bench_out, find_bench
@@ -64,9 +64,10 @@ def find_run(session: Session, run_id: int, *options: Any) -> Run:
     return run
 
 
-# what run_out reads of a run, joined into the one query of a page or a run (instead of five
-# lazy loads per run, issue 18: 35 ms for a page of 50 runs); of the profile version only what
-# RunOut shows: its spec is a large JSON document, decoded per row if loaded
+# what run_out reads of a run, joined into the one query of a run (instead of five lazy loads
+# per run, issue 18: 35 ms for a page of 50 runs); of the profile version only what RunOut
+# shows: its spec is a large JSON document, decoded per row if loaded. The run list and a run
+# read rows instead (page_query); tests/test_api.py checks them against run_out with these.
 RUN_OUT_LOADS = (
     joinedload(Run.bench), joinedload(Run.created_by), joinedload(Run.trace),
     joinedload(Run.profile_version)
@@ -194,8 +195,7 @@ def list_runs(
     total = session.scalar(select(func.count()).select_from(query.subquery())) or 0
     rows = session.execute(
         page_query(state, bench, campaign_id, verdict).limit(limit).offset(offset))
-    items = b",".join([_ITEMS.get(key) or _item_bytes(key, row)
-                       for row in rows for key in (_key(row),)])
+    items = b",".join([_element(row) for row in rows])
     return Response(b'{"total":%d,"items":[%s]}' % (total, items), media_type="application/json")
 
 
@@ -255,11 +255,14 @@ def _key(row: Any) -> tuple[Any, ...]:
     return (*row, repr(row.t_first), repr(row.t_last))
 
 
-def _item_bytes(key: tuple[Any, ...], row: Any) -> bytes:
+def _element(row: Any) -> bytes:
     """The JSON of ``row``'s element, kept for the next page with the same row."""
-    if len(_ITEMS) >= _ITEMS_KEPT:
-        _ITEMS.clear()
-    _ITEMS[key] = value = plain_json(page_item(row))
+    key = _key(row)
+    value = _ITEMS.get(key)
+    if value is None:
+        if len(_ITEMS) >= _ITEMS_KEPT:
+            _ITEMS.clear()
+        _ITEMS[key] = value = plain_json(page_item(row))
     return value
 
 
@@ -303,7 +306,11 @@ def page_item(row: Any) -> dict[str, Any]:
             summary="A run: state, profile version, metrics, trace size",
             responses=AUTHED | NOT_FOUND)
 def get_run(run_id: Id, user: Viewer, session: SessionDep) -> Response:
-    return json_answer(run_out(session, find_run(session, run_id, *RUN_OUT_LOADS)), RunOut)
+    # the run list's element of the run (its row, kept JSON and all): the RunOut run_out makes
+    row = session.execute(_PAGE_QUERY.where(_runs.id == run_id)).first()
+    if row is None:
+        not_found(f"run {run_id}")
+    return Response(_element(row), media_type="application/json")
 
 
 @router.post("/runs/{run_id}/start", response_model=RunOut, tags=["runs"],
