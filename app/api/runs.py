@@ -3,14 +3,16 @@ resume."""
 
 from __future__ import annotations
 
+import json
+from types import SimpleNamespace
 from typing import Any
 
 from fastapi import APIRouter, Query, Response, status
-from sqlalchemy import func, select
+from sqlalchemy import Text, cast, func, select
 from sqlalchemy.orm import Session, joinedload
 
 from app import run_record
-from app.api.answers import json_answer
+from app.api.answers import plain_json
 from app.api.deps import Operator, SchedulerDep, SessionDep, Viewer
 from app.api.errors import AUTHED, CONFLICT, NOT_FOUND, conflict, not_found
 from app.api.library import bench_out, find_bench
@@ -35,9 +37,11 @@ from app.storage import (
     BenchRow,
     EventKind,
     EventRow,
+    Profile,
     ProfileVersion,
     Run,
     RunState,
+    TraceRow,
     User,
     utcnow,
 )
@@ -60,9 +64,10 @@ def find_run(session: Session, run_id: int, *options: Any) -> Run:
     return run
 
 
-# what run_out reads of a run, joined into the one query of a page or a run (instead of five
-# lazy loads per run, issue 18: 35 ms for a page of 50 runs); of the profile version only what
-# RunOut shows: its spec is a large JSON document, decoded per row if loaded
+# what run_out reads of a run, joined into the one query of a run (instead of five lazy loads
+# per run, issue 18: 35 ms for a page of 50 runs); of the profile version only what RunOut
+# shows: its spec is a large JSON document, decoded per row if loaded. The run list and a run
+# read rows instead (page_query); tests/test_api.py checks them against run_out with these.
 RUN_OUT_LOADS = (
     joinedload(Run.bench), joinedload(Run.created_by), joinedload(Run.trace),
     joinedload(Run.profile_version)
@@ -188,16 +193,124 @@ def list_runs(
     if verdict is not None:
         query = query.where(Run.verdict == verdict)
     total = session.scalar(select(func.count()).select_from(query.subquery())) or 0
-    runs = session.scalars(
-        query.order_by(Run.id.desc()).limit(limit).offset(offset).options(*RUN_OUT_LOADS))
-    return json_answer(RunPage(total=total, items=[run_out(session, r) for r in runs]), RunPage)
+    rows = session.execute(
+        page_query(state, bench, campaign_id, verdict).limit(limit).offset(offset))
+    items = b",".join([_element(row) for row in rows])
+    return Response(b'{"total":%d,"items":[%s]}' % (total, items), media_type="application/json")
+
+
+# A page of the run list is read as rows of exactly the columns RunOut shows, in one Core query,
+# and answered as plain dicts in RunOut's field order (issue 18): no ORM objects, no pydantic
+# validation. The answer is byte for byte what run_out and RunPage write (tests/test_api.py
+# compares both paths for runs in every state); a field added to RunOut must be added here too.
+# The JSON columns are read as their text, so that a row is its own key: the JSON of a run's
+# element is kept by the row it was made of (_ITEMS), and a row that is the same as last time
+# (a finished run, mostly) costs no JSON decoding, no dict and no serialising. Any change to
+# what the element shows (a note, an archive, a renamed bench, user or profile, a trace that
+# grows, a queued run's bench paused), through the API or behind the server's back, changes
+# the row: no invalidation to forget.
+_runs, _benches, _versions = Run.__table__.c, BenchRow.__table__.c, ProfileVersion.__table__.c
+_profiles, _users, _traces = Profile.__table__.c, User.__table__.c, TraceRow.__table__.c
+_JSON_COLUMNS = (_runs.parameters, _runs.metrics, _runs.record, _runs.notes, _traces.channels)
+_PAGE_COLUMNS = (
+    _runs.id, _runs.state, _benches.name.label("bench"), _benches.estop_reason.label("estop"),
+    _benches.paused, _benches.enabled, _versions.profile_id, _profiles.name.label("profile_name"),
+    _versions.version, _runs.campaign_id, _runs.realtime, _runs.created_at, _runs.started_at,
+    _runs.finished_at, _users.name.label("created_by"), _runs.passed, _runs.verdict,
+    _runs.message, _traces.id.label("trace_id"), _traces.n_samples, _traces.t_first,
+    _traces.t_last, _traces.complete, _runs.archive_path, _runs.archived_at,
+    # as stored (PostgreSQL's json keeps the text given), decoded only for a row not kept
+    *(cast(column, Text).label(column.name) for column in _JSON_COLUMNS),
+)  # fmt: skip
+_PAGE_QUERY = (  # built once: a statement costs 0.2 ms to build
+    select(*_PAGE_COLUMNS)
+    .select_from(Run.__table__)
+    .join(BenchRow.__table__, _benches.id == _runs.bench_id)
+    .join(ProfileVersion.__table__, _versions.id == _runs.profile_version_id)
+    .join(Profile.__table__, _profiles.id == _versions.profile_id)
+    .outerjoin(User.__table__, _users.id == _runs.created_by_id)
+    .outerjoin(TraceRow.__table__, _traces.run_id == _runs.id)
+)
+_ITEMS: dict[tuple[Any, ...], bytes] = {}  # _key(page row) -> its element's JSON
+_ITEMS_KEPT = 2000  # at most (some 10 MB with their rows): cleared when full
+
+
+def page_query(state: RunState | None, bench: str | None, campaign_id: int | None,
+               verdict: str | None) -> Any:
+    """The run list's rows (``_PAGE_COLUMNS``), newest first, with the list's filters."""
+    query = _PAGE_QUERY
+    if state is not None:
+        query = query.where(_runs.state == state)
+    if bench is not None:
+        query = query.where(_benches.name == bench)
+    if campaign_id is not None:
+        query = query.where(_runs.campaign_id == campaign_id)
+    if verdict is not None:
+        query = query.where(_runs.verdict == verdict)
+    return query.order_by(_runs.id.desc())
+
+
+def _key(row: Any) -> tuple[Any, ...]:
+    """``row`` as the key of its element: its values, and the floats' signs (-0.0 == 0.0)."""
+    return (*row, repr(row.t_first), repr(row.t_last))
+
+
+def _element(row: Any) -> bytes:
+    """The JSON of ``row``'s element, kept for the next page with the same row."""
+    key = _key(row)
+    value = _ITEMS.get(key)
+    if value is None:
+        if len(_ITEMS) >= _ITEMS_KEPT:
+            _ITEMS.clear()
+        _ITEMS[key] = value = plain_json(page_item(row))
+    return value
+
+
+def _decoded(text: str | None) -> Any:
+    return None if text is None else json.loads(text)  # as the JSON type's result processor
+
+
+def page_item(row: Any) -> dict[str, Any]:
+    """One row of ``page_query`` as run_out's RunOut dumps it (same keys, order, values)."""
+    given = _decoded(row.parameters) or {}
+    metrics = _decoded(row.metrics)
+    record = _decoded(row.record)
+    waiting = None
+    if row.state is RunState.QUEUED:
+        waiting = "bench e-stopped" if row.estop is not None else "bench paused" if row.paused \
+            else None if row.enabled else "bench disabled"
+    return {
+        "id": row.id, "state": row.state, "bench": row.bench, "profile_id": row.profile_id,
+        "profile_name": row.profile_name, "profile_version": row.version,
+        "campaign_id": row.campaign_id, "realtime": row.realtime, "hold": bool(given.get("hold")),
+        "parameters": {k: v for k, v in given.items() if k != "hold"},
+        "created_at": row.created_at, "started_at": row.started_at,
+        "finished_at": row.finished_at, "created_by": row.created_by, "passed": row.passed,
+        "verdict": row.verdict, "measurements": (metrics or {}).get("measurements") or [],
+        "message": row.message, "metrics": metrics,
+        "record": run_record.for_run(SimpleNamespace(
+            record=record, created_at=row.created_at, started_at=row.started_at,
+            finished_at=row.finished_at)),
+        "notes": list(_decoded(row.notes) or []),
+        "trace": None if row.trace_id is None else {
+            "channels": list(_decoded(row.channels)), "n_samples": row.n_samples,
+            "t_first": row.t_first, "t_last": row.t_last,  # floats (REAL on SQLite)
+            "complete": row.complete},
+        "archived": None if row.archive_path is None else {"path": row.archive_path,
+                                                           "at": row.archived_at},
+        "waiting": waiting,
+    }
 
 
 @router.get("/runs/{run_id}", response_model=RunOut, tags=["runs"],
             summary="A run: state, profile version, metrics, trace size",
             responses=AUTHED | NOT_FOUND)
 def get_run(run_id: Id, user: Viewer, session: SessionDep) -> Response:
-    return json_answer(run_out(session, find_run(session, run_id, *RUN_OUT_LOADS)), RunOut)
+    # the run list's element of the run (its row, kept JSON and all): the RunOut run_out makes
+    row = session.execute(_PAGE_QUERY.where(_runs.id == run_id)).first()
+    if row is None:
+        not_found(f"run {run_id}")
+    return Response(_element(row), media_type="application/json")
 
 
 @router.post("/runs/{run_id}/start", response_model=RunOut, tags=["runs"],
