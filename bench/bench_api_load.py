@@ -13,7 +13,10 @@ emulated bench with a spawned worker) on a SQLite database in ``out/bench_api_lo
 2. *baseline*: a real-time run of ``--duration`` s with no client;
 3. *loaded*: the same run with ``--clients`` threads (one httpx client each) requesting, in turn,
    ``GET /api/runs?limit=50``, ``GET /api/runs/{id}`` and ``GET /api/runs/{id}/trace?points=2000``
-   (all channels, on the baseline run) for as long as the run lasts.
+   (all channels, on the baseline run, a finished one) for as long as the run lasts. With
+   ``--query-run live`` the run detail and trace queries are of the run going on (what an
+   operator's console asks): its row and trace change with every block, so nothing of them can
+   be kept (app/api/answer_cache.py, the run list's kept elements), the harder case.
 
 It prints the API latency (p50, p99, max per request kind and overall; target p99 <= 200 ms
 during the run), the CPU time per request of the server and of the clients (this process: 20
@@ -92,7 +95,8 @@ def client(base: str, headers: dict[str, str], run_id: int, stop: threading.Even
             kind, path, params = requests[i % len(requests)]
             begin = time.perf_counter()
             answer = http.get(path, params=params)
-            answer.raise_for_status()
+            if not (answer.status_code == 409 and kind == "trace query"):  # no trace yet
+                answer.raise_for_status()
             orjson.loads(answer.content)  # the load generator's parse: see the docstring
             out[kind].append((time.perf_counter() - begin) * 1e3)
             i += 1
@@ -171,6 +175,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--idle-seconds", type=float, default=5.0, help="clients, no run (5)")
     parser.add_argument("--stored-runs", type=int, default=200, help="runs in the list (200)")
     parser.add_argument("--cache-dir", type=Path, default=REPO / "out" / "bench_api_load")
+    parser.add_argument("--query-run", choices=("finished", "live"), default="finished",
+                        help="during the run, the detail and trace queries are of the finished "
+                             "baseline run (default) or of the run going on")
     parser.add_argument("--check", action="store_true", help="exit 1 if the target is missed")
     args = parser.parse_args(argv)
     args.cache_dir.mkdir(parents=True, exist_ok=True)
@@ -201,9 +208,11 @@ def main(argv: list[str] | None = None) -> int:
         report_latency("no run (idle)", idle)
         report_cpu(idle, spent)
         loaded_id, run_loaded = real_time_run(http, profile["id"])
-        busy, spent = measured_load(pid, server.base, headers, baseline_id, args.clients,
+        queried = loaded_id if args.query_run == "live" else baseline_id
+        busy, spent = measured_load(pid, server.base, headers, queried, args.clients,
                                     run_loaded)
-        p99 = report_latency("during the real-time run", busy)
+        p99 = report_latency(f"during the real-time run (details and traces of the "
+                             f"{args.query_run} run)", busy)
         report_cpu(busy, spent)
         loaded = http.get(f"/api/runs/{loaded_id}").json()
         http.close()

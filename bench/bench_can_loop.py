@@ -300,7 +300,7 @@ def loop_report(rate: float, interface: str, base: LatenessStats, run: dict,
     print(f"  loop lateness        {us(late.p50)} {us(late.p99)} {us(late.p999)} {us(late.max)}"
           f"  {late.overruns:8d}  {late.missed_periods:6d}")
     ratio = late.p99 / base.p99 if base.p99 > 0 else float("inf")
-    print(f"  loop p99 / bare p99  {ratio:8.2f}")
+    print(f"  loop p99 / bare p99  {ratio:8.2f}   ({late.p99 * 1e6:.2f} / {base.p99 * 1e6:.2f} µs)")
     if work.size:
         print(f"  loop thread CPU      {us(np.median(work))} {us(np.percentile(work, 99))} "
               f"{us(np.percentile(work, 99.9))} {us(work.max())}   per period; mean "

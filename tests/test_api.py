@@ -87,6 +87,7 @@ class Api:
     http: httpx.Client
     engine: Engine
     tokens: dict[str, str]
+    app: Any = None  # the server's app (it runs in a thread of this process)
 
     def headers(self, role: str | None) -> dict[str, str]:
         return {"Authorization": f"Bearer {self.tokens[role]}"} if role else {}
@@ -138,7 +139,7 @@ def api(api_database: str) -> Iterator[Api]:
         for role in ROLES:
             answer = http.post("/api/auth/token", data={"username": role, "password": PASSWORD})
             tokens[role] = answer.json()["access_token"]
-        yield Api(http, engine, tokens)
+        yield Api(http, engine, tokens, app)
     engine.dispose()
 
 
@@ -879,8 +880,9 @@ def test_trace_query(api: Api) -> None:
 
 
 def test_trace_answers_stay_current(api: Api) -> None:
-    """Answers of a complete trace are kept (app.api.answer_cache); a growing trace is read
-    afresh each time, and a kept answer never outlives the archiving of its run."""
+    """Answers are kept by the trace's committed sample count (app.api.answer_cache): a
+    growing trace answers its new samples after each flush, the same samples the same bytes,
+    and a kept answer never outlives the archiving of its run."""
     body = {"preset": "straight", "hold": True}
     run_id = api.ok("POST", "/api/runs", "operator", json=body)["id"]
     sessions = make_sessionmaker(api.engine)
@@ -892,6 +894,9 @@ def test_trace_answers_stay_current(api: Api) -> None:
         writer.append(t[:1000], {name: np.full(1000, 1.0) for name in TRACE_CHANNELS})
         writer.flush()
         first = api.ok("GET", path, params=query)
+        hits = api.app.state.trace_answers.hits
+        assert api.ok("GET", path, params=query) == first  # no flush between: kept
+        assert api.app.state.trace_answers.hits == hits + 1
         writer.append(t[1000:], {name: np.full(1000, 2.0) for name in TRACE_CHANNELS})
         writer.flush()
         second = api.ok("GET", path, params=query)

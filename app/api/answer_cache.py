@@ -1,11 +1,14 @@
-"""A bounded cache of encoded trace answers for runs whose trace is complete.
+"""A bounded cache of encoded trace answers, by trace and committed sample count.
 
-A finished run's trace never changes (runs are never deleted; ``trackbench runs archive``
-prunes a trace only after marking the run archived, which the route checks before it looks
-here), so the same query of it has the same answer. Consoles and scripts ask the same few
-queries of a finished run again and again (the whole run at the chart's width), and the
-query plus its JSON encoding is most of a trace request's CPU (issue 18: 12 ms of ~16 ms
-for a 10 s run, all channels, 2000 points). Bounded by bytes, least recently used first out.
+A trace only grows: the writer commits samples and the min/max pyramid that covers exactly
+them together (app/storage/traces.py), and nothing rewrites committed samples (``trackbench
+runs archive`` prunes a trace only after marking the run archived, which the route checks
+before it looks here). So the same query of a trace with the same ``n_samples`` has the same
+answer, finished run or running. Consoles and scripts ask the same few queries again and
+again (a finished run at the chart's width; a running run between two flushes, ~1 s apart,
+by every client that watches it), and the query plus its JSON encoding is most of a trace
+request's CPU (issue 18: 12 ms of ~16 ms for a 10 s run, all channels, 2000 points). Bounded
+by bytes, least recently used first out (a running run's older answers age out).
 """
 
 from __future__ import annotations

@@ -96,14 +96,13 @@ def get_run_trace(
     info = stored_trace(session, run_id)
     names = parse_channels(channels, info)
     check_window(info, start, end)
-    # the same query of a complete trace has the same answer (see app.api.answer_cache)
+    # the same query of the same committed samples has the same answer (app.api.answer_cache)
     key = (info.trace_id, info.n_samples, tuple(names), start, end, points)
     cache = request.app.state.trace_answers
-    answer = cache.get(key) if info.complete else None
+    answer = cache.get(key)
     if answer is None:
         answer = _trace_answer(session, info, names, start, end, points)
-        if info.complete:
-            cache.put(key, answer)
+        cache.put(key, answer)
     return Response(answer, media_type="application/json")
 
 
