@@ -8,14 +8,16 @@ answer, finished run or running. Consoles and scripts ask the same few queries a
 again (a finished run at the chart's width; a running run between two flushes, ~1 s apart,
 by every client that watches it), and the query plus its JSON encoding is most of a trace
 request's CPU (issue 18: 12 ms of ~16 ms for a 10 s run, all channels, 2000 points). Bounded
-by bytes, least recently used first out (a running run's older answers age out).
+by bytes, least recently used first out (a running run's older answers age out). An answer
+not kept is made once: the clients that ask for it meanwhile (all of a running run's watchers
+just after a flush) wait for it instead of each making their own under the one interpreter.
 """
 
 from __future__ import annotations
 
 import threading
 from collections import OrderedDict
-from collections.abc import Hashable
+from collections.abc import Callable, Hashable
 
 DEFAULT_MAX_BYTES = 64 * 2**20
 
@@ -31,6 +33,7 @@ class AnswerCache:
         self._answers: OrderedDict[Hashable, bytes] = OrderedDict()
         self._bytes = 0
         self._lock = threading.Lock()
+        self._making: dict[Hashable, _Making] = {}  # answers being made, by key
         self.hits = self.misses = 0
 
     def get(self, key: Hashable) -> bytes | None:
@@ -42,6 +45,37 @@ class AnswerCache:
             self._answers.move_to_end(key)
             self.hits += 1
             return answer
+
+    def get_or_make(self, key: Hashable, make: Callable[[], bytes]) -> bytes:
+        """The kept answer of ``key``, else ``make()``'s, kept. While one caller makes it,
+        the others with the same key wait for it; if ``make`` raises (its caller gets the
+        error), one of the waiting makes it again for the rest."""
+        with self._lock:
+            answer = self._answers.get(key)
+            if answer is not None:
+                self._answers.move_to_end(key)
+                self.hits += 1
+                return answer
+            making = self._making.get(key)
+            mine = making is None
+            if mine:
+                making = self._making[key] = _Making()
+                self.misses += 1
+        if not mine:
+            making.done.wait()
+            if making.answer is not None:
+                with self._lock:
+                    self.hits += 1
+                return making.answer
+            return self.get_or_make(key, make)  # it failed: make it again, one for all
+        try:
+            making.answer = make()
+            self.put(key, making.answer)
+            return making.answer
+        finally:
+            with self._lock:
+                del self._making[key]
+            making.done.set()
 
     def put(self, key: Hashable, answer: bytes) -> None:
         """Keep ``answer`` (an answer larger than the whole cache is not kept)."""
@@ -61,3 +95,11 @@ class AnswerCache:
 
     def __len__(self) -> int:
         return len(self._answers)
+
+
+class _Making:
+    """An answer being made: set ``done`` when ``answer`` is there (or None: make failed)."""
+
+    def __init__(self) -> None:
+        self.done = threading.Event()
+        self.answer: bytes | None = None

@@ -99,10 +99,8 @@ def get_run_trace(
     # the same query of the same committed samples has the same answer (app.api.answer_cache)
     key = (info.trace_id, info.n_samples, tuple(names), start, end, points)
     cache = request.app.state.trace_answers
-    answer = cache.get(key)
-    if answer is None:
-        answer = _trace_answer(session, info, names, start, end, points)
-        cache.put(key, answer)
+    answer = cache.get_or_make(
+        key, lambda: _trace_answer(session, info, names, start, end, points))
     return Response(answer, media_type="application/json")
 
 
