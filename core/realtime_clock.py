@@ -322,8 +322,9 @@ def _libc() -> ctypes.CDLL | None:
 def _mlockall() -> str | None:
     """Lock current and future pages; None on success, else why not.
 
-    Future pages are locked as they are first touched (MCL_ONFAULT, Linux 4.4 on), not all at
-    once when they are mapped: with MCL_FUTURE alone every new mapping is faulted in whole by
+    Pages not yet touched, current and future, are locked as they are first touched
+    (MCL_ONFAULT, Linux 4.4 on; those already in memory are locked now), not all at once when
+    they are mapped: with MCL_FUTURE alone every new mapping is faulted in whole by
     the mmap call, and CPython's allocator maps a 1 MiB arena whenever it runs out (and unmaps
     an empty one), so every second or two one loop period spent ~300 µs faulting in 256 pages
     (issue 18, goal 2). A kernel without MCL_ONFAULT (EINVAL) gets MCL_FUTURE alone."""
